@@ -1,0 +1,309 @@
+"""The local solver: one IPOPT NLP per (model, padded neighbourhood size), reused.
+
+A neighbourhood of k points is padded with zero-weight points up to a bucket
+size K (see :func:`padded_size`), so one compiled solver serves every
+reference point whose k falls in that bucket. The solver is built the first
+time a (model, K) pair is needed and kept in a process-wide cache.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mmcsa_sym.initial import InitialGuess, initial_guess, weighted_plane
+from mmcsa_sym.spec import ModelSpec
+from mmcsa_sym.symbolic import SymbolicModel, build_model
+
+__all__ = [
+    "STATUS_MESSAGES",
+    "LocalResult",
+    "LocalSolver",
+    "padded_size",
+]
+
+#: Status codes of :class:`LocalResult`, SciPy style.
+STATUS_MESSAGES: dict[int, str] = {
+    0: "converged",
+    1: "converged to an acceptable level",
+    2: "maximum number of iterations reached",
+    3: "IPOPT failed",
+    4: "a target point lies outside the neighbourhood",
+    5: "too few neighbours for the model's unknowns",
+    6: "non-finite result",
+    7: "degenerate neighbourhood",
+}
+SUCCESS_STATUSES = frozenset({0, 1})
+
+_IPOPT_STATUS = {
+    "Solve_Succeeded": 0,
+    "Solved_To_Acceptable_Level": 1,
+    "Maximum_Iterations_Exceeded": 2,
+}
+
+#: Targets farther than this from X, in units of the neighbourhood radius, are
+#: not supported by the data: the local model has wandered off.
+MAX_TARGET_DISTANCE = 1.5
+
+DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
+    "ipopt.print_level": 0,
+    "ipopt.sb": "yes",
+    "print_time": False,
+    "ipopt.tol": 1e-12,
+    "ipopt.acceptable_tol": 1e-8,
+    "ipopt.max_iter": 200,
+    "ipopt.hessian_approximation": "exact",
+}
+
+_BUCKETS = (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048)
+
+
+def padded_size(k: int) -> int:
+    """Bucket size K >= k used to pad a neighbourhood of k points.
+
+    Buckets grow geometrically (factor 1.5) so at most a third of a padded
+    problem is zero-weight padding while few solvers need compiling.
+    """
+    for b in _BUCKETS:
+        if k <= b:
+            return b
+    return int(2 ** np.ceil(np.log2(k)))
+
+
+@dataclass(frozen=True)
+class LocalResult:
+    """Result of one local MMC/SA solve (SciPy-style fields first).
+
+    Attributes
+    ----------
+    x : (n_variables,) float
+        Solution in the solver's rotated, normalised frame.
+    success : bool
+    status : int
+        Key of :data:`STATUS_MESSAGES`.
+    message : str
+    nit : int
+        IPOPT iterations.
+    fun : float
+        Objective (3) at the solution (normalised units).
+    normal : (D,) float
+        Unit normal n in world coordinates (sign as solved, not yet oriented).
+    xi : float
+        Signed distance from X to o_x along n (world units).
+    origin : (D,) float
+        o_x = X + xi n.
+    offsets : (s,) float
+        g_l(0) in world units: T_l = o_x + offsets[l] n.
+    targets : (s, D) float
+        Target points, in component order.
+    params : dict
+        Component parameters in world units (local tangent frame).
+    """
+
+    x: np.ndarray
+    success: bool
+    status: int
+    message: str
+    nit: int
+    fun: float
+    normal: np.ndarray
+    xi: float
+    origin: np.ndarray
+    offsets: np.ndarray
+    targets: np.ndarray
+    params: Mapping[str, float] = field(default_factory=dict)
+
+
+_SOLVERS: dict[tuple, ca.Function] = {}
+_SOLVERS_LOCK = threading.Lock()
+
+
+def _options_key(options: Mapping[str, Any]) -> str:
+    return json.dumps(options, sort_keys=True, default=str)
+
+
+class LocalSolver:
+    """IPOPT solver of one model's local problem, reused across reference points.
+
+    Parameters
+    ----------
+    model : ModelSpec, SymbolicModel or str
+        The model (a spec, its symbolic form, a built-in name or a path).
+    nlpsol_opts : dict, optional
+        Passed through to ``casadi.nlpsol`` on top of
+        :data:`DEFAULT_IPOPT_OPTIONS` (e.g. ``{"ipopt.max_iter": 500}``).
+    init : {"cluster", "paper"}
+        Default initialisation scheme, see :mod:`mmcsa_sym.initial`.
+    """
+
+    def __init__(self, model: ModelSpec | SymbolicModel | str, *,
+                 nlpsol_opts: Mapping[str, Any] | None = None, init: str = "cluster") -> None:
+        self.model = model if isinstance(model, SymbolicModel) else build_model(model)
+        self.options = {**DEFAULT_IPOPT_OPTIONS, **(nlpsol_opts or {})}
+        self.init = init
+
+    # -- building --------------------------------------------------------------
+
+    def problem(self, size: int) -> dict[str, ca.SX]:
+        """The NLP of a padded neighbourhood of ``size`` points, as CasADi SX.
+
+        The parameter vector is ``p = [vec(q) (column-major, size x d), w (size), L]``.
+        """
+        d = self.model.dim
+        x = ca.SX.sym("x", self.model.n_variables)
+        q = ca.SX.sym("q", size, d)
+        w = ca.SX.sym("w", size)
+        length = ca.SX.sym("L")
+        f, g, _ = self.model.objective(x, q, w, length)
+        p = ca.vertcat(ca.vec(q), w, length)
+        return {"x": x, "p": p, "f": f, "g": g}
+
+    def nlp(self, size: int) -> ca.Function:
+        """The (cached) IPOPT solver for padded size ``size``."""
+        key = (self.model.spec.digest, size, _options_key(self.options))
+        with _SOLVERS_LOCK:
+            solver = _SOLVERS.get(key)
+            if solver is None:
+                solver = ca.nlpsol(f"mmcsa_{size}", "ipopt", self.problem(size), dict(self.options))
+                _SOLVERS[key] = solver
+        return solver
+
+    # -- solving ---------------------------------------------------------------
+
+    def prepare(self, reference: np.ndarray, neighbours: np.ndarray, weights: np.ndarray,
+                scale: float | None = None) -> tuple[np.ndarray, np.ndarray, float, np.ndarray,
+                                                      np.ndarray | None]:
+        """Normalised local coordinates of a neighbourhood.
+
+        Returns
+        -------
+        q : (k, d) float       (P_i - X') / L, projected for space curves
+        w : (k,) float         weights normalised to sum 1
+        length : float         L
+        origin : (D,) float    X' (X, or its projection for space curves)
+        basis : (d, D) float or None   rows span the projection plane (space curves)
+        """
+        x_ref = np.asarray(reference, dtype=float)
+        pts = np.asarray(neighbours, dtype=float)
+        w = np.asarray(weights, dtype=float)
+        rel = pts - x_ref
+        length = float(scale) if scale is not None else float(np.max(np.linalg.norm(rel, axis=1),
+                                                                     initial=0.0))
+        wsum = w.sum()
+        w = w / wsum if wsum > 0 else w
+        basis = None
+        origin = x_ref
+        if pts.shape[1] == 3 and self.model.dim == 2:
+            # Space curve (Sect. 4): project onto the local plane through the
+            # weighted centroid, spanned by the two main directions.
+            centroid, axes = weighted_plane(rel, w)
+            normal = axes[-1]
+            basis = axes[:2]
+            origin = x_ref + (centroid @ normal) * normal
+            rel = (pts - origin) @ basis.T
+        q = rel / length if length > 0 else rel
+        return q, w, length, origin, basis
+
+    def solve(self, reference: np.ndarray, neighbours: np.ndarray, weights: np.ndarray, *,
+              scale: float | None = None, guess: InitialGuess | None = None,
+              init: str | None = None, side: int = 1) -> LocalResult:
+        """Solve the local MMC/SA model of one reference point.
+
+        Parameters
+        ----------
+        reference : (D,) float
+            The reference point X.
+        neighbours : (k, D) float
+            The points of B_x.
+        weights : (k,) float
+            Their weights (normalised here; zeros allowed).
+        scale : float, optional
+            L, the length the neighbourhood is normalised by. Default: the
+            largest distance from X to a neighbour (the radius of B_x).
+        guess : InitialGuess, optional
+            Overrides the initial guess of Sect. 4.
+        init : {"cluster", "paper"}, optional
+            Initialisation scheme (default: the solver's).
+        side : {1, -1}
+            Starting side of the anchored component (see :func:`initial_guess`).
+
+        Returns
+        -------
+        LocalResult
+        """
+        q, w, length, origin, basis = self.prepare(reference, neighbours, weights, scale)
+        model = self.model
+        k_eff = int(np.count_nonzero(w > 0))
+        if k_eff < model.n_variables:
+            return self._failure(5, origin, basis, f"{k_eff} weighted neighbours for "
+                                 f"{model.n_variables} unknowns")
+        if not (length > 0) or not np.all(np.isfinite(q)):
+            return self._failure(7, origin, basis, "all neighbours coincide with X")
+        if guess is None:
+            guess = initial_guess(model, q, w, scheme=init or self.init, side=side, length=length)
+        return self.solve_normalised(q, w, length, guess, origin=origin, basis=basis)
+
+    def solve_normalised(self, q: np.ndarray, w: np.ndarray, length: float, guess: InitialGuess,
+                         *, origin: np.ndarray, basis: np.ndarray | None = None) -> LocalResult:
+        """Solve a neighbourhood already in normalised coordinates (see :meth:`prepare`)."""
+        model = self.model
+        k, d = q.shape
+        size = padded_size(k)
+        qr = np.zeros((size, d))
+        qr[:k] = q @ guess.rotation.T
+        wp = np.zeros(size)
+        wp[:k] = w
+        p = np.concatenate([qr.ravel(order="F"), wp, [length]])
+        solver = self.nlp(size)
+        out = solver(x0=guess.x0, p=p, lbg=0.0, ubg=0.0)
+        stats = solver.stats()
+        x = np.asarray(out["x"]).ravel()
+        status = _IPOPT_STATUS.get(stats.get("return_status", ""), 3)
+        message = STATUS_MESSAGES[status]
+        if status == 3:
+            message = f"IPOPT failed: {stats.get('return_status', 'unknown')}"
+        return self._result(x, float(out["f"]), int(stats.get("iter_count", -1)), status, message,
+                            length, guess.rotation, origin, basis)
+
+    def _result(self, x: np.ndarray, fun: float, nit: int, status: int, message: str,
+                length: float, rotation: np.ndarray, origin: np.ndarray,
+                basis: np.ndarray | None) -> LocalResult:
+        model = self.model
+        d = model.dim
+        n_rot = x[:d] / np.linalg.norm(x[:d])
+        n_local = rotation.T @ n_rot
+        xi = float(x[d]) * length
+        offsets = model.target_offsets(x, length) * length
+        targets_local = (xi + offsets)[:, None] * n_local[None, :]
+        if basis is not None:
+            normal = n_local @ basis
+            targets = origin + targets_local @ basis
+        else:
+            normal = n_local
+            targets = origin + targets_local
+        if not (np.all(np.isfinite(targets)) and np.isfinite(fun)):
+            status, message = 6, STATUS_MESSAGES[6]
+        elif status in SUCCESS_STATUSES and np.max(np.abs(xi + offsets)) > MAX_TARGET_DISTANCE * length:
+            status, message = 4, STATUS_MESSAGES[4]
+        return LocalResult(
+            x=x, success=status in SUCCESS_STATUSES, status=status, message=message, nit=nit,
+            fun=fun, normal=normal, xi=xi, origin=origin + xi * normal, offsets=offsets,
+            targets=targets, params=model.world_parameters(x, length),
+        )
+
+    def _failure(self, status: int, origin: np.ndarray, basis: np.ndarray | None,
+                 detail: str) -> LocalResult:
+        dim = origin.shape[0]
+        nan = np.full(dim, np.nan)
+        return LocalResult(
+            x=np.full(self.model.n_variables, np.nan), success=False, status=status,
+            message=f"{STATUS_MESSAGES[status]}: {detail}", nit=0, fun=np.nan, normal=nan,
+            xi=np.nan, origin=nan, offsets=np.full(self.model.s, np.nan),
+            targets=np.full((self.model.s, dim), np.nan), params={},
+        )
