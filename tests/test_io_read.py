@@ -31,8 +31,9 @@ def _write(path: Path, content: str | bytes) -> Path:
 
 
 def _ply(path: Path, vertex: np.ndarray, *, text: bool, byte_order: str = "<", extra=()) -> Path:
-    PlyData([PlyElement.describe(vertex, "vertex"), *extra], text=text,
-            byte_order=byte_order).write(str(path))
+    PlyData(
+        [PlyElement.describe(vertex, "vertex"), *extra], text=text, byte_order=byte_order
+    ).write(str(path))
     return path
 
 
@@ -81,13 +82,7 @@ def test_whitespace_exact_values(tmp_path, rng, ext, d):
 
 def test_comments_blank_lines_tabs_crlf_bom(tmp_path):
     content = (
-        "\ufeff# scanner output\n"
-        "\n"
-        "1 2 3   # first point\r\n"
-        "   \t\n"
-        "4\t5\t6\r\n"
-        "# 9 9\n"
-        "  7  8  9\n"
+        "\ufeff# scanner output\n\n1 2 3   # first point\r\n   \t\n4\t5\t6\r\n# 9 9\n  7  8  9\n"
     )
     res = load_points(_write(tmp_path / "p.xyz", content))
     np.testing.assert_array_equal(res.points, [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
@@ -100,18 +95,21 @@ def test_lone_cr_line_ends(tmp_path):
 
 def test_non_utf8_in_comment_is_accepted(tmp_path):
     content = "# Messung M\xfcnchen\n1 2 3\n4 5 6\n".encode("latin-1")
-    np.testing.assert_array_equal(read_points(_write(tmp_path / "p.xyz", content)),
-                                  [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(
+        read_points(_write(tmp_path / "p.xyz", content)), [[1, 2, 3], [4, 5, 6]]
+    )
 
 
 def test_more_than_three_columns_uses_first_three(tmp_path):
     # normals, colour and a text label: only x y z are parsed
     content = "1 2 3 0 0 1 255 wall\n4 5 6 0 1 0 128 floor\n"
-    np.testing.assert_array_equal(read_points(_write(tmp_path / "p.xyz", content)),
-                                  [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(
+        read_points(_write(tmp_path / "p.xyz", content)), [[1, 2, 3], [4, 5, 6]]
+    )
     numeric = "1 2 3 0.5 0.25\n4 5 6 0.125 1\n"
-    np.testing.assert_array_equal(read_points(_write(tmp_path / "q.txt", numeric)),
-                                  [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(
+        read_points(_write(tmp_path / "q.txt", numeric)), [[1, 2, 3], [4, 5, 6]]
+    )
 
 
 def test_pts_count_line(tmp_path, rng):
@@ -160,22 +158,33 @@ def test_csv_header(tmp_path, header, row, expected):
 
 
 def test_csv_header_not_detected_for_numeric_first_row(tmp_path):
-    np.testing.assert_array_equal(read_points(_write(tmp_path / "p.csv", "1,2\n3,4\n")),
-                                  [[1, 2], [3, 4]])
+    np.testing.assert_array_equal(
+        read_points(_write(tmp_path / "p.csv", "1,2\n3,4\n")), [[1, 2], [3, 4]]
+    )
 
 
 def test_csv_trailing_comma_and_spaces(tmp_path):
     content = "x,y,z,\n 1 , 2 ,3,\n4,5,6,\n"
-    np.testing.assert_array_equal(read_points(_write(tmp_path / "p.csv", content)),
-                                  [[1, 2, 3], [4, 5, 6]])
+    np.testing.assert_array_equal(
+        read_points(_write(tmp_path / "p.csv", content)), [[1, 2, 3], [4, 5, 6]]
+    )
 
 
 # --- PLY ----------------------------------------------------------------------------------------
 
 
 def _rich_vertex(rng, n=20, coord="f8"):
-    v = np.empty(n, dtype=[("nx", "f4"), ("x", coord), ("y", coord), ("red", "u1"),
-                           ("z", coord), ("intensity", "f4")])
+    v = np.empty(
+        n,
+        dtype=[
+            ("nx", "f4"),
+            ("x", coord),
+            ("y", coord),
+            ("red", "u1"),
+            ("z", coord),
+            ("intensity", "f4"),
+        ],
+    )
     xyz = rng.standard_normal((n, 3))
     if np.dtype(coord).kind in "iu":
         xyz = np.round(xyz * 100)
@@ -189,8 +198,13 @@ def test_ply_formats_extra_properties_and_elements(tmp_path, rng, text, byte_ord
     v = _rich_vertex(rng)
     face = np.array([([0, 1, 2],), ([2, 3, 4],)], dtype=[("vertex_indices", "i4", (3,))])
     camera = np.array([(1.0, 2.0)], dtype=[("view_px", "f4"), ("view_py", "f4")])
-    path = _ply(tmp_path / "p.ply", v, text=text, byte_order=byte_order,
-                extra=[PlyElement.describe(face, "face"), PlyElement.describe(camera, "camera")])
+    path = _ply(
+        tmp_path / "p.ply",
+        v,
+        text=text,
+        byte_order=byte_order,
+        extra=[PlyElement.describe(face, "face"), PlyElement.describe(camera, "camera")],
+    )
     res = load_points(path)
     assert res.format == "ply" and res.n_dropped == 0
     assert res.points.shape == (20, 3) and res.points.dtype == np.float64
@@ -205,9 +219,7 @@ def test_ply_coordinate_types(tmp_path, rng, coord):
     else:
         v = _rich_vertex(rng, coord=coord)
     res = read_points(_ply(tmp_path / "p.ply", v, text=False))
-    np.testing.assert_array_equal(
-        res, np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64)
-    )
+    np.testing.assert_array_equal(res, np.column_stack([v["x"], v["y"], v["z"]]).astype(np.float64))
 
 
 def test_ply_2d_like_data_is_still_3d(tmp_path):
@@ -283,8 +295,10 @@ def test_drop_invalid_pts_count_not_checked(tmp_path):
 
 
 def test_drop_invalid_ply_and_npy(tmp_path):
-    v = np.array([(1, 2, 3), (np.nan, 0, 0), (4, 5, 6), (0, -np.inf, 0)],
-                 dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")])
+    v = np.array(
+        [(1, 2, 3), (np.nan, 0, 0), (4, 5, 6), (0, -np.inf, 0)],
+        dtype=[("x", "f8"), ("y", "f8"), ("z", "f8")],
+    )
     res = load_points(_ply(tmp_path / "p.ply", v, text=False), drop_invalid=True)
     np.testing.assert_array_equal(res.points, [[1, 2, 3], [4, 5, 6]])
     assert res.n_dropped == 2
@@ -354,18 +368,31 @@ def test_validate_points_copy_flag():
 @pytest.mark.parametrize(
     ("value", "kwargs", "message"),
     [
-        (np.zeros(3), {}, r"points: expected a 2-D array of shape \(n, d\), got 1-D array of "
-                          r"shape \(3,\); a single point must be passed as shape \(1, d\)"),
+        (
+            np.zeros(3),
+            {},
+            r"points: expected a 2-D array of shape \(n, d\), got 1-D array of "
+            r"shape \(3,\); a single point must be passed as shape \(1, d\)",
+        ),
         (np.zeros((2, 2, 2)), {}, r"points: expected a 2-D array .* got 3-D"),
         (np.zeros((5, 4)), {}, r"points: expected 2 or 3 columns \(2-D or 3-D points\), got 4"),
         (np.zeros((5, 1)), {}, r"got 1$"),
         (np.zeros((0, 3)), {}, r"points: no points \(array of shape \(0, 3\)\)"),
-        (np.array([[0, 0], [1, np.inf], [np.nan, 0]]), {},
-         r"points: 2 row\(s\) hold NaN or inf, the first is row 1 \(0-based\)"),
-        (np.zeros((3, 2)), {"dim": 3, "model_name": "two-planes"},
-         r"^points: model 'two-planes' expects 3-D points, got 2-D$"),
-        (np.zeros((3, 3)), {"dim": 2, "name": "references"},
-         r"^references: expected 2-D points, got 3-D$"),
+        (
+            np.array([[0, 0], [1, np.inf], [np.nan, 0]]),
+            {},
+            r"points: 2 row\(s\) hold NaN or inf, the first is row 1 \(0-based\)",
+        ),
+        (
+            np.zeros((3, 2)),
+            {"dim": 3, "model_name": "two-planes"},
+            r"^points: model 'two-planes' expects 3-D points, got 2-D$",
+        ),
+        (
+            np.zeros((3, 3)),
+            {"dim": 2, "name": "references"},
+            r"^references: expected 2-D points, got 3-D$",
+        ),
         ([[1, 2], [3]], {}, r"points: not a numeric array"),
         ([["a", "b"]], {}, r"points: expected a real numeric array, got dtype <U1"),
         (np.zeros((2, 2), complex), {}, r"got dtype complex128"),

@@ -75,6 +75,7 @@ _BOM = b"\xef\xbb\xbf"
 # before splitting the whole file, so the fast path does not pay for a full split.
 _PREFIX_BYTES = 1 << 16
 _MAX_TOKEN = 40  # longest token quoted verbatim in an error message
+_PLURAL = {"vertex": "vertices", "row": "rows"}
 
 
 @dataclass(frozen=True, eq=False)
@@ -625,7 +626,7 @@ def _drop_nonfinite(
     if not drop_invalid:
         raise DataError(
             f"{path}: {noun} {bad[0]} (0-based) holds NaN or inf "
-            f"({bad.size} such {noun}{'' if bad.size == 1 else 's'})"
+            f"({bad.size} such {noun if bad.size == 1 else _PLURAL[noun]})"
         )
     if bad.size == len(points):
         raise DataError(f"{path}: no valid rows ({bad.size} dropped)")
