@@ -27,6 +27,9 @@ parsing itself, can be made to hang or to exhaust memory:
   ``|p| <= MAX_INT_EXPONENT``, also after SymPy merges powers (``(t**4)**8``
   is ``t**32`` and is rejected). Powers of numbers are therefore computed from
   bounded inputs only; ``9**9**9`` fails on ``9**387420489`` without computing it.
+* Expanding the expression (as model code does for polynomial families)
+  multiplies out at most :data:`MAX_EXPANDED_TERMS` terms, so that
+  ``(a+b+c+d+t)**16*(a+b+c+t+1)**16`` cannot stall the loading of a model.
 * Every number, literal or folded by SymPy, satisfies ``|x| <= MAX_MAGNITUDE``
   (numerator and denominator for rationals). Division by zero, infinities and
   complex constants (``sqrt(-1)``) are rejected.
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import ast
 import keyword
+import math
 import re
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -54,6 +58,7 @@ __all__ = [
     "ALLOWED_CONSTANTS",
     "ALLOWED_FUNCTIONS",
     "MAX_DEPTH",
+    "MAX_EXPANDED_TERMS",
     "MAX_INT_EXPONENT",
     "MAX_LENGTH",
     "MAX_MAGNITUDE",
@@ -104,6 +109,13 @@ MAX_INT_EXPONENT = 16
 #: Largest magnitude of a number. The model is evaluated in double precision
 #: (max 1.8e308); 1e300 leaves a margin for products in the compiled code.
 MAX_MAGNITUDE = 1e300
+
+#: Upper bound on the number of terms ``sympy.expand`` would multiply out
+#: (before like terms are collected). Model code expands polynomial families;
+#: ``(a+b+c+d+t)**16`` gives 4845 terms and takes about 1.3 s to expand, and
+#: the cost grows faster than the count. 2000 keeps any expansion well under a
+#: second while real models stay below 200.
+MAX_EXPANDED_TERMS = 2000
 
 _MAX_INT = 10**300  # MAX_MAGNITUDE as an exact integer
 _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
@@ -389,7 +401,10 @@ def _parse(source: _Source) -> ast.Expression:
         msg = " ".join(str(exc.msg).split())
         location = ""
         if exc.lineno is not None and exc.offset is not None:
-            location = source.where_char(exc.lineno, max(exc.offset - 1, 0))
+            if exc.offset >= 1:
+                location = source.where_char(exc.lineno, exc.offset - 1)
+            else:  # CPython's offset 0: the input ended too early, as in "a*t +"
+                location = " at the end of the expression"
         raise source.error(f"syntax error ({msg})", location) from None
     except (ValueError, RecursionError, MemoryError) as exc:
         # ValueError: null bytes on Python < 3.12; the others: deep nesting.
@@ -696,8 +711,44 @@ def _number_ok(number: sympy.Number) -> bool:
 
 def _final_check(expr: sympy.Expr, symbols: dict[str, sympy.Symbol], source: _Source) -> None:
     _check_value(expr, source.error, deep=True)
+    if _expansion_size(expr, {}) > MAX_EXPANDED_TERMS:
+        raise source.error(
+            f"expression would expand to more than {MAX_EXPANDED_TERMS} terms "
+            "(a high power or a product of long sums)"
+        )
     if not isinstance(expr, sympy.Expr):
         raise source.error("not an arithmetic expression")
     extra = expr.free_symbols - set(symbols.values())
     if extra:  # cannot happen: every symbol comes from `symbols`
         raise source.error(f"unexpected symbols {sorted(map(str, extra))}")
+
+
+def _expansion_size(expr: sympy.Basic, memo: dict[sympy.Basic, int]) -> int:
+    """Upper bound on the terms ``sympy.expand(expr)`` multiplies out, capped.
+
+    A sum has the terms of its summands, a product the product of theirs, and
+    an integer power ``x**n`` of a sum of m terms the C(m+n-1, n) monomials of
+    degree n. Anything else (a function, a fractional power) is one term, but
+    ``expand`` also works inside it, so its arguments are bounded as well. The
+    tree depth is bounded by MAX_DEPTH, so the recursion is too.
+    """
+    cap = MAX_EXPANDED_TERMS + 1
+    if expr in memo:
+        return memo[expr]
+    if not expr.args:
+        size = 1
+    elif expr.is_Add:
+        size = min(cap, sum(_expansion_size(arg, memo) for arg in expr.args))
+    elif expr.is_Mul:
+        size = 1
+        for arg in expr.args:
+            size = min(cap, size * _expansion_size(arg, memo))
+    elif expr.is_Pow and expr.exp.is_Integer:
+        terms = _expansion_size(expr.base, memo)
+        power = abs(int(expr.exp))  # expand also multiplies out denominators
+        size = 1 if terms == 1 else min(cap, math.comb(terms + power - 1, power))
+    else:
+        inner = max(_expansion_size(arg, memo) for arg in expr.args)
+        size = cap if inner >= cap else 1
+    memo[expr] = size
+    return size
