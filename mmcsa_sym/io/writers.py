@@ -71,10 +71,10 @@ def atomic_write(path: str | PathLike, mode: str = "w", **kw) -> Iterator[IO]:
         kw.setdefault("newline", "\n")
     final_mode = _final_mode(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)  # reopened by name: open() owns its descriptor even when it fails
     try:
-        fh = os.fdopen(fd, mode, **kw)
+        fh = open(tmp, mode, **kw)
     except BaseException:
-        os.close(fd)
         os.unlink(tmp)
         raise
     try:
@@ -199,11 +199,11 @@ def staged_output(out_dir: str | PathLike, *, overwrite: bool = False) -> Iterat
 
     On any exception in the block, ``KeyboardInterrupt`` and ``SystemExit`` included, the
     staging folder is removed and ``out_dir`` is left exactly as it was (folders created for
-    it are removed again). SIGINT, SIGTERM and SIGHUP are held back while files are moved,
-    so an interrupt cannot stop the move half way. A process killed outright (SIGKILL, power
-    loss) leaves ``out_dir`` untouched but may leave the hidden staging folder
-    ``.<name>.*.tmp`` beside it. If moving fails half way (a disk error), the files moved
-    so far stay in ``out_dir``.
+    it are removed again). SIGINT, SIGTERM and SIGHUP that arrive while files are moved are
+    delivered after the move (main thread only), so an interrupt cannot stop it half way.
+    A process killed outright (SIGKILL, power loss) leaves ``out_dir`` untouched but may leave
+    the hidden staging folder ``.<name>.*.tmp`` beside it. If moving fails half way (a disk
+    error), the files moved so far stay in ``out_dir``.
 
     Parameters
     ----------
@@ -233,19 +233,21 @@ def staged_output(out_dir: str | PathLike, *, overwrite: bool = False) -> Iterat
             raise InputError(f"{out}: cannot list: {exc.strerror or exc}") from exc
         if nonempty and not overwrite:
             raise InputError(f"{out}: exists and is not empty; pass --overwrite")
-    created = _make_dirs(out.parent, out)
+    # Absolute, so that "." or "runs/.." still get their staging folder beside them.
+    where = Path(os.path.abspath(out))
+    created = _make_dirs(where.parent, out)
     try:
-        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+        staging = Path(tempfile.mkdtemp(prefix=f".{where.name}.", suffix=".tmp", dir=where.parent))
     except OSError as exc:
         _remove_dirs(created)
         raise InputError(f"{out}: cannot create a staging folder: {exc.strerror or exc}") from exc
     try:
         yield staging
         with _signals_held():
-            _commit(staging, out)
+            _commit(staging, where)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
-        if not os.path.lexists(out):
+        if not os.path.lexists(where):
             _remove_dirs(created)
         raise
 
@@ -280,22 +282,35 @@ def _commit(staging: Path, out: Path) -> None:
 
 @contextmanager
 def _signals_held() -> Iterator[None]:
-    """Defer SIGINT/SIGTERM/SIGHUP until the block ends (main thread, POSIX only)."""
-    sigs = {signal.SIGINT, signal.SIGTERM}
-    if hasattr(signal, "SIGHUP"):
-        sigs.add(signal.SIGHUP)
-    can_block = hasattr(signal, "pthread_sigmask") and (
-        threading.current_thread() is threading.main_thread()
-    )
-    if not can_block:
+    """Hold SIGINT/SIGTERM/SIGHUP back until the block ends, then deliver them.
+
+    Only the main thread can set handlers; elsewhere the block runs unprotected. Blocking the
+    signals with ``pthread_sigmask`` would not do: the kernel hands a process-directed signal
+    to any thread that does not block it (BLAS pools have some), and Python then runs the
+    handler in the main thread all the same.
+    """
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    pending: list[int] = []
+
+    def hold(signum, frame):
+        pending.append(signum)
+
+    previous = {}
+    for name in ("SIGINT", "SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        # None means a handler installed outside Python, which could not be put back.
+        if sig is None or signal.getsignal(sig) is None:
+            continue
+        previous[sig] = signal.signal(sig, hold)
     try:
         yield
     finally:
-        # A signal that arrived meanwhile is delivered here and its handler runs after this.
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in dict.fromkeys(pending):
+            signal.raise_signal(sig)  # now handled as it would have been
 
 
 def _make_dirs(parent: Path, out: Path) -> list[Path]:
