@@ -69,18 +69,26 @@ def weighted_plane(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return centroid, vecs[:, ::-1].T.copy()
 
 
-def normal_rotation(axes: np.ndarray) -> np.ndarray:
-    """Rotation whose last row is the normal ``axes[-1]``, det +1.
+def normal_rotation(axes: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
+    """Rotation whose last row is the normal ``±axes[-1]``, det +1.
 
     Parameters
     ----------
-    axes : (d, d) float  orthonormal rows, normal last
+    axes : (d, d) float
+        Orthonormal rows, normal last (see :func:`weighted_plane`).
+    centroid : (d,) float, optional
+        Weighted centroid of the neighbourhood relative to X. The normal is
+        signed so that X lies on its positive side of the centroid: a choice
+        made by the data alone, so that a rigid motion of the neighbourhood
+        moves the whole solve with it.
     """
     rot = axes.copy()
-    # A deterministic sign for the normal: its largest component positive, so
-    # that the same neighbourhood always yields the same frame.
     normal = rot[-1]
-    if normal[np.argmax(np.abs(normal))] < 0:
+    key = -float(centroid @ normal) if centroid is not None else 0.0
+    if abs(key) <= 1e-12:  # q is normalised to the unit ball, so this is relative
+        # X sits on the centroid's plane: fall back to a fixed convention.
+        key = normal[np.argmax(np.abs(normal))]
+    if key < 0:
         rot[-1] = -normal
     if np.linalg.det(rot) < 0:
         rot[0] = -rot[0]
@@ -108,8 +116,54 @@ def _weighted_kmeans_1d(values: np.ndarray, w: np.ndarray, s: int, n_iter: int =
     return np.sort(centres)
 
 
-def _fit_component(model: SymbolicModel, comp: int, coords: np.ndarray, target: np.ndarray,
-                   w: np.ndarray, length: float, ridge: float = 1e-8) -> np.ndarray:
+def _cluster_sheets(
+    design: np.ndarray, heights: np.ndarray, w: np.ndarray, init: np.ndarray, n_iter: int = 20
+) -> np.ndarray:
+    """Refine a 1-D clustering into one of s tilted lines/planes (k-planes).
+
+    Sheets tilted against each other overlap when projected on one normal,
+    so points are reassigned to the nearest of s weighted plane fits until the
+    assignment is stable.
+
+    Parameters
+    ----------
+    design : (k, 1 + nc) float   [1, tangent coordinates]
+    heights : (k,) float
+    w : (k,) float
+    init : (k,) int              initial cluster of each point (0..s-1)
+
+    Returns
+    -------
+    (k,) int   final cluster of each point; clusters ordered by height at the origin
+    """
+    assign = init.copy()
+    s = int(init.max()) + 1
+    sw = np.sqrt(w)
+    coef = np.zeros((s, design.shape[1]))
+    for _ in range(n_iter):
+        for c in range(s):
+            m = assign == c
+            if np.count_nonzero(w[m] > 0) < design.shape[1]:
+                return init  # a cluster too small to fit: keep the 1-D split
+            coef[c], *_ = np.linalg.lstsq(design[m] * sw[m, None], heights[m] * sw[m], rcond=None)
+        new = np.argmin(np.abs(heights[:, None] - design @ coef.T), axis=1)
+        if np.array_equal(new, assign):
+            break
+        assign = new
+    rank = np.empty(s, dtype=int)
+    rank[np.argsort(coef[:, 0], kind="stable")] = np.arange(s)
+    return rank[assign]
+
+
+def _fit_component(
+    model: SymbolicModel,
+    comp: int,
+    coords: np.ndarray,
+    target: np.ndarray,
+    w: np.ndarray,
+    length: float,
+    ridge: float = 1e-8,
+) -> np.ndarray:
     """Parameters of component ``comp`` that best fit ``target`` at ``coords`` (Gauss-Newton).
 
     Exact in one step for families linear in their parameters (all built-ins).
@@ -134,8 +188,120 @@ def _fit_component(model: SymbolicModel, comp: int, coords: np.ndarray, target: 
     return theta
 
 
-def initial_guess(model: SymbolicModel, q: np.ndarray, w: np.ndarray, *, scheme: str = "cluster",
-                  side: int = 1, length: float = 1.0) -> InitialGuess:
+def _cluster_start(
+    model: SymbolicModel,
+    order: np.ndarray,
+    qr: np.ndarray,
+    design: np.ndarray,
+    heights: np.ndarray,
+    members: list[np.ndarray],
+    w: np.ndarray,
+    length: float,
+) -> tuple[np.ndarray, float]:
+    """Start with component j on cluster order[j]; returns (x0, objective at x0)."""
+    d = model.dim
+    s = model.s
+    anchor = model.spec.anchor
+    e_d = np.eye(d)[-1]
+    sw = np.sqrt(w)
+    # The anchored component passes through o_x with normal n, so n0 and xi0
+    # come from a plane fitted to the anchor's own cluster, not to the whole
+    # neighbourhood; the components are then fitted in that frame.
+    m = members[order[anchor]]
+    (xi_c, *slopes_c), *_ = np.linalg.lstsq(design[m] * sw[m, None], heights[m] * sw[m], rcond=None)
+    n_init = e_d - np.asarray(slopes_c) @ np.array(frame_vectors(e_d))
+    norm = np.linalg.norm(n_init)
+    x0 = np.zeros(model.n_variables)
+    x0[:d] = n_init / norm
+    x0[d] = xi_c / norm
+    h_new = qr @ x0[:d] - x0[d]
+    c_new = np.column_stack([qr @ t for t in frame_vectors(x0[:d])])
+    product = np.ones(len(qr))
+    for j, sl in enumerate(model.param_slices):
+        m = members[order[j]]
+        x0[sl] = _fit_component(model, j, c_new[m], h_new[m], w[m], length)
+        g = np.asarray(model._graph_functions[j](c_new.reshape(1, -1), x0[sl], length)[0]).ravel()
+        product *= (h_new - g) ** 2
+    del s
+    return x0, float(w @ product)
+
+
+def _candidate_orders(
+    model: SymbolicModel,
+    coords: np.ndarray,
+    heights: np.ndarray,
+    members: list[np.ndarray],
+    w: np.ndarray,
+    length: float,
+) -> list[np.ndarray]:
+    """Assignments of components to clusters worth trying as starts.
+
+    One family: the identity (all assignments are equivalent). Mixed families,
+    s <= 4: every permutation (at most 24 cheap evaluations). Larger s: the
+    least-residual assignment.
+    """
+    s = model.s
+    if len({c.expr for c in model.spec.components}) == 1:
+        return [np.arange(s)]
+    if s <= 4:
+        from itertools import permutations
+
+        return [np.array(p) for p in permutations(range(s))]
+    return [_assign_components(model, coords, heights, members, w, length)]
+
+
+def _assign_components(
+    model: SymbolicModel,
+    coords: np.ndarray,
+    heights: np.ndarray,
+    members: list[np.ndarray],
+    w: np.ndarray,
+    length: float,
+) -> np.ndarray:
+    """Cluster of each component: the assignment with the least total fitting residual.
+
+    With mixed families (a line and a parabola) it matters which component
+    starts on which sheet: the anchored line cannot follow a curved sheet. Each
+    cluster is first detrended by its own weighted plane, since every component
+    can take any offset and tilt (the anchored one through n and xi). With one
+    family every assignment costs the same and the order is kept.
+
+    Returns
+    -------
+    (s,) int  the cluster of each component
+    """
+    s = model.s
+    if len({c.expr for c in model.spec.components}) == 1:
+        return np.arange(s)
+    from scipy.optimize import linear_sum_assignment
+
+    design = np.column_stack([np.ones(len(coords)), coords])
+    cost = np.zeros((s, s))
+    for c in range(s):
+        m = members[c]
+        sw = np.sqrt(w[m])
+        sol, *_ = np.linalg.lstsq(design[m] * sw[:, None], heights[m] * sw, rcond=None)
+        target = heights[m] - design[m] @ sol
+        for j in range(s):
+            theta = _fit_component(model, j, coords[m], target, w[m], length)
+            val = np.asarray(
+                model._graph_functions[j](coords[m].reshape(1, -1), theta, length)[0]
+            ).ravel()
+            cost[j, c] = np.sum(w[m] * (target - val) ** 2)
+    # Near-ties resolve towards declaration order.
+    _, cols = linear_sum_assignment(cost - 1e-15 * np.eye(s))
+    return cols
+
+
+def initial_guess(
+    model: SymbolicModel,
+    q: np.ndarray,
+    w: np.ndarray,
+    *,
+    scheme: str = "cluster",
+    side: int = 1,
+    length: float = 1.0,
+) -> InitialGuess:
     """Initial guess of Sect. 4 for one neighbourhood.
 
     Parameters
@@ -160,8 +326,8 @@ def initial_guess(model: SymbolicModel, q: np.ndarray, w: np.ndarray, *, scheme:
     if scheme not in INIT_SCHEMES:
         raise ValueError(f"init: unknown scheme {scheme!r} (one of {', '.join(INIT_SCHEMES)})")
     d = model.dim
-    _, axes = weighted_plane(q, w)
-    rot = normal_rotation(axes)
+    centroid, axes = weighted_plane(q, w)
+    rot = normal_rotation(axes, centroid)
     qr = q @ rot.T
     e_d = np.zeros(d)
     e_d[-1] = 1.0
@@ -188,15 +354,21 @@ def initial_guess(model: SymbolicModel, q: np.ndarray, w: np.ndarray, *, scheme:
             x0[slices[j]] = _fit_component(model, j, coords, target, w, length)
     else:
         centres = _weighted_kmeans_1d(resid, w, s)
-        if side < 0:
-            centres = centres[::-1]
-        base = xi_lin + centres[0]
-        x0[d] = base
         assign = np.argmin(np.abs(resid[:, None] - centres[None, :]), axis=1)
-        for rank, j in enumerate([anchor, *others]):
-            member = assign == rank
-            if member.sum() == 0 or w[member].sum() <= 0:
-                member = np.ones(len(q), dtype=bool)
-            target = heights[member] - base
-            x0[slices[j]] = _fit_component(model, j, coords[member], target, w[member], length)
+        if s > 1:
+            assign = _cluster_sheets(design, heights, w, assign)
+        if side < 0:
+            # The anchored component (first in declaration order) starts on the
+            # other end of the stack.
+            assign = s - 1 - assign
+        members = []
+        for c in range(s):
+            member = assign == c
+            members.append(member if w[member].sum() > 0 else np.ones(len(q), dtype=bool))
+        best = None
+        for order in _candidate_orders(model, coords, heights, members, w, length):
+            start = _cluster_start(model, order, qr, design, heights, members, w, length)
+            if best is None or start[1] < best[1]:
+                best = start
+        x0 = best[0]
     return InitialGuess(rotation=rot, x0=x0)

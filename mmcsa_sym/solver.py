@@ -142,8 +142,13 @@ class LocalSolver:
         Default initialisation scheme, see :mod:`mmcsa_sym.initial`.
     """
 
-    def __init__(self, model: ModelSpec | SymbolicModel | str, *,
-                 nlpsol_opts: Mapping[str, Any] | None = None, init: str = "cluster") -> None:
+    def __init__(
+        self,
+        model: ModelSpec | SymbolicModel | str,
+        *,
+        nlpsol_opts: Mapping[str, Any] | None = None,
+        init: str = "cluster",
+    ) -> None:
         self.model = model if isinstance(model, SymbolicModel) else build_model(model)
         self.options = {**DEFAULT_IPOPT_OPTIONS, **(nlpsol_opts or {})}
         self.init = init
@@ -176,9 +181,13 @@ class LocalSolver:
 
     # -- solving ---------------------------------------------------------------
 
-    def prepare(self, reference: np.ndarray, neighbours: np.ndarray, weights: np.ndarray,
-                scale: float | None = None) -> tuple[np.ndarray, np.ndarray, float, np.ndarray,
-                                                      np.ndarray | None]:
+    def prepare(
+        self,
+        reference: np.ndarray,
+        neighbours: np.ndarray,
+        weights: np.ndarray,
+        scale: float | None = None,
+    ) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray | None]:
         """Normalised local coordinates of a neighbourhood.
 
         Returns
@@ -193,8 +202,11 @@ class LocalSolver:
         pts = np.asarray(neighbours, dtype=float)
         w = np.asarray(weights, dtype=float)
         rel = pts - x_ref
-        length = float(scale) if scale is not None else float(np.max(np.linalg.norm(rel, axis=1),
-                                                                     initial=0.0))
+        length = (
+            float(scale)
+            if scale is not None
+            else float(np.max(np.linalg.norm(rel, axis=1), initial=0.0))
+        )
         wsum = w.sum()
         w = w / wsum if wsum > 0 else w
         basis = None
@@ -210,9 +222,17 @@ class LocalSolver:
         q = rel / length if length > 0 else rel
         return q, w, length, origin, basis
 
-    def solve(self, reference: np.ndarray, neighbours: np.ndarray, weights: np.ndarray, *,
-              scale: float | None = None, guess: InitialGuess | None = None,
-              init: str | None = None, side: int = 1) -> LocalResult:
+    def solve(
+        self,
+        reference: np.ndarray,
+        neighbours: np.ndarray,
+        weights: np.ndarray,
+        *,
+        scale: float | None = None,
+        guess: InitialGuess | None = None,
+        init: str | None = None,
+        side: int = 1,
+    ) -> LocalResult:
         """Solve the local MMC/SA model of one reference point.
 
         Parameters
@@ -241,18 +261,26 @@ class LocalSolver:
         model = self.model
         k_eff = int(np.count_nonzero(w > 0))
         if k_eff < model.n_variables:
-            return self._failure(5, origin, basis, f"{k_eff} weighted neighbours for "
-                                 f"{model.n_variables} unknowns")
+            return self._failure(
+                5, origin, basis, f"{k_eff} weighted neighbours for {model.n_variables} unknowns"
+            )
         if not (length > 0) or not np.all(np.isfinite(q)):
             return self._failure(7, origin, basis, "all neighbours coincide with X")
         if guess is None:
             guess = initial_guess(model, q, w, scheme=init or self.init, side=side, length=length)
         return self.solve_normalised(q, w, length, guess, origin=origin, basis=basis)
 
-    def solve_normalised(self, q: np.ndarray, w: np.ndarray, length: float, guess: InitialGuess,
-                         *, origin: np.ndarray, basis: np.ndarray | None = None) -> LocalResult:
+    def solve_normalised(
+        self,
+        q: np.ndarray,
+        w: np.ndarray,
+        length: float,
+        guess: InitialGuess,
+        *,
+        origin: np.ndarray,
+        basis: np.ndarray | None = None,
+    ) -> LocalResult:
         """Solve a neighbourhood already in normalised coordinates (see :meth:`prepare`)."""
-        model = self.model
         k, d = q.shape
         size = padded_size(k)
         qr = np.zeros((size, d))
@@ -268,12 +296,30 @@ class LocalSolver:
         message = STATUS_MESSAGES[status]
         if status == 3:
             message = f"IPOPT failed: {stats.get('return_status', 'unknown')}"
-        return self._result(x, float(out["f"]), int(stats.get("iter_count", -1)), status, message,
-                            length, guess.rotation, origin, basis)
+        return self._result(
+            x,
+            float(out["f"]),
+            int(stats.get("iter_count", -1)),
+            status,
+            message,
+            length,
+            guess.rotation,
+            origin,
+            basis,
+        )
 
-    def _result(self, x: np.ndarray, fun: float, nit: int, status: int, message: str,
-                length: float, rotation: np.ndarray, origin: np.ndarray,
-                basis: np.ndarray | None) -> LocalResult:
+    def _result(
+        self,
+        x: np.ndarray,
+        fun: float,
+        nit: int,
+        status: int,
+        message: str,
+        length: float,
+        rotation: np.ndarray,
+        origin: np.ndarray,
+        basis: np.ndarray | None,
+    ) -> LocalResult:
         model = self.model
         d = model.dim
         n_rot = x[:d] / np.linalg.norm(x[:d])
@@ -289,21 +335,42 @@ class LocalSolver:
             targets = origin + targets_local
         if not (np.all(np.isfinite(targets)) and np.isfinite(fun)):
             status, message = 6, STATUS_MESSAGES[6]
-        elif status in SUCCESS_STATUSES and np.max(np.abs(xi + offsets)) > MAX_TARGET_DISTANCE * length:
+        elif (
+            status in SUCCESS_STATUSES
+            and np.max(np.abs(xi + offsets)) > MAX_TARGET_DISTANCE * length
+        ):
             status, message = 4, STATUS_MESSAGES[4]
         return LocalResult(
-            x=x, success=status in SUCCESS_STATUSES, status=status, message=message, nit=nit,
-            fun=fun, normal=normal, xi=xi, origin=origin + xi * normal, offsets=offsets,
-            targets=targets, params=model.world_parameters(x, length),
+            x=x,
+            success=status in SUCCESS_STATUSES,
+            status=status,
+            message=message,
+            nit=nit,
+            fun=fun,
+            normal=normal,
+            xi=xi,
+            origin=origin + xi * normal,
+            offsets=offsets,
+            targets=targets,
+            params=model.world_parameters(x, length),
         )
 
-    def _failure(self, status: int, origin: np.ndarray, basis: np.ndarray | None,
-                 detail: str) -> LocalResult:
+    def _failure(
+        self, status: int, origin: np.ndarray, basis: np.ndarray | None, detail: str
+    ) -> LocalResult:
         dim = origin.shape[0]
         nan = np.full(dim, np.nan)
         return LocalResult(
-            x=np.full(self.model.n_variables, np.nan), success=False, status=status,
-            message=f"{STATUS_MESSAGES[status]}: {detail}", nit=0, fun=np.nan, normal=nan,
-            xi=np.nan, origin=nan, offsets=np.full(self.model.s, np.nan),
-            targets=np.full((self.model.s, dim), np.nan), params={},
+            x=np.full(self.model.n_variables, np.nan),
+            success=False,
+            status=status,
+            message=f"{STATUS_MESSAGES[status]}: {detail}",
+            nit=0,
+            fun=np.nan,
+            normal=nan,
+            xi=np.nan,
+            origin=nan,
+            offsets=np.full(self.model.s, np.nan),
+            targets=np.full((self.model.s, dim), np.nan),
+            params={},
         )

@@ -218,8 +218,9 @@ def load_model(name_or_path: str | Path | ModelSpec) -> ModelSpec:
     return parse_model(data, source=str(path), default_name=path.stem)
 
 
-def parse_model(data: dict[str, Any], *, source: str = "<memory>",
-                default_name: str = "model") -> ModelSpec:
+def parse_model(
+    data: dict[str, Any], *, source: str = "<memory>", default_name: str = "model"
+) -> ModelSpec:
     """Validate a spec already read into a dictionary (the TOML document).
 
     Parameters
@@ -235,7 +236,9 @@ def parse_model(data: dict[str, Any], *, source: str = "<memory>",
         raise SpecError(f"{source}: the spec must be a TOML table")
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
-        raise SpecError(f"{source}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(_TOP_KEYS))})")
+        raise SpecError(
+            f"{source}: unknown key '{unknown[0]}' (allowed: {', '.join(sorted(_TOP_KEYS))})"
+        )
     name = data.get("name", default_name)
     if not isinstance(name, str) or not name.strip():
         raise SpecError(f"{source}: key 'name' must be a non-empty string")
@@ -254,17 +257,16 @@ def parse_model(data: dict[str, Any], *, source: str = "<memory>",
         raise SpecError(f"{source}: key 'component' must be an array of tables ([[component]])")
     if not raw_components:
         raise SpecError(f"{source}: zero components: a model needs at least one [[component]]")
-    components = tuple(
-        _parse_component(c, i, kind, source) for i, c in enumerate(raw_components)
-    )
+    components = tuple(_parse_component(c, i, kind, source) for i, c in enumerate(raw_components))
     anchored = [i for i, c in enumerate(components) if c.anchored]
     if len(anchored) != 1:
         where = ", ".join(f"component[{i}]" for i in anchored) or "none"
         raise SpecError(
             f"{source}: exactly one component must be anchored (it carries o_x), found {where}"
         )
-    return ModelSpec(name=name, kind=kind, components=components,
-                     description=description, source=source)
+    return ModelSpec(
+        name=name, kind=kind, components=components, description=description, source=source
+    )
 
 
 def _parse_component(raw: dict[str, Any], index: int, kind: str, source: str) -> Component:
@@ -285,13 +287,17 @@ def _parse_component(raw: dict[str, Any], index: int, kind: str, source: str) ->
     if family != "custom":
         if family not in FAMILIES:
             allowed = ", ".join(f.name for f in FAMILIES.values() if f.kind == kind)
-            raise SpecError(f"{where}.family: unknown family '{family}' (for a {kind}: {allowed}, "
-                            "or give 'expr' and 'params')")
+            raise SpecError(
+                f"{where}.family: unknown family '{family}' (for a {kind}: {allowed}, "
+                "or give 'expr' and 'params')"
+            )
         fam = FAMILIES[family]
         if fam.kind != kind:
             allowed = ", ".join(f.name for f in FAMILIES.values() if f.kind == kind)
-            raise SpecError(f"{where}.family: '{family}' is a {fam.kind} family but the model is a "
-                            f"{kind} (use: {allowed})")
+            raise SpecError(
+                f"{where}.family: '{family}' is a {fam.kind} family but the model is a "
+                f"{kind} (use: {allowed})"
+            )
         for key in ("expr", "params"):
             if key in raw:
                 raise SpecError(f"{where}.{key}: not allowed with the built-in family '{family}'")
@@ -310,7 +316,9 @@ def _parse_component(raw: dict[str, Any], index: int, kind: str, source: str) ->
             if not p.isidentifier() or keyword.iskeyword(p) or p.startswith("_"):
                 raise SpecError(f"{where}.params: '{p}' is not a valid parameter name")
             if p in variables:
-                raise SpecError(f"{where}.params: '{p}' is a coordinate of a {kind}, not a parameter")
+                raise SpecError(
+                    f"{where}.params: '{p}' is a coordinate of a {kind}, not a parameter"
+                )
         duplicated = sorted({p for p in params if params.count(p) > 1})
         if duplicated:
             raise SpecError(f"{where}.params: '{duplicated[0]}' is declared twice")
@@ -319,5 +327,6 @@ def _parse_component(raw: dict[str, Any], index: int, kind: str, source: str) ->
     extra = [p for p in params if p not in used]
     if extra:
         raise SpecError(f"{where}.params: parameter '{extra[0]}' is declared but not used in expr")
-    return Component(family=family, expr=expr, params=tuple(params), anchored=anchored,
-                     expression=expression)
+    return Component(
+        family=family, expr=expr, params=tuple(params), anchored=anchored, expression=expression
+    )

@@ -116,8 +116,9 @@ def sympy_to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, object]):
             (arg,) = e.args
             out = _CASADI_FUNCTIONS[type(e)](conv(arg))
         else:
-            raise SpecError(f"cannot convert to CasADi: unsupported expression '{e}' "
-                            f"({type(e).__name__})")
+            raise SpecError(
+                f"cannot convert to CasADi: unsupported expression '{e}' ({type(e).__name__})"
+            )
         memo[e] = out
         return out
 
@@ -127,6 +128,7 @@ def sympy_to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, object]):
 # ---------------------------------------------------------------------------
 # Local frame
 # ---------------------------------------------------------------------------
+
 
 def frame_vectors(n, module=np):
     """Tangent vectors of the local frame at unit normal ``n``.
@@ -165,6 +167,7 @@ def frame_vectors(n, module=np):
 # Symbolic model
 # ---------------------------------------------------------------------------
 
+
 def _anchor(g: sympy.Expr, coords: tuple[sympy.Symbol, ...]) -> sympy.Expr:
     """Subtract g's first-order Taylor polynomial at 0: the graph passes through 0 with slope 0."""
     at0 = {c: 0 for c in coords}
@@ -186,7 +189,7 @@ def _length_exponents(g: sympy.Expr, coords, params) -> dict[sympy.Symbol, int]:
     clean = {p: True for p in params}
     for monom, coeff in poly.terms():
         present = [p for p in params if coeff.has(p)]
-        number, rest = coeff.as_coeff_Mul()
+        _number, rest = coeff.as_coeff_Mul()
         for p in present:
             degrees[p].add(sum(monom))
             if len(present) != 1 or rest != p:
@@ -240,8 +243,7 @@ class SymbolicModel:
     @property
     def variable_names(self) -> list[str]:
         """Names of the decision variables, in the order of the NLP's x."""
-        return ([f"n{i + 1}" for i in range(self.dim)] + ["xi"]
-                + [p.name for p in self.flat_params])
+        return [f"n{i + 1}" for i in range(self.dim)] + ["xi"] + [p.name for p in self.flat_params]
 
     @property
     def n_variables(self) -> int:
@@ -381,13 +383,20 @@ def build_model(spec: ModelSpec | str) -> SymbolicModel:
         gn = sympy.expand(gn) if gn.is_polynomial(*normal_coords) else sympy.simplify(gn)
         offset = gn.subs({c: 0 for c in normal_coords})
         if comp.anchored and offset != 0:
-            raise SpecError(f"{spec.source}: component[{index}]: anchoring failed "
-                            f"(offset {offset} at 0)")
+            raise SpecError(
+                f"{spec.source}: component[{index}]: anchoring failed (offset {offset} at 0)"
+            )
         graphs.append(gn)
         offsets.append(sympy.sympify(offset))
         params.append(tuple(left))
         exponents.update(exps)
-    model = SymbolicModel(spec=spec, coords=normal_coords, graphs=tuple(graphs),
-                          offsets=tuple(offsets), params=tuple(params), exponents=exponents)
+    model = SymbolicModel(
+        spec=spec,
+        coords=normal_coords,
+        graphs=tuple(graphs),
+        offsets=tuple(offsets),
+        params=tuple(params),
+        exponents=exponents,
+    )
     _MODEL_CACHE[key] = model
     return model
