@@ -98,6 +98,24 @@ def test_varying_column_counts_csv_line_17(tmp_path):
     _expect(path, ":17: expected 3 columns (as in the header), found 2")
 
 
+def test_header_names_more_columns_than_rows_have(tmp_path):
+    _expect(
+        _write(tmp_path / "h.csv", "x,y,z,w\n1,2,3\n4,5,6\n"),
+        ":2: expected 4 columns (as in the header), found 3",
+    )
+
+
+def test_drop_invalid_nothing_left_binary(tmp_path):
+    np.save(tmp_path / "n.npy", np.full((3, 2), np.nan))
+    _expect(tmp_path / "n.npy", ": no valid rows (3 dropped)", drop_invalid=True)
+    v = np.array([(np.nan, 0, 0)], dtype=XYZ)
+    _expect(
+        _write(tmp_path / "n.ply", _ply_bytes(v, text=False)),
+        ": no valid rows (1 dropped)",
+        drop_invalid=True,
+    )
+
+
 def test_varying_column_counts_xyz(tmp_path):
     _expect(
         _write(tmp_path / "p.xyz", "1 2 3\n4 5 6\n7 8 9 10\n"), ":3: expected 3 columns, found 4"

@@ -403,3 +403,12 @@ def test_validate_points_errors(value, kwargs, message):
     with pytest.raises(DataError, match=message) as info:
         validate_points(value, **kwargs)
     assert "\n" not in str(info.value)
+
+
+def test_long_comment_block_before_header(tmp_path, rng):
+    # the preamble lies beyond the first 64 KiB that are looked at first
+    pts = rng.random((5, 3))
+    comments = "".join(f"# provenance line {i:06d} {'.' * 60}\n" for i in range(2000))
+    path = _write(tmp_path / "p.csv", comments + "x,y,z\n" + _text(pts, ","))
+    assert path.stat().st_size > 1 << 17
+    np.testing.assert_array_equal(read_points(path), pts)

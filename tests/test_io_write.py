@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import textwrap
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -484,3 +487,96 @@ def test_staged_output_dot_means_current_folder(tmp_path, monkeypatch):
         write_json(stage / "summary.json", {"n": 1})
     assert sorted(os.listdir(work)) == ["input.xyz", "summary.json"]
     assert os.listdir(tmp_path) == ["work"]
+
+
+@pytest.mark.parametrize("conflict", ["file_where_dir", "dir_where_file"])
+def test_staged_output_conflict_refused_before_any_move(tmp_path, conflict):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "targets.csv").write_text("old targets\n")
+    if conflict == "file_where_dir":
+        (out / "figures").write_text("a file where the new run puts a folder\n")
+        expected = f"{out / 'figures'}: exists and is not a directory"
+    else:
+        (out / "summary.json").mkdir()
+        expected = f"{out / 'summary.json'}: is a directory; cannot replace it with a file"
+    before = _snapshot(tmp_path)
+    with pytest.raises(InputError) as info:
+        with staged_output(out, overwrite=True) as stage:
+            _populate(stage)  # writes targets.csv first, then summary.json and figures/
+    assert str(info.value) == expected
+    assert _snapshot(tmp_path) == before
+    assert os.listdir(tmp_path) == ["out"]
+
+
+def test_staged_output_from_a_worker_thread(tmp_path):
+    out = tmp_path / "out"
+    errors: list[BaseException] = []
+
+    def work():
+        try:
+            with staged_output(out) as stage:
+                write_json(stage / "summary.json", {"thread": True})
+        except BaseException as exc:  # reported to the test below
+            errors.append(exc)
+
+    t = threading.Thread(target=work)
+    t.start()
+    t.join(30)
+    assert errors == []
+    assert json.loads((out / "summary.json").read_text()) == {"thread": True}
+
+
+def test_staged_output_handlers_restored(tmp_path):
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    with staged_output(tmp_path / "out") as stage:
+        write_json(stage / "a.json", {})
+    assert {s: signal.getsignal(s) for s in before} == before
+
+
+@pytest.fixture
+def readonly_parent():
+    """A folder that the unprivileged user 'nobody' can enter but not write."""
+    d = Path(tempfile.mkdtemp(prefix="mmcsa-io-"))
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d)
+
+
+def _as_nobody(fn):
+    # Tests run as root, for whom permissions do not apply; drop the effective uid instead.
+    if os.geteuid() != 0:
+        return fn()
+    os.seteuid(65534)
+    try:
+        return fn()
+    finally:
+        os.seteuid(0)
+
+
+def test_staged_output_unwritable_parent(readonly_parent):
+    out = readonly_parent / "out"
+
+    def run():
+        with staged_output(out):
+            pytest.fail("the block must not run")
+
+    with pytest.raises(InputError) as info:
+        _as_nobody(run)
+    assert str(info.value) == f"{out}: cannot create a staging folder: Permission denied"
+    assert os.listdir(readonly_parent) == []
+
+
+def test_staged_output_cannot_create_parents(readonly_parent):
+    out = readonly_parent / "a" / "b" / "out"
+
+    def run():
+        with staged_output(out):
+            pytest.fail("the block must not run")
+
+    with pytest.raises(InputError) as info:
+        _as_nobody(run)
+    assert str(info.value) == (
+        f"{out}: cannot create folder {readonly_parent / 'a'}: Permission denied"
+    )
+    assert os.listdir(readonly_parent) == []

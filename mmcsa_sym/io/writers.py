@@ -262,21 +262,28 @@ def _commit(staging: Path, out: Path) -> None:
         os.replace(staging, out)
         _fsync_dir(out.parent)
         return
+    # Every conflict is found before the first move, so a refusal leaves out_dir as it was.
+    new_dirs: list[Path] = []
+    moves: list[tuple[str, Path]] = []
     for root, dirs, files in os.walk(staging):
-        rel = Path(root).relative_to(staging)
-        target_dir = out / rel
+        target_dir = out / Path(root).relative_to(staging)
         for name in dirs:
             target = target_dir / name
+            if os.path.lexists(target) and not target.is_dir():
+                raise InputError(f"{target}: exists and is not a directory")
             if not target.is_dir():
-                if os.path.lexists(target):
-                    raise InputError(f"{target}: exists and is not a directory")
-                target.mkdir()
+                new_dirs.append(target)
         for name in files:
             target = target_dir / name
             if target.is_dir() and not target.is_symlink():
                 raise InputError(f"{target}: is a directory; cannot replace it with a file")
-            os.replace(os.path.join(root, name), target)
-        _fsync_dir(target_dir)
+            moves.append((os.path.join(root, name), target))
+    for d in new_dirs:  # os.walk is top-down, so parents come first
+        d.mkdir()
+    for src, target in moves:
+        os.replace(src, target)
+    for d in {out, *(target.parent for _, target in moves)}:
+        _fsync_dir(d)
     shutil.rmtree(staging, ignore_errors=True)
 
 
