@@ -412,3 +412,11 @@ def test_long_comment_block_before_header(tmp_path, rng):
     path = _write(tmp_path / "p.csv", comments + "x,y,z\n" + _text(pts, ","))
     assert path.stat().st_size > 1 << 17
     np.testing.assert_array_equal(read_points(path), pts)
+
+
+def test_validate_points_dimension_reported_before_nan():
+    arr = np.array([[np.nan, 0.0], [1.0, 2.0]])
+    with pytest.raises(
+        DataError, match=r"^points: model 'two-planes' expects 3-D points, got 2-D$"
+    ):
+        validate_points(arr, dim=3, model_name="two-planes")

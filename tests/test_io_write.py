@@ -538,8 +538,9 @@ def test_staged_output_handlers_restored(tmp_path):
 def readonly_parent():
     """A folder that the unprivileged user 'nobody' can enter but not write."""
     d = Path(tempfile.mkdtemp(prefix="mmcsa-io-"))
-    d.chmod(0o755)
+    d.chmod(0o555)
     yield d
+    d.chmod(0o755)
     shutil.rmtree(d)
 
 

@@ -4,12 +4,13 @@ Supported formats
 -----------------
 ``.xyz``, ``.txt``, ``.pts``
     Whitespace separated numbers, one point per line. ``#`` starts a comment (whole line or
-    trailing); blank lines are ignored. Every data line must have the same number of columns as
-    the first one. Two columns give 2-D points, three give 3-D points; with more than three
-    columns (normals, colours, intensity, ...) the first three are the coordinates and the others
-    are ignored (they are not even parsed). One column is an error ("1-D data"). A ``.pts`` file
-    may start with a line holding a single integer, the point count; when present it must equal
-    the number of data lines.
+    trailing); blank lines are ignored. Every data line must have the same number of columns
+    as the first one (as the header, for ``.csv`` with a header). Two columns give 2-D points,
+    three give 3-D points; with more than three columns (normals, colours, intensity, ...)
+    the first three are the coordinates and the others are ignored (they are not even
+    parsed). One column is an error ("1-D data"). A ``.pts`` file may start with a line
+    holding a single integer, the point count; when present it must equal the number of data
+    lines (not checked with ``drop_invalid=True``).
 ``.csv``
     Comma separated, same rules as above (``#`` comments too). The first row is a header when
     none of its fields is a number. If the header names columns ``x`` and ``y`` (and ``z``),
@@ -165,15 +166,15 @@ def validate_points(
         arr = np.array(arr, dtype=np.float64, order="C")
     else:
         arr = np.ascontiguousarray(arr, dtype=np.float64)
+    if dim is not None and d != dim:
+        who = f"model '{model_name}' expects" if model_name else "expected"
+        raise DataError(f"{name}: {who} {dim}-D points, got {d}-D")
     finite = np.isfinite(arr).all(axis=1)
     if not finite.all():
         bad = np.flatnonzero(~finite)
         raise DataError(
             f"{name}: {bad.size} row(s) hold NaN or inf, the first is row {bad[0]} (0-based)"
         )
-    if dim is not None and d != dim:
-        who = f"model '{model_name}' expects" if model_name else "expected"
-        raise DataError(f"{name}: {who} {dim}-D points, got {d}-D")
     return arr
 
 
