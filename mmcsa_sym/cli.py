@@ -1,0 +1,251 @@
+"""The ``mmcsa-sym`` command line (DESIGN.md, "Command line").
+
+Exit status: 0 on success, 2 on bad input or usage (one line on stderr naming
+the file, line or key, no traceback), 1 on an internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from mmcsa_sym.errors import InputError
+
+__all__ = ["main"]
+
+PROG = "mmcsa-sym"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, status 2, as for bad input
+        raise InputError(f"usage: {message} (see '{self.prog} --help')")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _add_fit_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--solver", default="ipopt", help="local solver backend (default: ipopt)")
+    p.add_argument("--workers", type=_positive_int, default=1,
+                   help="worker processes for the local solves (results do not depend on it)")
+    p.add_argument("--weight", default="gauss", choices=["gauss", "inverse-square"],
+                   help="weights of the objective (default: gauss, eq. 4)")
+    p.add_argument("--init", default="cluster", choices=["cluster", "paper"],
+                   help="initial guess scheme (default: cluster)")
+    p.add_argument("--radius-factor", type=_positive_float, default=2.5,
+                   help="neighbourhood radius / local thickness (default: 2.5)")
+    p.add_argument("--spacing", type=_positive_float, default=None,
+                   help="spacing of the automatic reference points (default: from the thickness)")
+    p.add_argument("--thickness", default=None,
+                   help="wall thickness: a number, 'global' (default) or 'local' (estimated)")
+    p.add_argument("--executor", default=None, choices=["processes", "dask"],
+                   help="where the local solves run (default: this process or --workers processes)")
+    p.add_argument("--scheduler", default=None,
+                   help="dask scheduler address (default with --executor dask: a LocalCluster)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the outputs of an earlier run in --out")
+    p.add_argument("--no-preview", action="store_true", help="do not render preview.png")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no report")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Separate mixed point clouds of thin-wall objects "
+                     "with Moving Multiple Curves/Surfaces Approximation (MMC/SA).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    fit = sub.add_parser("fit", help="separate the sheets of a point cloud")
+    fit.add_argument("input", help="point file: .xyz .txt .pts .csv .ply .npy")
+    fit.add_argument("--model", required=True, help="built-in model name or TOML spec path")
+    fit.add_argument("--references", default=None, help="file of reference points")
+    fit.add_argument("--out", default="mmcsa-out", help="output folder (default: mmcsa-out)")
+    fit.add_argument("--drop-invalid", action="store_true",
+                     help="skip unparsable or non-finite rows instead of failing")
+    _add_fit_options(fit)
+
+    sub.add_parser("models", help="list the built-in models and their variables")
+
+    demo = sub.add_parser("demo", help="the main job on a built-in noisy thin-wall sample")
+    demo.add_argument("--out", default="mmcsa-demo", help="output folder (default: mmcsa-demo)")
+    demo.add_argument("--model", default="two-planes", help="model (default: two-planes)")
+    _add_fit_options(demo)
+
+    rep = sub.add_parser("reproduce", help="regenerate the paper-reproduction report")
+    rep.add_argument("--out", default="reports/paper", help="report folder")
+    rep.add_argument("--quick", action="store_true", help="a reduced run (under a minute)")
+    rep.add_argument("--quiet", action="store_true")
+
+    comp = sub.add_parser("compile", help="precompile the generated solvers of models")
+    comp.add_argument("models", nargs="+", help="built-in names or TOML paths")
+    comp.add_argument("--sizes", default=None,
+                      help="comma-separated padded neighbourhood sizes (default: common sizes)")
+    return parser
+
+
+def _estimator(args: argparse.Namespace, model: str):
+    from mmcsa_sym.estimator import MMCSA
+
+    thickness = args.thickness
+    if thickness is not None and thickness not in ("global", "local"):
+        try:
+            thickness = _positive_float(thickness)
+        except argparse.ArgumentTypeError as exc:
+            raise InputError(f"--thickness: {exc}") from None
+    executor = args.executor
+    if executor == "dask":
+        from mmcsa_sym.distributed import dask_map
+
+        executor = dask_map(args.scheduler, n_workers=args.workers)
+    elif args.scheduler:
+        raise InputError("--scheduler: only meaningful with --executor dask")
+    return MMCSA(model, radius_factor=args.radius_factor, weight=args.weight,
+                 solver=args.solver, init=args.init, spacing=args.spacing, thickness=thickness,
+                 n_jobs=args.workers if executor is None else 1, executor=executor,
+                 progress=not args.quiet)
+
+
+def _report(est, out: Path, files: list[Path]) -> None:
+    ok = int(est.success_.sum())
+    print(f"{est.spec_.name}: {ok}/{len(est.success_)} local models solved, "
+          f"{len(est.labels_)} points labelled into {est.spec_.s} sheets "
+          f"({int((est.labels_ < 0).sum())} undecided); "
+          f"local solves {est.timings_['local_solve']:.2f} s")
+    print(f"wrote {', '.join(f.name for f in files)} to {out}")
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from mmcsa_sym.io import load_points, read_points
+    from mmcsa_sym.outputs import write_fit
+    from mmcsa_sym.spec import load_model
+
+    spec = load_model(args.model)
+    pf = load_points(args.input, drop_invalid=args.drop_invalid)
+    refs = read_points(args.references) if args.references else None
+    _check_out(args.out, args.overwrite)
+    est = _estimator(args, spec).fit(pf.points, references=refs)
+    extra = {"input": {"path": str(args.input), "format": pf.format,
+                       "points": int(len(pf.points)), "dropped_rows": int(pf.n_dropped)}}
+    if args.drop_invalid and not args.quiet:
+        print(f"{args.input}: dropped {pf.n_dropped} invalid rows", file=sys.stderr)
+    files = write_fit(est, args.out, overwrite=args.overwrite, preview=not args.no_preview,
+                      points=pf.points, extra=extra)
+    if not args.quiet:
+        _report(est, Path(args.out), files)
+    return 0
+
+
+def _check_out(out: str, overwrite: bool) -> None:
+    # Fail before the (long) fit rather than after it; staged_output checks again.
+    path = Path(out)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise InputError(f"{out}: exists and is not empty; pass --overwrite")
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from mmcsa_sym.datasets import sphere_pair
+    from mmcsa_sym.metrics import label_accuracy, target_error
+    from mmcsa_sym.outputs import write_fit
+
+    _check_out(args.out, args.overwrite)
+    data = sphere_pair(n=12000, noise_fraction=0.225, seed=0)
+    est = _estimator(args, args.model).fit(data.points)
+    err = target_error(est.targets_, data, success=est.success_)
+    correct = label_accuracy(est.labels_, data.side)
+    extra = {"input": {"dataset": data.name, "params": data.params},
+             "accuracy": {"err14": err, "labels_correct": correct}}
+    files = write_fit(est, args.out, overwrite=args.overwrite, preview=not args.no_preview,
+                      points=data.points, extra=extra)
+    if not args.quiet:
+        print(f"demo: sphere pair, offset {data.offset:g}, noise {data.noise:g} "
+              f"(22.5 % of the offset), {len(data.points)} points")
+        _report(est, Path(args.out), files)
+        print(f"err (14) = {err:.3g}; labels correct: {100 * correct:.1f} %")
+    return 0
+
+
+def _cmd_models(args: argparse.Namespace) -> int:
+    from mmcsa_sym.spec import builtin_model_names, load_model
+    from mmcsa_sym.symbolic import build_model
+
+    rows = []
+    for name in builtin_model_names():
+        spec = load_model(name)
+        model = build_model(spec)
+        fams = "+".join(c.family for c in spec.components)
+        rows.append((name, spec.kind, str(spec.s), fams, " ".join(model.variable_names)))
+    widths = [max(len(r[i]) for r in [*rows, ("name", "kind", "s", "families", "")])
+              for i in range(4)]
+    head = ("name", "kind", "s", "families", "decision variables")
+    for row in [head, *rows]:
+        print("  ".join(c.ljust(w) for c, w in zip(row[:4], widths, strict=True)) + "  " + row[4])
+    return 0
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from mmcsa_sym.reproduce import reproduce
+
+    reproduce(args.out, quick=args.quick, verbose=not args.quiet)
+    return 0
+
+
+def _cmd_compile(args: argparse.Namespace) -> int:
+    from mmcsa_sym.compiled import precompile
+
+    sizes = None
+    if args.sizes:
+        try:
+            sizes = [int(s) for s in args.sizes.split(",")]
+        except ValueError:
+            raise InputError(f"--sizes: expected comma-separated integers, got {args.sizes!r}") \
+                from None
+    for line in precompile(args.models, sizes=sizes):
+        print(line)
+    return 0
+
+
+COMMANDS = {"fit": _cmd_fit, "models": _cmd_models, "demo": _cmd_demo,
+            "reproduce": _cmd_reproduce, "compile": _cmd_compile}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mmcsa-sym``; returns the exit status."""
+    try:
+        args = build_parser().parse_args(argv)
+        return COMMANDS[args.command](args)
+    except InputError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; no partial output was written", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence is the exit status
+        if os.environ.get("MMCSA_SYM_DEBUG"):
+            raise
+        print(f"{PROG}: internal error: {type(exc).__name__}: {exc} "
+              "(set MMCSA_SYM_DEBUG=1 for a traceback)", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,319 @@
+"""The MMCSA estimator: chains the stages of the paper's pipeline (Fig. 4).
+
+points -> reference points -> neighbourhoods -> local solves -> oriented
+normals and ordered target points -> labels -> B-spline sheets.
+
+Each stage is a function of its own module; this class only validates the
+parameters, normalises the coordinates and records what each stage returned.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.errors import InputError
+from mmcsa_sym.spec import ModelSpec, load_model
+
+__all__ = ["MMCSA", "SOLVERS"]
+
+#: Names accepted by ``solver=``.
+SOLVERS = ("ipopt",)
+EXECUTORS = ("processes", "dask")
+
+
+def _bad(name: str, value: Any, expected: str) -> InputError:
+    # One wording for every parameter error, as scikit-learn does.
+    return InputError(f"The '{name}' parameter of MMCSA must be {expected}. Got {value!r} instead.")
+
+
+class MMCSA:
+    """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
+
+    Parameters
+    ----------
+    model : str, path or ModelSpec, default "two-planes"
+        The local model: a built-in name (see ``mmcsa-sym models``), the path
+        of a TOML spec, or a loaded spec.
+    radius_factor : float, default 2.5
+        Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
+    weight : {"gauss", "inverse-square"}, default "gauss"
+        Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
+    solver : {"ipopt"}, default "ipopt"
+        Local solver backend.
+    init : {"cluster", "paper"}, default "cluster"
+        Initial guess scheme (see :mod:`mmcsa_sym.initial`).
+    spacing : float, optional
+        Spacing of automatic reference points (world units). Default: from
+        the estimated thickness (see :func:`mmcsa_sym.references.auto_references`).
+    thickness : float or "global" or "local", optional
+        Wall thickness: a number (world units), or estimated from the data,
+        once for the cloud ("global", the default) or per reference point ("local").
+    fallback : bool, default True
+        Retry a failed local model with inverse-square weights, then from the
+        other side (see :mod:`mmcsa_sym.local`).
+    n_jobs : int, default 1
+        Worker processes for the local solves. Results do not depend on it.
+    executor : {"processes", "dask"} or callable, optional
+        Where the local solves run. A callable ``map(fn, args)`` is used as is.
+    nlpsol_opts : dict, optional
+        Passed through to ``casadi.nlpsol`` (e.g. ``{"ipopt.max_iter": 500}``).
+    fit_sheets : bool, default True
+        Fit a B-spline to every sheet.
+    progress : bool, default False
+        Show a progress bar over the local solves.
+
+    Attributes
+    ----------
+    spec_ : ModelSpec
+    references_ : (m, d) float
+    targets_ : (m, s, d) float
+        Target point of sheet j at reference i; NaN where that local model failed.
+    normals_ : (m, d) float
+        Unit normals, oriented consistently over the cloud.
+    success_ : (m,) bool
+    status_ : (m,) int
+        See :data:`mmcsa_sym.solver.STATUS_MESSAGES`.
+    messages_ : list of str
+        Per reference point: the fallback step that succeeded, or why all failed.
+    labels_ : (n,) int
+        Sheet index of every input point, -1 where undecided.
+    sheets_ : list
+        One fitted B-spline curve/surface per sheet, or the
+        :class:`~mmcsa_sym.fitting.SheetFitError` that explains why it could not be fitted.
+    thickness_ : (m,) float
+    radius_ : (m,) float
+    n_neighbours_ : (m,) int
+    timings_ : dict
+        Seconds per stage: "references", "neighbourhoods", "local_solve", "sheets", "fitting".
+    """
+
+    def __init__(self, model: str | ModelSpec = "two-planes", *, radius_factor: float = 2.5,
+                 weight: str = "gauss", solver: str = "ipopt", init: str = "cluster",
+                 spacing: float | None = None, thickness: float | str | None = None,
+                 fallback: bool = True, n_jobs: int = 1,
+                 executor: str | Callable | None = None, nlpsol_opts: dict | None = None,
+                 fit_sheets: bool = True, progress: bool = False) -> None:
+        self.model = model
+        self.radius_factor = radius_factor
+        self.weight = weight
+        self.solver = solver
+        self.init = init
+        self.spacing = spacing
+        self.thickness = thickness
+        self.fallback = fallback
+        self.n_jobs = n_jobs
+        self.executor = executor
+        self.nlpsol_opts = nlpsol_opts
+        self.fit_sheets = fit_sheets
+        self.progress = progress
+
+    # -- parameters ------------------------------------------------------------
+
+    def get_params(self) -> dict[str, Any]:
+        """Constructor parameters, by name."""
+        return {name: getattr(self, name) for name in (
+            "model", "radius_factor", "weight", "solver", "init", "spacing", "thickness",
+            "fallback", "n_jobs", "executor", "nlpsol_opts", "fit_sheets", "progress")}
+
+    def _validate_params(self) -> ModelSpec:
+        from mmcsa_sym.initial import INIT_SCHEMES
+        from mmcsa_sym.neighbourhoods import WEIGHTS
+
+        spec = load_model(self.model)
+        if not (isinstance(self.radius_factor, int | float) and self.radius_factor > 0):
+            raise _bad("radius_factor", self.radius_factor, "a positive number")
+        if self.weight not in WEIGHTS:
+            raise _bad("weight", self.weight, f"one of {sorted(WEIGHTS)}")
+        if self.solver not in SOLVERS:
+            raise _bad("solver", self.solver, f"one of {list(SOLVERS)}")
+        if self.init not in INIT_SCHEMES:
+            raise _bad("init", self.init, f"one of {list(INIT_SCHEMES)}")
+        if self.spacing is not None and not (isinstance(self.spacing, int | float)
+                                             and self.spacing > 0):
+            raise _bad("spacing", self.spacing, "a positive number or None")
+        if not (isinstance(self.n_jobs, int) and self.n_jobs >= 1):
+            raise _bad("n_jobs", self.n_jobs, "a positive integer")
+        if self.executor is not None and not callable(self.executor) \
+                and self.executor not in EXECUTORS:
+            raise _bad("executor", self.executor, f"one of {list(EXECUTORS)}, a callable or None")
+        return spec
+
+    # -- fitting ---------------------------------------------------------------
+
+    def fit(self, points: np.ndarray, references: np.ndarray | None = None) -> MMCSA:
+        """Separate the sheets of a mixed point cloud.
+
+        Parameters
+        ----------
+        points : (n, d) float
+            The cloud: d = 2 for plane curves, 3 for surfaces or space curves.
+        references : (m, d) float, optional
+            Reference points. Default: spread evenly over the cloud and pulled
+            onto its middle surface or curve.
+
+        Returns
+        -------
+        self
+        """
+        from mmcsa_sym.io import validate_points
+        from mmcsa_sym.local import solve_local_models
+        from mmcsa_sym.neighbourhoods import find_neighbourhoods
+        from mmcsa_sym.references import auto_references
+        from mmcsa_sym.sheets import label_points, order_sheets, orient_normals
+        from mmcsa_sym.symbolic import build_model
+
+        spec = self._validate_params()
+        pts = validate_points(points, name="points")
+        dim = pts.shape[1]
+        if dim not in spec.point_dims:
+            want = " or ".join(f"{d}-D" for d in spec.point_dims)
+            raise InputError(f"points: model '{spec.name}' expects {want} points, got {dim}-D")
+        timings: dict[str, float] = {}
+        # Work in coordinates centred and scaled to unit RMS radius, so that
+        # tolerances inside the stages are relative and the result is
+        # equivariant under translation and uniform scaling.
+        center = pts.mean(axis=0)
+        scale = float(np.sqrt(np.mean(np.sum((pts - center) ** 2, axis=1))))
+        if not scale > 0:
+            raise InputError("points: all points coincide")
+        pn = (pts - center) / scale
+        dim_manifold = spec.local_dim - 1
+        tree = cKDTree(pn)
+
+        t0 = time.perf_counter()
+        thickness = self.thickness
+        if isinstance(thickness, int | float) and not isinstance(thickness, bool):
+            if not thickness > 0:
+                raise _bad("thickness", thickness, "a positive number, 'global', 'local' or None")
+            thickness = float(thickness) / scale
+        if references is None:
+            spacing = None if self.spacing is None else self.spacing / scale
+            refs = auto_references(pn, spacing=spacing, dim_manifold=dim_manifold, tree=tree,
+                                   thickness=thickness if not isinstance(thickness, str)
+                                   else None)
+        else:
+            refs = validate_points(references, name="references")
+            if refs.shape[1] != dim:
+                raise InputError(f"references: expected {dim}-D points like the cloud, "
+                                 f"got {refs.shape[1]}-D")
+            refs = (refs - center) / scale
+        timings["references"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        model_vars = build_model(spec).n_variables
+        nb = find_neighbourhoods(pn, refs, radius_factor=float(self.radius_factor),
+                                 thickness=thickness, tree=tree, dim_manifold=dim_manifold,
+                                 min_k=max(3 * model_vars, 16))
+        index = [nb.neighbours(i) for i in range(len(nb))]
+        timings["neighbourhoods"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        sol = solve_local_models(spec, pn, refs, index, nb.radius, weight=self.weight,
+                                 init=self.init, fallback=self.fallback,
+                                 nlpsol_opts=self.nlpsol_opts, solver=self.solver,
+                                 n_jobs=self.n_jobs, progress=self.progress,
+                                 map_chunks=self._map_chunks())
+        timings["local_solve"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        normals = orient_normals(refs, sol.normals, valid=sol.success)
+        targets, _ = order_sheets(sol.targets, normals)
+        labels = label_points(pn, refs, normals, targets, tree=tree)
+        timings["sheets"] = time.perf_counter() - t0
+
+        self.spec_ = spec
+        self.references_ = refs * scale + center
+        self.targets_ = targets * scale + center
+        self.normals_ = normals
+        self.success_ = sol.success
+        self.status_ = sol.status
+        self.nit_ = sol.nit
+        self.messages_ = sol.messages
+        self.fallback_steps_ = sol.steps
+        self.step_ = sol.step
+        self.labels_ = labels
+        self.thickness_ = nb.thickness * scale
+        self.radius_ = nb.radius * scale
+        self.n_neighbours_ = nb.count
+
+        t0 = time.perf_counter()
+        self.sheets_ = self._fit_sheets(spec)
+        timings["fitting"] = time.perf_counter() - t0
+        self.timings_ = timings
+        return self
+
+    def _fit_sheets(self, spec: ModelSpec) -> list:
+        if not self.fit_sheets:
+            return []
+        from mmcsa_sym.fitting import fit_sheets
+
+        return fit_sheets(self.targets_, kind=spec.kind)
+
+    def _map_chunks(self) -> Callable | None:
+        if self.executor is None or self.executor == "processes":
+            return None
+        if callable(self.executor):
+            return self.executor
+        from mmcsa_sym.distributed import dask_map
+
+        return dask_map()
+
+    # -- results ---------------------------------------------------------------
+
+    @property
+    def n_failed_(self) -> int:
+        """Number of reference points whose local model failed."""
+        return int(np.count_nonzero(~self.success_))
+
+    def summary(self) -> dict[str, Any]:
+        """A JSON-able account of the fit: model, counts, failures, timings, options."""
+        from mmcsa_sym.solver import STATUS_MESSAGES
+
+        params = self.get_params()
+        params["model"] = self.spec_.name
+        # How the work ran, not what it computed: kept apart so that the rest
+        # of the summary is identical for any number of workers.
+        run = {"timings": dict(self.timings_), "n_jobs": params.pop("n_jobs"),
+               "progress": params.pop("progress"), "executor": params.pop("executor")}
+        if callable(run["executor"]):
+            run["executor"] = getattr(run["executor"], "__name__", "callable")
+        statuses = {STATUS_MESSAGES.get(int(k), str(k)): int(v)
+                    for k, v in zip(*np.unique(self.status_, return_counts=True), strict=True)}
+        steps = {name: int(np.count_nonzero(self.step_ == i))
+                 for i, name in enumerate(self.fallback_steps_)}
+        return {
+            "model": {"name": self.spec_.name, "kind": self.spec_.kind, "s": self.spec_.s,
+                      "families": [c.family for c in self.spec_.components],
+                      "source": self.spec_.source},
+            "counts": {
+                "points": int(len(self.labels_)),
+                "references": int(len(self.references_)),
+                "succeeded": int(np.count_nonzero(self.success_)),
+                "failed": self.n_failed_,
+                "labelled": {str(j): int(np.count_nonzero(self.labels_ == j))
+                             for j in range(-1, self.spec_.s)},
+            },
+            "statuses": statuses,
+            "fallback_steps": steps,
+            "failures": [{"reference": int(i), "status": int(self.status_[i]),
+                          "message": self.messages_[i]}
+                         for i in np.flatnonzero(~self.success_)],
+            "references": [{"reference": int(i), "step": self.messages_[i] if self.success_[i]
+                            else None, "nit": int(self.nit_[i])}
+                           for i in range(len(self.success_))],
+            "thickness": {"median": float(np.median(self.thickness_)),
+                          "min": float(np.min(self.thickness_)),
+                          "max": float(np.max(self.thickness_))},
+            "neighbours": {"median": float(np.median(self.n_neighbours_)),
+                           "min": int(np.min(self.n_neighbours_)),
+                           "max": int(np.max(self.n_neighbours_))},
+            "sheets": [type(sh).__name__ if not isinstance(sh, Exception) else f"error: {sh}"
+                       for sh in self.sheets_],
+            "options": params,
+            "run": run,
+        }

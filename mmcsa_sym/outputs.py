@@ -1,0 +1,84 @@
+"""The files of a fit (DESIGN.md, "Command line"), written as one transaction."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mmcsa_sym.estimator import MMCSA
+from mmcsa_sym.io import staged_output, write_csv, write_json, write_ply
+
+__all__ = ["targets_table", "write_fit"]
+
+
+def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows of ``targets.csv``: one row per (reference, sheet).
+
+    Returns
+    -------
+    header : list of str   ``reference,sheet,x,y[,z],success``
+    rows : list of m*s rows
+    """
+    m, s, d = est.targets_.shape
+    header = ["reference", "sheet", *"xyz"[:d], "success"]
+    rows = []
+    for i in range(m):
+        for j in range(s):
+            rows.append([i, j, *est.targets_[i, j].tolist(), bool(est.success_[i])])
+    return header, rows
+
+
+def write_fit(est: MMCSA, out_dir: str | Path, *, overwrite: bool = False,
+              preview: bool = True, points: np.ndarray | None = None,
+              extra: dict[str, Any] | None = None) -> list[Path]:
+    """Write the outputs of a fitted estimator into ``out_dir``, atomically.
+
+    Parameters
+    ----------
+    est : MMCSA
+        A fitted estimator.
+    out_dir : path
+    overwrite : bool
+        Replace the files of an earlier run (otherwise a non-empty folder is an error).
+    preview : bool
+        Also render ``preview.png`` (needs ``points``).
+    points : (n, d) float, optional
+        The input cloud, for the preview.
+    extra : dict, optional
+        Merged into ``summary.json`` (e.g. the input file and what was dropped from it).
+
+    Returns
+    -------
+    list of Path
+        The files written, in ``out_dir``.
+    """
+    names = []
+    with staged_output(out_dir, overwrite=overwrite) as stage:
+        header, rows = targets_table(est)
+        write_csv(stage / "targets.csv", header, rows)
+        names.append("targets.csv")
+        labels = np.column_stack([np.arange(len(est.labels_)), est.labels_])
+        write_csv(stage / "labels.csv", ["index", "sheet"], labels)
+        names.append("labels.csv")
+        d = est.targets_.shape[2]
+        for j in range(est.targets_.shape[1]):
+            sheet = est.targets_[est.success_, j]
+            if d == 3:
+                write_ply(stage / f"sheet-{j}.ply", sheet)
+                names.append(f"sheet-{j}.ply")
+            else:
+                write_csv(stage / f"sheet-{j}.csv", ["x", "y"], sheet)
+                names.append(f"sheet-{j}.csv")
+        summary = est.summary()
+        if extra:
+            summary.update(extra)
+        write_json(stage / "summary.json", summary)
+        names.append("summary.json")
+        if preview and points is not None:
+            from mmcsa_sym.plotting import plot_fit
+
+            plot_fit(est, points, stage / "preview.png")
+            names.append("preview.png")
+    return [Path(out_dir) / n for n in names]
