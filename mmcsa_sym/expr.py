@@ -324,8 +324,13 @@ def parse_expression(
     tree = _parse(source)
     _prescan(tree, source)
     builder = _Builder(source, symbols)
-    result = builder.build(tree.body, 1)
-    _final_check(result, symbols, source)
+    try:
+        result = builder.build(tree.body, 1)
+        _final_check(result, symbols, source)
+    except SpecError:
+        raise
+    except Exception as exc:  # a safety net: see _Builder._apply
+        raise source.error(f"cannot evaluate (SymPy raised {type(exc).__name__})") from None
     return result
 
 
@@ -656,9 +661,14 @@ class _Builder:
         """Apply a SymPy constructor to checked arguments and check the result."""
         try:
             result = op(*args)
-        except (ArithmeticError, ValueError, TypeError, RecursionError) as exc:
-            raise self.error(f"invalid arithmetic ({type(exc).__name__})", node) from None
-        _check_value(result, lambda what: self.error(what, node), deep=False)
+            _check_value(result, lambda what: self.error(what, node), deep=False)
+        except SpecError:
+            raise
+        except Exception as exc:
+            # SymPy's automatic evaluation has its own failure modes on odd
+            # constants (e.g. asin(sin(N)) for a 300-digit N raises from
+            # inside its cache); user input must still give a SpecError.
+            raise self.error(f"cannot evaluate (SymPy raised {type(exc).__name__})", node) from None
         return result
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import builtins
+import os
 import sys
 import time
 
@@ -419,6 +420,19 @@ def test_numeric_limits(text, pieces):
         assert piece in message, (piece, message)
 
 
+def test_sympy_failures_on_odd_constants_become_spec_errors():
+    # SymPy 1.14 raises an AttributeError from its cache on asin(sin(N)) for
+    # a 300-digit N; whatever SymPy does, the caller sees a result or SpecError.
+    big = "3" + "7" * 298
+    for text in (f"asin(sin({big}))", f"t + acos(cos({big}))"):
+        try:
+            result = parse(text)
+        except SpecError as exc:
+            assert str(exc).startswith(WHERE + ": ")
+        else:
+            assert isinstance(result, sympy.Expr)
+
+
 # ---------------------------------------------------------------------------
 # Security: nothing in the text is ever executed
 # ---------------------------------------------------------------------------
@@ -450,24 +464,52 @@ def _payloads(sentinel) -> list[str]:
     ]
 
 
-@pytest.fixture
-def no_execution(monkeypatch):
-    """Make every way of running or sympifying text fail loudly."""
-    calls: list[str] = []
+def install_execution_guards(patch: pytest.MonkeyPatch, calls: list[str]) -> None:
+    """Make every way of running text, or of sympifying a string, fail loudly.
 
-    def forbidden(name):
-        def refuse(*args, **kwargs):
+    Python's import machinery runs module code through the same builtins, and a
+    lazy import may happen during parsing; code objects compiled from a real
+    file are therefore let through. Anything compiled from a string has a
+    file name like '<unknown>' and is refused.
+    """
+
+    def from_text(source) -> bool:
+        if isinstance(source, str | bytes):
+            return True
+        return str(getattr(source, "co_filename", "<?>")).startswith("<")
+
+    def guard(name, real):
+        def guarded(source, *args, **kwargs):
+            if from_text(source):
+                calls.append(name)
+                raise AssertionError(f"{name} was called on text")
+            return real(source, *args, **kwargs)
+
+        return guarded
+
+    def refuse(name):
+        def refused(*args, **kwargs):
             calls.append(name)
             raise AssertionError(f"{name} was called")
 
-        return refuse
+        return refused
 
-    monkeypatch.setattr(builtins, "eval", forbidden("eval"))
-    monkeypatch.setattr(builtins, "exec", forbidden("exec"))
-    monkeypatch.setattr(sympy, "sympify", forbidden("sympy.sympify"))
+    patch.setattr(builtins, "eval", guard("eval", builtins.eval))
+    patch.setattr(builtins, "exec", guard("exec", builtins.exec))
+    real_compile = builtins.compile
+
+    def compile_guarded(source, filename, mode, flags=0, *args, **kwargs):
+        # ast.parse is compile(..., PyCF_ONLY_AST); imports compile real files.
+        if not flags & ast.PyCF_ONLY_AST and not os.path.isfile(os.fsdecode(filename)):
+            calls.append("compile")
+            raise AssertionError("compile to code was called")
+        return real_compile(source, filename, mode, flags, *args, **kwargs)
+
+    patch.setattr(builtins, "compile", compile_guarded)
+    patch.setattr(sympy, "sympify", refuse("sympy.sympify"))
     import sympy.parsing.sympy_parser as sympy_parser
 
-    monkeypatch.setattr(sympy_parser, "parse_expr", forbidden("parse_expr"))
+    patch.setattr(sympy_parser, "parse_expr", refuse("parse_expr"))
     sympify_module = sys.modules["sympy.core.sympify"]  # the name is shadowed by the function
     real_sympify = sympify_module.sympify
 
@@ -477,18 +519,30 @@ def no_execution(monkeypatch):
             raise AssertionError("sympify called on a string")
         return real_sympify(obj, *args, **kwargs)
 
-    monkeypatch.setattr(sympify_module, "sympify", sympify_no_strings)
-    # ast.parse needs compile(); anything else than a parse-only compile fails.
-    real_compile = builtins.compile
+    patch.setattr(sympify_module, "sympify", sympify_no_strings)
 
-    def compile_ast_only(source, filename, mode, flags=0, *args, **kwargs):
-        if not flags & ast.PyCF_ONLY_AST:
-            calls.append("compile")
-            raise AssertionError("compile to code was called")
-        return real_compile(source, filename, mode, flags, *args, **kwargs)
 
-    monkeypatch.setattr(builtins, "compile", compile_ast_only)
+@pytest.fixture
+def no_execution(monkeypatch):
+    calls: list[str] = []
+    install_execution_guards(monkeypatch, calls)
     return calls
+
+
+def test_guards_catch_execution(monkeypatch):
+    # Control: the guards do fire on the calls they exist to catch.
+    calls: list[str] = []
+    install_execution_guards(monkeypatch, calls)
+    for run in (
+        lambda: builtins.eval("1"),
+        lambda: builtins.exec("x = 1"),
+        lambda: builtins.compile("1", "<unknown>", "eval"),
+        lambda: sympy.sympify("t"),
+        lambda: sys.modules["sympy.core.sympify"].sympify("t"),
+    ):
+        with pytest.raises(AssertionError):
+            run()
+    assert calls == ["eval", "exec", "compile", "sympy.sympify", "sympify(str)"]
 
 
 def test_payloads_raise_and_nothing_runs(tmp_path, no_execution):
