@@ -112,10 +112,10 @@ MAX_MAGNITUDE = 1e300
 
 #: Upper bound on the number of terms ``sympy.expand`` would multiply out
 #: (before like terms are collected). Model code expands polynomial families;
-#: ``(a+b+c+d+t)**16`` gives 4845 terms and takes about 1.3 s to expand, and
-#: the cost grows faster than the count. 2000 keeps any expansion well under a
-#: second while real models stay below 200.
-MAX_EXPANDED_TERMS = 2000
+#: ``(a+b+c+d+t)**12`` gives 1820 terms and takes about 0.9 s to expand, and
+#: the cost grows faster than the count. 1000 keeps an expansion to about half
+#: a second, while real models stay below 200.
+MAX_EXPANDED_TERMS = 1000
 
 _MAX_INT = 10**300  # MAX_MAGNITUDE as an exact integer
 _NAME_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
@@ -737,8 +737,8 @@ def _expansion_size(expr: sympy.Basic, memo: dict[sympy.Basic, int]) -> int:
     """Upper bound on the terms ``sympy.expand(expr)`` multiplies out, capped.
 
     A sum has the terms of its summands, a product the product of theirs, and
-    an integer power ``x**n`` of a sum of m terms the C(m+n-1, n) monomials of
-    degree n. Anything else (a function, a fractional power) is one term, but
+    a power ``x**n`` of a sum of m terms the C(m+n-1, n) monomials of degree
+    n (n = the integer part of the exponent). Anything else (a function) is one term, but
     ``expand`` also works inside it, so its arguments are bounded as well. The
     tree depth is bounded by MAX_DEPTH, so the recursion is too.
     """
@@ -753,9 +753,11 @@ def _expansion_size(expr: sympy.Basic, memo: dict[sympy.Basic, int]) -> int:
         size = 1
         for arg in expr.args:
             size = min(cap, size * _expansion_size(arg, memo))
-    elif expr.is_Pow and expr.exp.is_Integer:
+    elif expr.is_Pow and expr.exp.is_Number:
+        # expand multiplies out |p| // 1 factors: (a+b)**(5/2) becomes
+        # (a**2 + 2*a*b + b**2)*sqrt(a+b), and denominators are expanded too.
         terms = _expansion_size(expr.base, memo)
-        power = abs(int(expr.exp))  # expand also multiplies out denominators
+        power = int(abs(expr.exp))
         size = 1 if terms == 1 else min(cap, math.comb(terms + power - 1, power))
     else:
         inner = max(_expansion_size(arg, memo) for arg in expr.args)

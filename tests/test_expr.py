@@ -409,6 +409,7 @@ def test_node_count():
         ("exp(700.0)", ["number '1.01423205473500e+304' is too large", "column 1"]),
         ("cosh(cosh(cosh(cosh(1e5))))", ["is too large"]),
         ("(a+b+c+d+t)**16", [f"more than {MAX_EXPANDED_TERMS} terms"]),
+        ("(a+b+c+d+t)**(31/2)", [f"more than {MAX_EXPANDED_TERMS} terms"]),
         ("sin((a+b+c+d+t)**8*(a+b+c+t)**8)", [f"more than {MAX_EXPANDED_TERMS} terms"]),
     ],
 )

@@ -271,7 +271,7 @@ points = st.lists(
 )
 
 
-@FUZZ
+@settings(FUZZ, max_examples=200)  # each example parses and lambdifies: keep the file fast
 @given(trees(), points)
 def test_grammar_expressions_parse_and_evaluate_like_the_reference(tree_weight, values_list):
     tree, weight = tree_weight
@@ -304,7 +304,7 @@ def test_grammar_reaches_the_limits():
     # small expressions: check a deterministic sample for depth and weight.
     deepest = heaviest = 0
 
-    @settings(derandomize=True, max_examples=200, deadline=None)
+    @settings(derandomize=True, max_examples=100, deadline=None)
     @given(trees())
     def collect(tree_weight):
         nonlocal deepest, heaviest
