@@ -44,12 +44,15 @@ New formats are added by registering a function ``loader(path: Path, *, drop_inv
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import io
 import math
+import re
 import stat
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -307,19 +310,33 @@ class _Preamble:
         return max(self.count_line, self.header_line)
 
 
-def _records(lines: Iterable[bytes], delimiter: str | None) -> Iterator[_Record]:
-    """Yield the data lines as (line number, fields), skipping comments and blank lines."""
-    for lineno, raw in enumerate(lines, 1):
-        # surrogateescape keeps undecodable bytes as lone surrogates: harmless in a comment,
-        # and in a field they make float() fail, which is then reported as "not UTF-8".
-        text = raw.decode("utf-8", "surrogateescape")
-        body = text.partition("#")[0]
-        if delimiter is None:
-            fields = body.split()
-            if fields:
-                yield lineno, fields
-        elif body.strip():
-            yield lineno, [f.strip() for f in body.split(delimiter)]
+_COMMENT = re.compile(r"#[^\n]*")
+
+
+def _text_lines(data: bytes) -> list[str]:
+    """Decoded lines without comments, split at LF, CRLF and lone CR as an editor numbers them."""
+    # surrogateescape keeps undecodable bytes as lone surrogates: harmless in a comment,
+    # and in a field they make float() fail, which is then reported as "not UTF-8".
+    text = data.decode("utf-8", "surrogateescape")
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    if "#" in text:
+        text = _COMMENT.sub("", text)
+    return text.split("\n")
+
+
+def _records(lines: list[str], delimiter: str | None) -> Iterator[_Record]:
+    """The data lines as (line number, fields); blank lines are left out.
+
+    CSV fields keep their surrounding blanks: ``float()`` ignores them and the header names
+    are stripped where they are compared.
+    """
+    # Comprehensions rather than a loop: this runs once per line of a big file.
+    if delimiter is None:
+        split = [line.split() for line in lines]
+    else:
+        split = [line.split(delimiter) if line and not line.isspace() else None for line in lines]
+    return iter([(i, f) for i, f in enumerate(split, 1) if f])
 
 
 def _is_number(token: str) -> bool:
@@ -371,11 +388,11 @@ def _field_problem(token: str) -> str | None:
         bad = [c for c in token if "\udc80" <= c <= "\udcff"]
         if bad:
             return f"not UTF-8 text (byte 0x{ord(bad[0]) - 0xDC00:02x})"
-        if not token:
+        if not token.strip():
             return "empty field"
-        return f"cannot parse {_quote(token)} as a number"
+        return f"cannot parse {_quote(token.strip())} as a number"
     if not math.isfinite(value):
-        return f"non-finite value {_quote(token)}"
+        return f"non-finite value {_quote(token.strip())}"
     return None
 
 
@@ -414,11 +431,11 @@ def _load_text(
 
     # The preamble from a prefix of the file; the last, possibly cut, line is left out.
     full = len(data) <= _PREFIX_BYTES
-    lines = data.splitlines() if full else data[:_PREFIX_BYTES].splitlines()[:-1]
+    lines = _text_lines(data) if full else _text_lines(data[:_PREFIX_BYTES])[:-1]
     pre = _preamble(_records(lines, delimiter), allow_header=allow_header, allow_count=allow_count)
     if pre.first is None and not full:
         pre = _preamble(
-            _records(data.splitlines(), delimiter),
+            _records(_text_lines(data), delimiter),
             allow_header=allow_header,
             allow_count=allow_count,
         )
@@ -431,15 +448,32 @@ def _load_text(
         if not drop_invalid:
             _check_count(path, pre, len(points))
         return PointFile(points, path, fmt, 0)
-    points, n_dropped = _slow_parse(
-        path,
-        data,
-        delimiter,
-        allow_header=allow_header,
-        allow_count=allow_count,
-        drop_invalid=drop_invalid,
-    )
+    with _gc_paused():
+        points, n_dropped = _slow_parse(
+            path,
+            data,
+            delimiter,
+            allow_header=allow_header,
+            allow_count=allow_count,
+            drop_invalid=drop_invalid,
+        )
     return PointFile(points, path, fmt, n_dropped)
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    """Pause the cyclic garbage collector.
+
+    The line scan creates millions of small lists and none of them cyclic; the collector
+    would walk them again and again, which makes the scan about five times slower.
+    """
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 def _fast_parse(data: bytes, pre: _Preamble, delimiter: str | None) -> np.ndarray | None:
@@ -489,63 +523,79 @@ def _slow_parse(
     drop_invalid: bool,
 ) -> tuple[np.ndarray, int]:
     """Line-by-line parse that reports (or, with ``drop_invalid``, skips) the bad lines."""
-    records = _records(data.splitlines(), delimiter)
+    records = _records(_text_lines(data), delimiter)
     pre = _preamble(records, allow_header=allow_header, allow_count=allow_count)
     if pre.first is None:
         raise _no_rows(path, pre)
-    rest: Iterable[_Record]
-    if drop_invalid:
-        rest = [pre.first, *records]
-        if pre.header is not None:
-            ncols = len(pre.header)
-        else:
-            # Counter keeps first-insertion order, so most_common breaks ties by first line.
-            ncols = Counter(len(f) for _, f in rest).most_common(1)[0][0]
+    rest = [pre.first, *records]
+    if pre.header is not None:
+        ncols = len(pre.header)
+    elif drop_invalid:
+        # Counter keeps first-insertion order, so most_common breaks ties by first line.
+        ncols = Counter(len(f) for _, f in rest).most_common(1)[0][0]
     else:
-        rest = _chain_first(pre.first, records)
-        ncols = len(pre.header) if pre.header is not None else len(pre.first[1])
+        ncols = len(pre.first[1])
     if ncols == 1:
         raise _one_d(path, pre.first[0])
     cols = _columns(pre.header, ncols)
-    where = " (as in the header)" if pre.header is not None else ""
 
-    rows: list[list[float]] = []
-    n_dropped = 0
-    for lineno, fields in rest:
-        if len(fields) != ncols:
-            if drop_invalid:
-                n_dropped += 1
-                continue
-            raise DataError(
-                f"{path}:{lineno}: expected {ncols} columns{where}, found {len(fields)}"
-            )
-        try:
-            rows.append([float(fields[j]) for j in cols])
-        except ValueError:
-            pass
-        else:
-            if all(math.isfinite(v) for v in rows[-1]):
-                continue
-            rows.pop()
-        if drop_invalid:
-            n_dropped += 1
-            continue
-        for j in cols:
-            problem = _field_problem(fields[j])
-            if problem is not None:
-                raise DataError(f"{path}:{lineno}: column {j + 1}: {problem}")
-        raise AssertionError("unreachable: a row failed but no field is at fault")
-    if not rows:
-        raise DataError(f"{path}: no valid rows ({n_dropped} dropped)")
+    # Rows with the right column count, up to the first wrong one unless it is dropped.
+    count_error: _Record | None = None
+    kept: list[_Record] = []
+    for rec in rest:
+        if len(rec[1]) == ncols:
+            kept.append(rec)
+        elif not drop_invalid:
+            count_error = rec
+            break
+    values, ok = _parse_columns([f for _, f in kept], cols)
+
     if not drop_invalid:
-        _check_count(path, pre, len(rows))
-    points = np.array(rows, dtype=np.float64)
-    return points, n_dropped
+        bad = np.flatnonzero(~ok)
+        if bad.size:  # earlier than count_error, which ends the kept rows
+            lineno, fields = kept[bad[0]]
+            for j in cols:
+                problem = _field_problem(fields[j])
+                if problem is not None:
+                    raise DataError(f"{path}:{lineno}: column {j + 1}: {problem}")
+            raise AssertionError("unreachable: a row failed but no field is at fault")
+        if count_error is not None:
+            where = " (as in the header)" if pre.header is not None else ""
+            raise DataError(
+                f"{path}:{count_error[0]}: expected {ncols} columns{where}, "
+                f"found {len(count_error[1])}"
+            )
+        _check_count(path, pre, len(values))
+        return values, 0
+    n_dropped = len(rest) - int(ok.sum())
+    if n_dropped == len(rest):
+        raise DataError(f"{path}: no valid rows ({n_dropped} dropped)")
+    return np.ascontiguousarray(values[ok]), n_dropped
 
 
-def _chain_first(first: _Record, rest: Iterator[_Record]) -> Iterator[_Record]:
-    yield first
-    yield from rest
+_CHUNK_ROWS = 4096
+
+
+def _parse_columns(rows: list[list[str]], cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """Floats of the columns ``cols`` of every row, and which rows are all finite numbers.
+
+    Chunks are converted by NumPy at once (same syntax as ``float()``); only a chunk that
+    holds a bad token is redone row by row.
+    """
+    d = len(cols)
+    values = np.full((len(rows), d), np.nan)
+    for start in range(0, len(rows), _CHUNK_ROWS):
+        chunk = rows[start : start + _CHUNK_ROWS]
+        tokens = [f[j] for f in chunk for j in cols]
+        try:
+            values[start : start + len(chunk)] = np.array(tokens, dtype=np.float64).reshape(-1, d)
+        except ValueError:
+            for i, f in enumerate(chunk, start):
+                try:
+                    values[i] = [float(f[j]) for j in cols]
+                except ValueError:
+                    pass  # stays NaN, so it counts as bad below
+    return values, np.isfinite(values).all(axis=1)
 
 
 # ----------------------------------------------------------------------------------------------
