@@ -420,3 +420,19 @@ def test_validate_points_dimension_reported_before_nan():
         DataError, match=r"^points: model 'two-planes' expects 3-D points, got 2-D$"
     ):
         validate_points(arr, dim=3, model_name="two-planes")
+
+
+def test_drop_invalid_across_parse_chunks(tmp_path, rng):
+    # the scan converts rows in chunks and redoes a chunk row by row when it holds a bad token
+    pts = np.round(rng.standard_normal((10_000, 3)), 9)
+    lines = _text(pts).splitlines(keepends=True)
+    bad = {0: "x 1 2\n", 4095: "1 2 three\n", 4096: "nan 0 0\n", 8191: "1 2\n", 9999: "1 inf 2\n"}
+    for i, line in bad.items():
+        lines[i] = line
+    res = load_points(_write(tmp_path / "p.xyz", "".join(lines)), drop_invalid=True)
+    keep = np.ones(len(pts), bool)
+    keep[list(bad)] = False
+    assert res.n_dropped == len(bad)
+    np.testing.assert_array_equal(res.points, pts[keep])
+    with pytest.raises(DataError, match=r"p\.xyz:1: column 1: cannot parse 'x' as a number$"):
+        load_points(tmp_path / "p.xyz")
