@@ -228,8 +228,16 @@ COMMANDS = {"fit": _cmd_fit, "models": _cmd_models, "demo": _cmd_demo,
             "reproduce": _cmd_reproduce, "compile": _cmd_compile}
 
 
+def _terminate(signum: int, frame: object) -> None:
+    # Unwind like Ctrl-C so that staged outputs are removed, not left half-written.
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mmcsa-sym``; returns the exit status."""
+    import signal
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         args = build_parser().parse_args(argv)
         return COMMANDS[args.command](args)
@@ -245,6 +253,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: internal error: {type(exc).__name__}: {exc} "
               "(set MMCSA_SYM_DEBUG=1 for a traceback)", file=sys.stderr)
         return 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":
