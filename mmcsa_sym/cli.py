@@ -46,31 +46,65 @@ def _positive_float(text: str) -> float:
 
 def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--solver", default="ipopt", help="local solver backend (default: ipopt)")
-    p.add_argument("--workers", type=_positive_int, default=1,
-                   help="worker processes for the local solves (results do not depend on it)")
-    p.add_argument("--weight", default="gauss", choices=["gauss", "inverse-square"],
-                   help="weights of the objective (default: gauss, eq. 4)")
-    p.add_argument("--init", default="cluster", choices=["cluster", "paper"],
-                   help="initial guess scheme (default: cluster)")
-    p.add_argument("--radius-factor", type=_positive_float, default=2.5,
-                   help="neighbourhood radius / local thickness (default: 2.5)")
-    p.add_argument("--spacing", type=_positive_float, default=None,
-                   help="spacing of the automatic reference points (default: from the thickness)")
-    p.add_argument("--thickness", default=None,
-                   help="wall thickness: a number, 'global' (default) or 'local' (estimated)")
-    p.add_argument("--executor", default=None, choices=["processes", "dask"],
-                   help="where the local solves run (default: this process or --workers processes)")
-    p.add_argument("--scheduler", default=None,
-                   help="dask scheduler address (default with --executor dask: a LocalCluster)")
-    p.add_argument("--overwrite", action="store_true",
-                   help="replace the outputs of an earlier run in --out")
+    p.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=1,
+        help="worker processes for the local solves (results do not depend on it)",
+    )
+    p.add_argument(
+        "--weight",
+        default="gauss",
+        choices=["gauss", "inverse-square"],
+        help="weights of the objective (default: gauss, eq. 4)",
+    )
+    p.add_argument(
+        "--init",
+        default="cluster",
+        choices=["cluster", "paper"],
+        help="initial guess scheme (default: cluster)",
+    )
+    p.add_argument(
+        "--radius-factor",
+        type=_positive_float,
+        default=2.5,
+        help="neighbourhood radius / local thickness (default: 2.5)",
+    )
+    p.add_argument(
+        "--spacing",
+        type=_positive_float,
+        default=None,
+        help="spacing of the automatic reference points (default: from the thickness)",
+    )
+    p.add_argument(
+        "--thickness",
+        default=None,
+        help="wall thickness: a number, 'global' (default) or 'local' (estimated)",
+    )
+    p.add_argument(
+        "--executor",
+        default=None,
+        choices=["processes", "dask"],
+        help="where the local solves run (default: this process or --workers processes)",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        help="dask scheduler address (default with --executor dask: a LocalCluster)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="replace the outputs of an earlier run in --out"
+    )
     p.add_argument("--no-preview", action="store_true", help="do not render preview.png")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no report")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description="Separate mixed point clouds of thin-wall objects "
-                     "with Moving Multiple Curves/Surfaces Approximation (MMC/SA).")
+    parser = _Parser(
+        prog=PROG,
+        description="Separate mixed point clouds of thin-wall objects "
+        "with Moving Multiple Curves/Surfaces Approximation (MMC/SA).",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     fit = sub.add_parser("fit", help="separate the sheets of a point cloud")
@@ -78,8 +112,11 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--model", required=True, help="built-in model name or TOML spec path")
     fit.add_argument("--references", default=None, help="file of reference points")
     fit.add_argument("--out", default="mmcsa-out", help="output folder (default: mmcsa-out)")
-    fit.add_argument("--drop-invalid", action="store_true",
-                     help="skip unparsable or non-finite rows instead of failing")
+    fit.add_argument(
+        "--drop-invalid",
+        action="store_true",
+        help="skip unparsable or non-finite rows instead of failing",
+    )
     _add_fit_options(fit)
 
     sub.add_parser("models", help="list the built-in models and their variables")
@@ -96,8 +133,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     comp = sub.add_parser("compile", help="precompile the generated solvers of models")
     comp.add_argument("models", nargs="+", help="built-in names or TOML paths")
-    comp.add_argument("--sizes", default=None,
-                      help="comma-separated padded neighbourhood sizes (default: common sizes)")
+    comp.add_argument(
+        "--sizes",
+        default=None,
+        help="comma-separated padded neighbourhood sizes (default: common sizes)",
+    )
     return parser
 
 
@@ -117,18 +157,28 @@ def _estimator(args: argparse.Namespace, model: str):
         executor = dask_map(args.scheduler, n_workers=args.workers)
     elif args.scheduler:
         raise InputError("--scheduler: only meaningful with --executor dask")
-    return MMCSA(model, radius_factor=args.radius_factor, weight=args.weight,
-                 solver=args.solver, init=args.init, spacing=args.spacing, thickness=thickness,
-                 n_jobs=args.workers if executor is None else 1, executor=executor,
-                 progress=not args.quiet)
+    return MMCSA(
+        model,
+        radius_factor=args.radius_factor,
+        weight=args.weight,
+        solver=args.solver,
+        init=args.init,
+        spacing=args.spacing,
+        thickness=thickness,
+        n_jobs=args.workers if executor is None else 1,
+        executor=executor,
+        progress=not args.quiet,
+    )
 
 
 def _report(est, out: Path, files: list[Path]) -> None:
     ok = int(est.success_.sum())
-    print(f"{est.spec_.name}: {ok}/{len(est.success_)} local models solved, "
-          f"{len(est.labels_)} points labelled into {est.spec_.s} sheets "
-          f"({int((est.labels_ < 0).sum())} undecided); "
-          f"local solves {est.timings_['local_solve']:.2f} s")
+    print(
+        f"{est.spec_.name}: {ok}/{len(est.success_)} local models solved, "
+        f"{len(est.labels_)} points labelled into {est.spec_.s} sheets "
+        f"({int((est.labels_ < 0).sum())} undecided); "
+        f"local solves {est.timings_['local_solve']:.2f} s"
+    )
     print(f"wrote {', '.join(f.name for f in files)} to {out}")
 
 
@@ -142,12 +192,24 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     refs = read_points(args.references) if args.references else None
     _check_out(args.out, args.overwrite)
     est = _estimator(args, spec).fit(pf.points, references=refs)
-    extra = {"input": {"path": str(args.input), "format": pf.format,
-                       "points": int(len(pf.points)), "dropped_rows": int(pf.n_dropped)}}
+    extra = {
+        "input": {
+            "path": str(args.input),
+            "format": pf.format,
+            "points": len(pf.points),
+            "dropped_rows": int(pf.n_dropped),
+        }
+    }
     if args.drop_invalid and not args.quiet:
         print(f"{args.input}: dropped {pf.n_dropped} invalid rows", file=sys.stderr)
-    files = write_fit(est, args.out, overwrite=args.overwrite, preview=not args.no_preview,
-                      points=pf.points, extra=extra)
+    files = write_fit(
+        est,
+        args.out,
+        overwrite=args.overwrite,
+        preview=not args.no_preview,
+        points=pf.points,
+        extra=extra,
+    )
     if not args.quiet:
         _report(est, Path(args.out), files)
     return 0
@@ -172,13 +234,23 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     est = _estimator(args, args.model).fit(data.points)
     err = target_error(est.targets_, data, success=est.success_)
     correct = label_accuracy(est.labels_, data.side)
-    extra = {"input": {"dataset": data.name, "params": data.params},
-             "accuracy": {"err14": err, "labels_correct": correct}}
-    files = write_fit(est, args.out, overwrite=args.overwrite, preview=not args.no_preview,
-                      points=data.points, extra=extra)
+    extra = {
+        "input": {"dataset": data.name, "params": data.params},
+        "accuracy": {"err14": err, "labels_correct": correct},
+    }
+    files = write_fit(
+        est,
+        args.out,
+        overwrite=args.overwrite,
+        preview=not args.no_preview,
+        points=data.points,
+        extra=extra,
+    )
     if not args.quiet:
-        print(f"demo: sphere pair, offset {data.offset:g}, noise {data.noise:g} "
-              f"(22.5 % of the offset), {len(data.points)} points")
+        print(
+            f"demo: sphere pair, offset {data.offset:g}, noise {data.noise:g} "
+            f"(22.5 % of the offset), {len(data.points)} points"
+        )
         _report(est, Path(args.out), files)
         print(f"err (14) = {err:.3g}; labels correct: {100 * correct:.1f} %")
     return 0
@@ -194,8 +266,9 @@ def _cmd_models(args: argparse.Namespace) -> int:
         model = build_model(spec)
         fams = "+".join(c.family for c in spec.components)
         rows.append((name, spec.kind, str(spec.s), fams, " ".join(model.variable_names)))
-    widths = [max(len(r[i]) for r in [*rows, ("name", "kind", "s", "families", "")])
-              for i in range(4)]
+    widths = [
+        max(len(r[i]) for r in [*rows, ("name", "kind", "s", "families", "")]) for i in range(4)
+    ]
     head = ("name", "kind", "s", "families", "decision variables")
     for row in [head, *rows]:
         print("  ".join(c.ljust(w) for c, w in zip(row[:4], widths, strict=True)) + "  " + row[4])
@@ -217,15 +290,21 @@ def _cmd_compile(args: argparse.Namespace) -> int:
         try:
             sizes = [int(s) for s in args.sizes.split(",")]
         except ValueError:
-            raise InputError(f"--sizes: expected comma-separated integers, got {args.sizes!r}") \
-                from None
+            raise InputError(
+                f"--sizes: expected comma-separated integers, got {args.sizes!r}"
+            ) from None
     for line in precompile(args.models, sizes=sizes):
         print(line)
     return 0
 
 
-COMMANDS = {"fit": _cmd_fit, "models": _cmd_models, "demo": _cmd_demo,
-            "reproduce": _cmd_reproduce, "compile": _cmd_compile}
+COMMANDS = {
+    "fit": _cmd_fit,
+    "models": _cmd_models,
+    "demo": _cmd_demo,
+    "reproduce": _cmd_reproduce,
+    "compile": _cmd_compile,
+}
 
 
 def _terminate(signum: int, frame: object) -> None:
@@ -247,11 +326,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no partial output was written", file=sys.stderr)
         return 130
-    except Exception as exc:  # noqa: BLE001 - the last line of defence is the exit status
+    except Exception as exc:
         if os.environ.get("MMCSA_SYM_DEBUG"):
             raise
-        print(f"{PROG}: internal error: {type(exc).__name__}: {exc} "
-              "(set MMCSA_SYM_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(
+            f"{PROG}: internal error: {type(exc).__name__}: {exc} "
+            "(set MMCSA_SYM_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
         return 1
     finally:
         signal.signal(signal.SIGTERM, previous)

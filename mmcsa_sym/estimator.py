@@ -92,12 +92,23 @@ class MMCSA:
         Seconds per stage: "references", "neighbourhoods", "local_solve", "sheets", "fitting".
     """
 
-    def __init__(self, model: str | ModelSpec = "two-planes", *, radius_factor: float = 2.5,
-                 weight: str = "gauss", solver: str = "ipopt", init: str = "cluster",
-                 spacing: float | None = None, thickness: float | str | None = None,
-                 fallback: bool = True, n_jobs: int = 1,
-                 executor: str | Callable | None = None, nlpsol_opts: dict | None = None,
-                 fit_sheets: bool = True, progress: bool = False) -> None:
+    def __init__(
+        self,
+        model: str | ModelSpec = "two-planes",
+        *,
+        radius_factor: float = 2.5,
+        weight: str = "gauss",
+        solver: str = "ipopt",
+        init: str = "cluster",
+        spacing: float | None = None,
+        thickness: float | str | None = None,
+        fallback: bool = True,
+        n_jobs: int = 1,
+        executor: str | Callable | None = None,
+        nlpsol_opts: dict | None = None,
+        fit_sheets: bool = True,
+        progress: bool = False,
+    ) -> None:
         self.model = model
         self.radius_factor = radius_factor
         self.weight = weight
@@ -116,9 +127,24 @@ class MMCSA:
 
     def get_params(self) -> dict[str, Any]:
         """Constructor parameters, by name."""
-        return {name: getattr(self, name) for name in (
-            "model", "radius_factor", "weight", "solver", "init", "spacing", "thickness",
-            "fallback", "n_jobs", "executor", "nlpsol_opts", "fit_sheets", "progress")}
+        return {
+            name: getattr(self, name)
+            for name in (
+                "model",
+                "radius_factor",
+                "weight",
+                "solver",
+                "init",
+                "spacing",
+                "thickness",
+                "fallback",
+                "n_jobs",
+                "executor",
+                "nlpsol_opts",
+                "fit_sheets",
+                "progress",
+            )
+        }
 
     def _validate_params(self) -> ModelSpec:
         from mmcsa_sym.initial import INIT_SCHEMES
@@ -133,13 +159,17 @@ class MMCSA:
             raise _bad("solver", self.solver, f"one of {list(SOLVERS)}")
         if self.init not in INIT_SCHEMES:
             raise _bad("init", self.init, f"one of {list(INIT_SCHEMES)}")
-        if self.spacing is not None and not (isinstance(self.spacing, int | float)
-                                             and self.spacing > 0):
+        if self.spacing is not None and not (
+            isinstance(self.spacing, int | float) and self.spacing > 0
+        ):
             raise _bad("spacing", self.spacing, "a positive number or None")
         if not (isinstance(self.n_jobs, int) and self.n_jobs >= 1):
             raise _bad("n_jobs", self.n_jobs, "a positive integer")
-        if self.executor is not None and not callable(self.executor) \
-                and self.executor not in EXECUTORS:
+        if (
+            self.executor is not None
+            and not callable(self.executor)
+            and self.executor not in EXECUTORS
+        ):
             raise _bad("executor", self.executor, f"one of {list(EXECUTORS)}, a callable or None")
         return spec
 
@@ -162,7 +192,7 @@ class MMCSA:
         """
         from mmcsa_sym.io import validate_points
         from mmcsa_sym.local import solve_local_models
-        from mmcsa_sym.neighbourhoods import find_neighbourhoods
+        from mmcsa_sym.neighbourhoods import find_neighbourhoods, local_frames
         from mmcsa_sym.references import auto_references
         from mmcsa_sym.sheets import label_points, order_sheets, orient_normals
         from mmcsa_sym.symbolic import build_model
@@ -193,37 +223,64 @@ class MMCSA:
             thickness = float(thickness) / scale
         if references is None:
             spacing = None if self.spacing is None else self.spacing / scale
-            refs = auto_references(pn, spacing=spacing, dim_manifold=dim_manifold, tree=tree,
-                                   thickness=thickness if not isinstance(thickness, str)
-                                   else None)
+            refs = auto_references(
+                pn,
+                spacing=spacing,
+                dim_manifold=dim_manifold,
+                tree=tree,
+                thickness=thickness if not isinstance(thickness, str) else None,
+            )
         else:
             refs = validate_points(references, name="references")
             if refs.shape[1] != dim:
-                raise InputError(f"references: expected {dim}-D points like the cloud, "
-                                 f"got {refs.shape[1]}-D")
+                raise InputError(
+                    f"references: expected {dim}-D points like the cloud, got {refs.shape[1]}-D"
+                )
             refs = (refs - center) / scale
         timings["references"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         model_vars = build_model(spec).n_variables
-        nb = find_neighbourhoods(pn, refs, radius_factor=float(self.radius_factor),
-                                 thickness=thickness, tree=tree, dim_manifold=dim_manifold,
-                                 min_k=max(3 * model_vars, 16))
+        nb = find_neighbourhoods(
+            pn,
+            refs,
+            radius_factor=float(self.radius_factor),
+            thickness=thickness,
+            tree=tree,
+            dim_manifold=dim_manifold,
+            min_k=max(3 * model_vars, 16),
+        )
         index = [nb.neighbours(i) for i in range(len(nb))]
+        hints = None
+        if spec.local_dim == dim:
+            # Normals seen at twice the radius: at the border of the cloud, B_x is
+            # a half ball whose own plane fit can follow the border (solver.py).
+            hints, _ = local_frames(pn, refs, 2.0 * nb.radius, tree=tree, dim_manifold=dim_manifold)
         timings["neighbourhoods"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        sol = solve_local_models(spec, pn, refs, index, nb.radius, weight=self.weight,
-                                 init=self.init, fallback=self.fallback,
-                                 nlpsol_opts=self.nlpsol_opts, solver=self.solver,
-                                 n_jobs=self.n_jobs, progress=self.progress,
-                                 map_chunks=self._map_chunks())
+        sol = solve_local_models(
+            spec,
+            pn,
+            refs,
+            index,
+            nb.radius,
+            weight=self.weight,
+            init=self.init,
+            fallback=self.fallback,
+            nlpsol_opts=self.nlpsol_opts,
+            solver=self.solver,
+            n_jobs=self.n_jobs,
+            progress=self.progress,
+            map_chunks=self._map_chunks(),
+            normals=hints,
+        )
         timings["local_solve"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         normals = orient_normals(refs, sol.normals, valid=sol.success)
         targets, _ = order_sheets(sol.targets, normals)
-        labels = label_points(pn, refs, normals, targets, tree=tree)
+        labels = label_points(pn, refs, normals, targets)
         timings["sheets"] = time.perf_counter() - t0
 
         self.spec_ = spec
@@ -278,42 +335,68 @@ class MMCSA:
         params["model"] = self.spec_.name
         # How the work ran, not what it computed: kept apart so that the rest
         # of the summary is identical for any number of workers.
-        run = {"timings": dict(self.timings_), "n_jobs": params.pop("n_jobs"),
-               "progress": params.pop("progress"), "executor": params.pop("executor")}
+        run = {
+            "timings": dict(self.timings_),
+            "n_jobs": params.pop("n_jobs"),
+            "progress": params.pop("progress"),
+            "executor": params.pop("executor"),
+        }
         if callable(run["executor"]):
             run["executor"] = getattr(run["executor"], "__name__", "callable")
-        statuses = {STATUS_MESSAGES.get(int(k), str(k)): int(v)
-                    for k, v in zip(*np.unique(self.status_, return_counts=True), strict=True)}
-        steps = {name: int(np.count_nonzero(self.step_ == i))
-                 for i, name in enumerate(self.fallback_steps_)}
+        statuses = {
+            STATUS_MESSAGES.get(int(k), str(k)): int(v)
+            for k, v in zip(*np.unique(self.status_, return_counts=True), strict=True)
+        }
+        steps = {
+            name: int(np.count_nonzero(self.step_ == i))
+            for i, name in enumerate(self.fallback_steps_)
+        }
         return {
-            "model": {"name": self.spec_.name, "kind": self.spec_.kind, "s": self.spec_.s,
-                      "families": [c.family for c in self.spec_.components],
-                      "source": self.spec_.source},
+            "model": {
+                "name": self.spec_.name,
+                "kind": self.spec_.kind,
+                "s": self.spec_.s,
+                "families": [c.family for c in self.spec_.components],
+                "source": self.spec_.source,
+            },
             "counts": {
-                "points": int(len(self.labels_)),
-                "references": int(len(self.references_)),
+                "points": len(self.labels_),
+                "references": len(self.references_),
                 "succeeded": int(np.count_nonzero(self.success_)),
                 "failed": self.n_failed_,
-                "labelled": {str(j): int(np.count_nonzero(self.labels_ == j))
-                             for j in range(-1, self.spec_.s)},
+                "labelled": {
+                    str(j): int(np.count_nonzero(self.labels_ == j))
+                    for j in range(-1, self.spec_.s)
+                },
             },
             "statuses": statuses,
             "fallback_steps": steps,
-            "failures": [{"reference": int(i), "status": int(self.status_[i]),
-                          "message": self.messages_[i]}
-                         for i in np.flatnonzero(~self.success_)],
-            "references": [{"reference": int(i), "step": self.messages_[i] if self.success_[i]
-                            else None, "nit": int(self.nit_[i])}
-                           for i in range(len(self.success_))],
-            "thickness": {"median": float(np.median(self.thickness_)),
-                          "min": float(np.min(self.thickness_)),
-                          "max": float(np.max(self.thickness_))},
-            "neighbours": {"median": float(np.median(self.n_neighbours_)),
-                           "min": int(np.min(self.n_neighbours_)),
-                           "max": int(np.max(self.n_neighbours_))},
-            "sheets": [type(sh).__name__ if not isinstance(sh, Exception) else f"error: {sh}"
-                       for sh in self.sheets_],
+            "failures": [
+                {"reference": int(i), "status": int(self.status_[i]), "message": self.messages_[i]}
+                for i in np.flatnonzero(~self.success_)
+            ],
+            "references": [
+                {
+                    "reference": int(i),
+                    "step": self.messages_[i] if self.success_[i] else None,
+                    "nit": int(self.nit_[i]),
+                }
+                for i in range(len(self.success_))
+            ],
+            "thickness": {
+                "median": float(np.median(self.thickness_)),
+                "min": float(np.min(self.thickness_)),
+                "max": float(np.max(self.thickness_)),
+            },
+            "neighbours": {
+                "median": float(np.median(self.n_neighbours_)),
+                "min": int(np.min(self.n_neighbours_)),
+                "max": int(np.max(self.n_neighbours_)),
+            },
+            "sheets": [
+                type(sh).__name__ if not isinstance(sh, Exception) else f"error: {sh}"
+                for sh in self.sheets_
+            ],
             "options": params,
             "run": run,
         }

@@ -69,6 +69,18 @@ def weighted_plane(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return centroid, vecs[:, ::-1].T.copy()
 
 
+def _frame_with_normal(axes: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Orthonormal rows with ``normal`` last; the tangents follow the PCA axes (Gram-Schmidt)."""
+    normal = normal / np.linalg.norm(normal)
+    rows = []
+    for a in axes:
+        for b in [*rows, normal]:
+            a = a - (a @ b) * b
+        if np.linalg.norm(a) > 1e-8 and len(rows) < len(normal) - 1:
+            rows.append(a / np.linalg.norm(a))
+    return np.array([*rows, normal])
+
+
 def normal_rotation(axes: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
     """Rotation whose last row is the normal ``±axes[-1]``, det +1.
 
@@ -301,6 +313,7 @@ def initial_guess(
     scheme: str = "cluster",
     side: int = 1,
     length: float = 1.0,
+    normal: np.ndarray | None = None,
 ) -> InitialGuess:
     """Initial guess of Sect. 4 for one neighbourhood.
 
@@ -318,6 +331,10 @@ def initial_guess(
         from; the second start of the fallback chain flips it.
     length : float
         L, for custom families that keep world units.
+    normal : (d,) float, optional
+        n0 from a wider view of the cloud than B_x. At the border of a cloud
+        B_x is a half ball, whose plane fit can be ruled by the border rather
+        than by the wall; a normal estimated at a larger scale is not.
 
     Returns
     -------
@@ -327,6 +344,8 @@ def initial_guess(
         raise ValueError(f"init: unknown scheme {scheme!r} (one of {', '.join(INIT_SCHEMES)})")
     d = model.dim
     centroid, axes = weighted_plane(q, w)
+    if normal is not None:
+        axes = _frame_with_normal(axes, np.asarray(normal, dtype=float))
     rot = normal_rotation(axes, centroid)
     qr = q @ rot.T
     e_d = np.zeros(d)

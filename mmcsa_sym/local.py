@@ -50,6 +50,8 @@ class Chunk:
         Neighbour indices of each reference point into ``points``.
     scale : (c,) float
         Neighbourhood radius of each reference point (the normalising length).
+    normals : (c, D) float or None
+        Surface normal hints (see :meth:`LocalSolver.solve`).
     """
 
     start: int
@@ -57,6 +59,7 @@ class Chunk:
     points: np.ndarray
     index: list[np.ndarray]
     scale: np.ndarray
+    normals: np.ndarray | None = None
 
 
 @dataclass
@@ -132,6 +135,7 @@ def make_chunks(
     index: Sequence[np.ndarray],
     scale: np.ndarray,
     n_chunks: int,
+    normals: np.ndarray | None = None,
 ) -> list[Chunk]:
     """Split the reference points into at most ``n_chunks`` contiguous chunks.
 
@@ -143,6 +147,7 @@ def make_chunks(
         Neighbour indices into ``points``.
     scale : (m,) float
     n_chunks : int
+    normals : (m, D) float, optional
     """
     m = len(references)
     bounds = np.linspace(0, m, max(1, min(n_chunks, m)) + 1).round().astype(int)
@@ -160,6 +165,7 @@ def make_chunks(
                 points=points[used],
                 index=[remap[index[i]] for i in range(lo, hi)],
                 scale=np.asarray(scale[lo:hi], dtype=float),
+                normals=None if normals is None else normals[lo:hi],
             )
         )
     return chunks
@@ -208,7 +214,8 @@ def solve_chunk(
         reasons = []
         for j, (name, wname, side) in enumerate(steps):
             w = WEIGHTS[wname](nb, x_ref)
-            res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side)
+            hint = None if chunk.normals is None else chunk.normals[i]
+            res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
             if res.success or j == len(steps) - 1:
                 out.normals[i] = res.normal
                 out.origins[i] = res.origin
@@ -266,6 +273,7 @@ def solve_local_models(
     n_jobs: int = 1,
     progress: bool = False,
     map_chunks: Callable | None = None,
+    normals: np.ndarray | None = None,
 ) -> LocalSolutions:
     """Solve the local model at every reference point.
 
@@ -285,6 +293,8 @@ def solve_local_models(
     map_chunks : callable, optional
         ``map_chunks(function, iterable_of_args) -> iterable of results`` in order;
         an executor hook (e.g. dask). Overrides ``n_jobs``.
+    normals : (m, D) float, optional
+        Surface normal hints at the reference points.
 
     Returns
     -------
@@ -306,11 +316,11 @@ def solve_local_models(
     bar = _progress_bar(m, progress)
     try:
         if map_chunks is None and n_jobs == 1:
-            chunk = make_chunks(points, references, index, scale, 1)[0]
+            chunk = make_chunks(points, references, index, scale, 1, normals)[0]
             return solve_chunk(spec, chunk, progress=bar.update if bar else None, **kwargs)
         # Several chunks per worker keep the pool busy when chunks differ in cost.
         n_chunks = max(1, n_jobs) * 4 if map_chunks is None else max(1, min(m, 64))
-        chunks = make_chunks(points, references, index, scale, n_chunks)
+        chunks = make_chunks(points, references, index, scale, n_chunks, normals)
         args = [(spec, ch, kwargs) for ch in chunks]
         if map_chunks is None:
             map_chunks = _process_map(n_jobs)

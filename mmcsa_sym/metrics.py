@@ -16,8 +16,9 @@ class _Truth(Protocol):
     def distance(self, points: np.ndarray, sheet: int) -> np.ndarray: ...
 
 
-def sheet_distances(targets: np.ndarray, truth: _Truth, *, success: np.ndarray | None = None
-                    ) -> np.ndarray:
+def sheet_distances(
+    targets: np.ndarray, truth: _Truth, *, success: np.ndarray | None = None
+) -> np.ndarray:
     """Distance of every target point to its exact sheet.
 
     Sheets are matched to the true ones by the permutation with the least total
@@ -35,7 +36,7 @@ def sheet_distances(targets: np.ndarray, truth: _Truth, *, success: np.ndarray |
     -------
     (m_ok, s) float
     """
-    m, s, _ = targets.shape
+    s = targets.shape[1]
     ok = np.all(np.isfinite(targets), axis=(1, 2))
     if success is not None:
         ok &= np.asarray(success, dtype=bool)
@@ -44,13 +45,14 @@ def sheet_distances(targets: np.ndarray, truth: _Truth, *, success: np.ndarray |
         raise ValueError(f"{s} sheets found but the truth has {truth.n_sheets}")
     dist = np.array([[truth.distance(t[:, j], k) for k in range(s)] for j in range(s)])
     # dist[j, k]: distances of found sheet j to true sheet k, shape (s, s, m_ok)
-    best = min(permutations(range(s)),
-               key=lambda p: sum(float(np.sum(dist[j, p[j]] ** 2)) for j in range(s)))
+    best = min(
+        permutations(range(s)),
+        key=lambda p: sum(float(np.sum(dist[j, p[j]] ** 2)) for j in range(s)),
+    )
     return np.column_stack([dist[j, best[j]] for j in range(s)]) if len(t) else np.zeros((0, s))
 
 
-def target_error(targets: np.ndarray, truth: _Truth, *, success: np.ndarray | None = None
-                 ) -> float:
+def target_error(targets: np.ndarray, truth: _Truth, *, success: np.ndarray | None = None) -> float:
     """The paper's err (14): sqrt(sum_i sum_j d_ij^2 / m) over the solved reference points.
 
     Parameters

@@ -30,9 +30,15 @@ def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
     return header, rows
 
 
-def write_fit(est: MMCSA, out_dir: str | Path, *, overwrite: bool = False,
-              preview: bool = True, points: np.ndarray | None = None,
-              extra: dict[str, Any] | None = None) -> list[Path]:
+def write_fit(
+    est: MMCSA,
+    out_dir: str | Path,
+    *,
+    overwrite: bool = False,
+    preview: bool = True,
+    points: np.ndarray | None = None,
+    extra: dict[str, Any] | None = None,
+) -> list[Path]:
     """Write the outputs of a fitted estimator into ``out_dir``, atomically.
 
     Parameters

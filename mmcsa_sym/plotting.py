@@ -21,9 +21,17 @@ def _pyplot():
     return plt
 
 
-def scatter_sheets(ax: Any, points: np.ndarray, labels: np.ndarray | None = None, *,
-                   size: float = 1.0, alpha: float = 0.35, basis: np.ndarray | None = None,
-                   centre: np.ndarray | None = None, axes: tuple[int, int] = (0, 1)) -> None:
+def scatter_sheets(
+    ax: Any,
+    points: np.ndarray,
+    labels: np.ndarray | None = None,
+    *,
+    size: float = 1.0,
+    alpha: float = 0.35,
+    basis: np.ndarray | None = None,
+    centre: np.ndarray | None = None,
+    axes: tuple[int, int] = (0, 1),
+) -> None:
     """Scatter a cloud, coloured by sheet label (grey for -1 / unlabelled).
 
     Parameters
@@ -45,8 +53,14 @@ def scatter_sheets(ax: Any, points: np.ndarray, labels: np.ndarray | None = None
         ax.scatter(pts[m, 0], pts[m, 1], s=size, c=colour, alpha=alpha, linewidths=0)
 
 
-def plot_fit(est: Any, points: np.ndarray, path: str | Path, *, max_points: int = 20000,
-             title: str | None = None) -> None:
+def plot_fit(
+    est: Any,
+    points: np.ndarray,
+    path: str | Path,
+    *,
+    max_points: int = 20000,
+    title: str | None = None,
+) -> None:
     """Preview of a fit: the labelled cloud and the target points of every sheet.
 
     2-D clouds get one panel; 3-D clouds a plan view and a section across the wall.
@@ -84,8 +98,14 @@ def plot_fit(est: Any, points: np.ndarray, path: str | Path, *, max_points: int 
             if basis is not None:
                 tj = (tj - centre) @ basis.T
             tj = tj[:, list(axes)]
-            ax.scatter(tj[:, 0], tj[:, 1], s=14, marker="x",
-                       c=SHEET_COLOURS[j % len(SHEET_COLOURS)], label=f"sheet {j} targets")
+            ax.scatter(
+                tj[:, 0],
+                tj[:, 1],
+                s=14,
+                marker="x",
+                c=SHEET_COLOURS[j % len(SHEET_COLOURS)],
+                label=f"sheet {j} targets",
+            )
         ax.set_aspect("equal", adjustable="datalim")
         ax.legend(loc="best", fontsize=8, markerscale=1.5)
     if d == 3:
@@ -93,8 +113,11 @@ def plot_fit(est: Any, points: np.ndarray, path: str | Path, *, max_points: int 
         axs[1].set_title("section across the wall (normal exaggerated by the aspect)")
         axs[1].set_aspect("auto")
     n_fail = int(np.count_nonzero(~est.success_))
-    fig.suptitle(title or f"{est.spec_.name}: {len(est.references_)} local models, "
-                 f"{n_fail} failed; {len(points)} points")
+    fig.suptitle(
+        title
+        or f"{est.spec_.name}: {len(est.references_)} local models, "
+        f"{n_fail} failed; {len(points)} points"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import threading
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import casadi as ca
@@ -38,6 +38,7 @@ STATUS_MESSAGES: dict[int, str] = {
     5: "too few neighbours for the model's unknowns",
     6: "non-finite result",
     7: "degenerate neighbourhood",
+    8: "the normal turned away from the surface normal",
 }
 SUCCESS_STATUSES = frozenset({0, 1})
 
@@ -46,6 +47,10 @@ _IPOPT_STATUS = {
     "Solved_To_Acceptable_Level": 1,
     "Maximum_Iterations_Exceeded": 2,
 }
+
+#: A solved normal more than this angle (degrees) away from a given normal
+#: hint has fitted something other than the wall (e.g. the border of the cloud).
+MAX_NORMAL_TURN = 60.0
 
 #: Targets farther than this from X, in units of the neighbourhood radius, are
 #: not supported by the data: the local model has wandered off.
@@ -232,6 +237,7 @@ class LocalSolver:
         guess: InitialGuess | None = None,
         init: str | None = None,
         side: int = 1,
+        normal_hint: np.ndarray | None = None,
     ) -> LocalResult:
         """Solve the local MMC/SA model of one reference point.
 
@@ -252,12 +258,18 @@ class LocalSolver:
             Initialisation scheme (default: the solver's).
         side : {1, -1}
             Starting side of the anchored component (see :func:`initial_guess`).
+        normal_hint : (D,) float, optional
+            The surface normal at X estimated at a larger scale: the initial
+            normal, and a check on the solved one (status 8 if it turned by
+            more than :data:`MAX_NORMAL_TURN`). Ignored for space curves.
 
         Returns
         -------
         LocalResult
         """
         q, w, length, origin, basis = self.prepare(reference, neighbours, weights, scale)
+        if basis is not None:
+            normal_hint = None
         model = self.model
         k_eff = int(np.count_nonzero(w > 0))
         if k_eff < model.n_variables:
@@ -267,8 +279,15 @@ class LocalSolver:
         if not (length > 0) or not np.all(np.isfinite(q)):
             return self._failure(7, origin, basis, "all neighbours coincide with X")
         if guess is None:
-            guess = initial_guess(model, q, w, scheme=init or self.init, side=side, length=length)
-        return self.solve_normalised(q, w, length, guess, origin=origin, basis=basis)
+            guess = initial_guess(
+                model, q, w, scheme=init or self.init, side=side, length=length, normal=normal_hint
+            )
+        res = self.solve_normalised(q, w, length, guess, origin=origin, basis=basis)
+        if res.success and normal_hint is not None:
+            cos = abs(res.normal @ normal_hint) / np.linalg.norm(normal_hint)
+            if cos < np.cos(np.radians(MAX_NORMAL_TURN)):
+                res = replace(res, success=False, status=8, message=STATUS_MESSAGES[8])
+        return res
 
     def solve_normalised(
         self,
