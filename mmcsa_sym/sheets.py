@@ -1,0 +1,371 @@
+"""From per-reference target points to consistent sheets and point labels.
+
+Every reference point X_i carries a unit normal n_i and s target points T_ij on its normal line,
+one per sheet. The local solver gives each n_i an arbitrary sign and its own component order,
+so before the target points can be joined into sheets the normals must agree over the cloud
+(:func:`orient_normals`) and the targets must be sorted along them (:func:`order_sheets`).
+:func:`label_points` then tells which sheet each input point lies on.
+
+Global sign rule of :func:`orient_normals`
+------------------------------------------
+Within one connected component of the reference k-NN graph the signs are propagated along a
+minimum spanning tree (Hoppe et al., 1992), which fixes the normals up to one common sign. That
+sign is chosen as follows, with c the centroid of the component's references:
+
+1. *Closed or clearly curved component*: if the mean of n_i·(X_i − c) is at least
+   ``0.1`` times the RMS of ‖X_i − c‖ in magnitude, the normals point away from c (outward for a
+   sphere or cylinder shell, towards the convex side of a bowl).
+2. *Otherwise* (flat or nearly flat, e.g. a plane where every n_i·(X_i − c) is about zero): the
+   component's mean normal gets a positive coordinate along the axis where its magnitude is largest
+   (the lowest such axis on a tie), so a plane near z = const gets +z.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
+from scipy.spatial import cKDTree
+
+__all__ = ["label_points", "order_sheets", "orient_normals", "tangent_basis", "valid_references"]
+
+# |mean n·(X − c)| / rms‖X − c‖ above which a component counts as closed/curved (sign rule 1).
+# A sphere gives 1, a closed cylinder of length 4 R about 0.65, a plane 0.
+_DECISIVE_RATIO = 0.1
+
+
+def tangent_basis(normals: np.ndarray) -> np.ndarray:
+    """Orthonormal bases of the tangent spaces of unit normals.
+
+    Parameters
+    ----------
+    normals : (m, d) float
+        Unit normals, d = 2 or 3.
+
+    Returns
+    -------
+    basis : (m, d - 1, d) float
+        ``basis[i]`` holds d − 1 orthonormal rows perpendicular to ``normals[i]``; in 3-D the
+        frame (t1, t2, n) is right-handed.
+    """
+    normals = np.asarray(normals, dtype=float)
+    m, d = normals.shape
+    if d == 2:
+        return np.stack([-normals[:, 1], normals[:, 0]], axis=1)[:, None, :]
+    if d != 3:
+        raise ValueError(f"tangent_basis: normals must be 2-D or 3-D, got d={d}")
+    # Cross with the coordinate axis least aligned with n, so the result never degenerates.
+    helper = np.zeros_like(normals)
+    helper[np.arange(m), np.argmin(np.abs(normals), axis=1)] = 1.0
+    t1 = np.cross(normals, helper)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(normals, t1)
+    return np.stack([t1, t2], axis=1)
+
+
+def valid_references(normals: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:
+    """Rows whose normal (and, if given, every target point) is finite.
+
+    Parameters
+    ----------
+    normals : (m, d) float
+    targets : (m, s, d) float, optional
+
+    Returns
+    -------
+    valid : (m,) bool
+    """
+    ok = np.isfinite(normals).all(axis=1)
+    if targets is not None:
+        ok &= np.isfinite(targets).all(axis=(1, 2))
+    return ok
+
+
+def orient_normals(
+    references: np.ndarray,
+    normals: np.ndarray,
+    *,
+    valid: np.ndarray | None = None,
+    k: int = 8,
+) -> np.ndarray:
+    """Flip normals so that their signs agree over the cloud.
+
+    Signs are propagated breadth-first along a minimum spanning tree of the k-NN graph of the
+    references, with edge cost 1 − |n_i·n_j| (plus a tiny distance term that breaks ties between
+    parallel normals); a child is flipped when n_child·n_parent < 0. Every connected component is
+    oriented on its own and then given one global sign by the rule in the module docstring.
+
+    Parameters
+    ----------
+    references : (m, d) float
+        Reference points.
+    normals : (m, d) float
+        Unit normals of arbitrary sign; NaN rows are invalid.
+    valid : (m,) bool, optional
+        Rows to use; rows with a non-finite normal or reference are always excluded.
+    k : int
+        Number of neighbours per reference in the graph.
+
+    Returns
+    -------
+    oriented : (m, d) float
+        The normals with consistent signs; invalid rows are NaN.
+    """
+    references = np.asarray(references, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    if references.shape != normals.shape or references.ndim != 2:
+        raise ValueError(
+            f"orient_normals: references {references.shape} and normals {normals.shape} "
+            "must both be (m, d)"
+        )
+    ok = np.isfinite(normals).all(axis=1) & np.isfinite(references).all(axis=1)
+    if valid is not None:
+        ok &= np.asarray(valid, dtype=bool)
+    out = np.full_like(normals, np.nan)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    X = references[idx]
+    N = normals[idx] / np.linalg.norm(normals[idx], axis=1, keepdims=True)
+    mv = len(idx)
+
+    sign = np.ones(mv)
+    if mv > 1:
+        kq = min(k, mv - 1) + 1
+        dist, nb = cKDTree(X).query(X, k=kq)
+        rows = np.repeat(np.arange(mv), kq - 1)
+        cols = nb[:, 1:].ravel()
+        dist = dist[:, 1:].ravel()
+        scale = max(np.median(dist), np.finfo(float).tiny)
+        cost = 1.0 - np.abs(np.einsum("ij,ij->i", N[rows], N[cols]))
+        # The distance term only orders parallel normals (nearest first); the floor keeps zero-cost
+        # edges, which csgraph would treat as missing.
+        cost = np.maximum(cost, 0.0) + 1e-6 * dist / scale + 1e-12
+        graph = coo_matrix((cost, (rows, cols)), shape=(mv, mv)).tocsr()
+        graph = graph.maximum(graph.T)
+        tree = minimum_spanning_tree(graph)
+        tree = tree + tree.T
+        n_comp, comp = connected_components(tree, directed=False)
+        for c in range(n_comp):
+            root = int(np.flatnonzero(comp == c)[0])
+            order, pred = breadth_first_order(tree, root, directed=False, return_predecessors=True)
+            children = order[1:]
+            flip = np.einsum("ij,ij->i", N[children], N[pred[children]]) < 0
+            # Parents come before children in BFS order, so one pass settles every sign.
+            s = sign.tolist()
+            for child, parent, f in zip(children.tolist(), pred[children].tolist(),
+                                        flip.tolist(), strict=True):
+                s[child] = -s[parent] if f else s[parent]
+            sign = np.asarray(s)
+    else:
+        comp = np.zeros(1, dtype=int)
+        n_comp = 1
+    N *= sign[:, None]
+
+    for c in range(n_comp):
+        members = comp == c
+        N[members] *= _global_sign(X[members], N[members])
+    out[idx] = N
+    return out
+
+
+def _global_sign(X: np.ndarray, N: np.ndarray) -> float:
+    """+1 or −1: the sign rule of the module docstring for one consistently oriented component."""
+    rel = X - X.mean(axis=0)
+    rms = np.sqrt(np.mean(np.einsum("ij,ij->i", rel, rel)))
+    if rms > 0:
+        ratio = np.mean(np.einsum("ij,ij->i", N, rel)) / rms
+        if abs(ratio) >= _DECISIVE_RATIO:
+            return 1.0 if ratio > 0 else -1.0
+    mean = N.mean(axis=0)
+    axis = int(np.argmax(np.abs(mean)))
+    return -1.0 if mean[axis] < 0 else 1.0
+
+
+def order_sheets(targets: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sort the targets of every reference along its normal, so sheet 0 is lowest everywhere.
+
+    Parameters
+    ----------
+    targets : (m, s, d) float
+        Target points T_ij on the normal line of reference i.
+    normals : (m, d) float
+        Consistently oriented unit normals (see :func:`orient_normals`).
+
+    Returns
+    -------
+    targets_sorted : (m, s, d) float
+        ``targets_sorted[i, j]`` is the j-th lowest target of reference i along n_i. A row with a
+        non-finite normal or any non-finite target is all NaN: with one sheet missing the
+        others cannot be assigned a sheet index reliably.
+    order : (m, s) int
+        ``targets_sorted[i] == targets[i, order[i]]`` on valid rows; the identity on NaN rows.
+    """
+    targets = np.asarray(targets, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    if targets.ndim != 3 or normals.shape != (targets.shape[0], targets.shape[2]):
+        raise ValueError(
+            f"order_sheets: targets {targets.shape} must be (m, s, d) and normals "
+            f"{normals.shape} (m, d)"
+        )
+    s = targets.shape[1]
+    ok = valid_references(normals, targets)
+    height = np.einsum("isd,id->is", np.where(ok[:, None, None], targets, 0.0),
+                       np.where(ok[:, None], normals, 0.0))
+    order = np.argsort(height, axis=1, kind="stable")
+    order[~ok] = np.arange(s)
+    out = np.take_along_axis(targets, order[:, :, None], axis=1)
+    out[~ok] = np.nan
+    return out, order
+
+
+def label_points(
+    points: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    *,
+    k: int = 4,
+    margin: float = 0.02,
+    max_distance: float | None = None,
+    curvature: bool = True,
+    tree: cKDTree | None = None,
+    chunk: int = 1 << 17,
+) -> np.ndarray:
+    """Index of the sheet every point lies on, −1 where undecided.
+
+    For each point P and each of its k nearest valid references i, the height of P above sheet j
+    is h_ij = (P − T_ij)·n_i − f_ij(t), where t are P's coordinates in the tangent space of n_i and
+    f_ij is a quadratic (a·t + tᵀQt/2) fitted to the targets of sheet j at the neighbouring
+    references; it corrects the tangent-plane height for the sheet's slope and curvature away from
+    the reference (``curvature=False`` uses f_ij = 0). The |h_ij| are blended over the k references
+    with inverse-distance weights and P gets the sheet of the smallest blend.
+
+    Parameters
+    ----------
+    points : (n, d) float
+        Points to label.
+    references : (m, d) float
+    normals : (m, d) float
+        Consistently oriented unit normals; NaN rows are skipped.
+    targets : (m, s, d) float
+        Ordered targets (see :func:`order_sheets`); rows with any NaN are skipped.
+    k : int
+        Number of references blended per point.
+    margin : float
+        A point is undecided (−1) when the two smallest blended distances D1 ≤ D2 satisfy
+        D2 − D1 < margin·D2, i.e. it lies about midway between two sheets.
+    max_distance : float, optional
+        A point whose nearest valid reference is farther is undecided (−1). The default is
+        3·(median nearest-neighbour spacing of the references) + 3·(median largest offset of a
+        target from its reference), which covers a point cloud about as thick as the sheets'
+        spread plus its noise.
+    curvature : bool
+        Apply the second-order correction f_ij. Needs at least 3·(number of coefficients)
+        valid references; otherwise it is skipped.
+    tree : cKDTree, optional
+        A tree over the valid references ``references[valid_references(normals, targets)]`` (in
+        that order), to reuse one already built; built when None.
+    chunk : int
+        Points processed at a time (bounds the memory used).
+
+    Returns
+    -------
+    labels : (n,) int
+        Sheet index in 0..s−1, or −1.
+    """
+    points = np.asarray(points, dtype=float)
+    references = np.asarray(references, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    targets = np.asarray(targets, dtype=float)
+    if targets.ndim != 3 or references.shape != normals.shape or \
+            targets.shape[0] != len(references) or targets.shape[2] != references.shape[1]:
+        raise ValueError(
+            f"label_points: references {references.shape}, normals {normals.shape} and targets "
+            f"{targets.shape} must be (m, d), (m, d) and (m, s, d)"
+        )
+    if points.ndim != 2 or points.shape[1] != references.shape[1]:
+        raise ValueError(
+            f"label_points: points {points.shape} must be (n, {references.shape[1]})"
+        )
+    n = len(points)
+    labels = np.full(n, -1, dtype=int)
+    ok = valid_references(normals, targets) & np.isfinite(references).all(axis=1)
+    X, N, T = references[ok], normals[ok], targets[ok]
+    mv, s, d = T.shape
+    if mv == 0 or n == 0:
+        return labels
+    if tree is None:
+        tree = cKDTree(X)
+    elif tree.n != mv:
+        raise ValueError(
+            f"label_points: tree holds {tree.n} points but there are {mv} valid references; "
+            "build it on references[valid_references(normals, targets)]"
+        )
+    if max_distance is None:
+        spacing = np.median(tree.query(X, k=2)[0][:, 1]) if mv > 1 else 0.0
+        offset = np.median(np.abs(np.einsum("isd,id->is", T - X[:, None, :], N)).max(axis=1))
+        max_distance = 3.0 * spacing + 3.0 * offset
+        if max_distance <= 0:
+            max_distance = np.inf
+    k = min(k, mv)
+
+    basis = tangent_basis(N) if d > 1 else np.zeros((mv, 0, d))
+    level = np.einsum("isd,id->is", T, N)  # T_ij·n_i
+    coef = _sheet_jets(tree, X, N, T, basis) if curvature else None
+
+    for start in range(0, n, chunk):
+        P = points[start:start + chunk]
+        dist, nb = tree.query(P, k=k)
+        if k == 1:
+            dist, nb = dist[:, None], nb[:, None]
+        finite = np.isfinite(P).all(axis=1)
+        h = np.einsum("cd,ckd->ck", P, N[nb])[:, :, None] - level[nb]  # (c, k, s)
+        if coef is not None:
+            t = np.einsum("ckqd,ckd->ckq", basis[nb], P[:, None, :] - X[nb])
+            h -= np.einsum("ckp,cksp->cks", _jet_features(t), coef[nb])
+        w = 1.0 / np.maximum(dist, 1e-12 * max(max_distance, 1e-300))
+        blend = np.einsum("ck,cks->cs", w, np.abs(h)) / w.sum(axis=1, keepdims=True)
+        lab = np.argmin(blend, axis=1)
+        if s > 1:
+            two = np.partition(blend, 1, axis=1)[:, :2]
+            lab[two[:, 1] - two[:, 0] < margin * two[:, 1]] = -1
+        lab[(dist[:, 0] > max_distance) | ~finite] = -1
+        labels[start:start + chunk] = lab
+    return labels
+
+
+def _jet_features(t: np.ndarray) -> np.ndarray:
+    """Monomials of f(t) = a·t + tᵀQt/2: (..., q) tangent coordinates -> (..., p) features."""
+    if t.shape[-1] == 1:
+        u = t[..., 0]
+        return np.stack([u, u * u / 2], axis=-1)
+    u, v = t[..., 0], t[..., 1]
+    return np.stack([u, v, u * u / 2, u * v, v * v / 2], axis=-1)
+
+
+def _sheet_jets(tree: cKDTree, X: np.ndarray, N: np.ndarray, T: np.ndarray,
+                basis: np.ndarray) -> np.ndarray | None:
+    """Least-squares jets of every sheet at every reference, (m, s, p), or None if too few.
+
+    The jet of sheet j at reference i expresses the targets T_i'j of the neighbouring references i'
+    as heights over the tangent plane through T_ij: (T_i'j − T_ij)·n_i ≈ f_ij(t_i'j).
+    """
+    mv, _, d = T.shape
+    p = 2 if d == 2 else 5
+    kn = 3 * p
+    if mv < kn + 1:
+        return None
+    _, nb = tree.query(X, k=kn + 1)
+    nb = nb[:, 1:]
+    rel = T[nb] - T[:, None, :, :]  # (m, kn, s, d)
+    height = np.einsum("iksd,id->iks", rel, N)
+    t = np.einsum("iqd,iksd->iksq", basis, rel)
+    A = _jet_features(t)  # (m, kn, s, p)
+    A = np.moveaxis(A, 2, 1)  # (m, s, kn, p)
+    y = np.moveaxis(height, 2, 1)[..., None]  # (m, s, kn, 1)
+    # Scale columns so pinv's cut-off is relative to the data, not to the units.
+    col = np.sqrt(np.mean(A * A, axis=2, keepdims=True))
+    col = np.where(col > 0, col, 1.0)
+    sol = np.linalg.pinv(A / col, rcond=1e-8) @ y
+    return sol[..., 0] / col[:, :, 0, :]
