@@ -316,10 +316,11 @@ def label_points(
 
     for start in range(0, n, chunk):
         P = points[start:start + chunk]
+        finite = np.isfinite(P).all(axis=1)
+        P = np.where(finite[:, None], P, X[0])  # placeholder rows, labelled −1 below
         dist, nb = tree.query(P, k=k)
         if k == 1:
             dist, nb = dist[:, None], nb[:, None]
-        finite = np.isfinite(P).all(axis=1)
         h = np.einsum("cd,ckd->ck", P, N[nb])[:, :, None] - level[nb]  # (c, k, s)
         if coef is not None:
             t = np.einsum("ckqd,ckd->ckq", basis[nb], P[:, None, :] - X[nb])
