@@ -65,6 +65,12 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
         help="initial guess scheme (default: cluster)",
     )
     p.add_argument(
+        "--refine",
+        type=int,
+        default=3,
+        help="rounds of assignment refit after each product solve (0: the paper's method)",
+    )
+    p.add_argument(
         "--radius-factor",
         type=_positive_float,
         default=2.5,
@@ -163,6 +169,7 @@ def _estimator(args: argparse.Namespace, model: str):
         weight=args.weight,
         solver=args.solver,
         init=args.init,
+        refine=args.refine,
         spacing=args.spacing,
         thickness=thickness,
         n_jobs=args.workers if executor is None else 1,

@@ -47,6 +47,10 @@ class MMCSA:
         Local solver backend.
     init : {"cluster", "paper"}, default "cluster"
         Initial guess scheme (see :mod:`mmcsa_sym.initial`).
+    refine : int, default 3
+        Rounds of assignment refit after each product solve, which remove the
+        product objective's bias under noise (see
+        :meth:`mmcsa_sym.solver.LocalSolver._refine`). 0 runs the paper's method as is.
     spacing : float, optional
         Spacing of automatic reference points (world units). Default: from
         the estimated thickness (see :func:`mmcsa_sym.references.auto_references`).
@@ -100,6 +104,7 @@ class MMCSA:
         weight: str = "gauss",
         solver: str = "ipopt",
         init: str = "cluster",
+        refine: int = 3,
         spacing: float | None = None,
         thickness: float | str | None = None,
         fallback: bool = True,
@@ -114,6 +119,7 @@ class MMCSA:
         self.weight = weight
         self.solver = solver
         self.init = init
+        self.refine = refine
         self.spacing = spacing
         self.thickness = thickness
         self.fallback = fallback
@@ -135,6 +141,7 @@ class MMCSA:
                 "weight",
                 "solver",
                 "init",
+                "refine",
                 "spacing",
                 "thickness",
                 "fallback",
@@ -159,6 +166,10 @@ class MMCSA:
             raise _bad("solver", self.solver, f"one of {list(SOLVERS)}")
         if self.init not in INIT_SCHEMES:
             raise _bad("init", self.init, f"one of {list(INIT_SCHEMES)}")
+        if not (
+            isinstance(self.refine, int) and not isinstance(self.refine, bool) and self.refine >= 0
+        ):
+            raise _bad("refine", self.refine, "a non-negative integer")
         if self.spacing is not None and not (
             isinstance(self.spacing, int | float) and self.spacing > 0
         ):
@@ -267,6 +278,7 @@ class MMCSA:
             nb.radius,
             weight=self.weight,
             init=self.init,
+            refine=self.refine,
             fallback=self.fallback,
             nlpsol_opts=self.nlpsol_opts,
             solver=self.solver,

@@ -177,6 +177,7 @@ def solve_chunk(
     *,
     weight: str = "gauss",
     init: str = "cluster",
+    refine: int = 0,
     fallback: bool = True,
     nlpsol_opts: dict | None = None,
     solver: str = "ipopt",
@@ -190,6 +191,8 @@ def solve_chunk(
     chunk : Chunk
     weight : {"gauss", "inverse-square"}
     init : {"cluster", "paper"}
+    refine : int
+        Rounds of assignment refit after each product solve (0: off).
     fallback : bool
         Run the fallback chain on failure.
     nlpsol_opts : dict, optional
@@ -203,7 +206,7 @@ def solve_chunk(
     if solver != "ipopt":
         raise ValueError(f"solver: unknown solver {solver!r}")
     spec = load_model(spec)
-    local = LocalSolver(spec, nlpsol_opts=nlpsol_opts, init=init)
+    local = LocalSolver(spec, nlpsol_opts=nlpsol_opts, init=init, refine=refine)
     steps = fallback_steps(weight, fallback)
     c = len(chunk.references)
     dim = chunk.references.shape[1]
@@ -267,6 +270,7 @@ def solve_local_models(
     *,
     weight: str = "gauss",
     init: str = "cluster",
+    refine: int = 0,
     fallback: bool = True,
     nlpsol_opts: dict | None = None,
     solver: str = "ipopt",
@@ -304,6 +308,7 @@ def solve_local_models(
     kwargs = {
         "weight": weight,
         "init": init,
+        "refine": refine,
         "fallback": fallback,
         "nlpsol_opts": nlpsol_opts,
         "solver": solver,

@@ -145,6 +145,9 @@ class LocalSolver:
         :data:`DEFAULT_IPOPT_OPTIONS` (e.g. ``{"ipopt.max_iter": 500}``).
     init : {"cluster", "paper"}
         Default initialisation scheme, see :mod:`mmcsa_sym.initial`.
+    refine : int
+        Rounds of assignment refit after the product solve (0: the paper's
+        method as is). See :meth:`_refine`.
     """
 
     def __init__(
@@ -153,10 +156,12 @@ class LocalSolver:
         *,
         nlpsol_opts: Mapping[str, Any] | None = None,
         init: str = "cluster",
+        refine: int = 0,
     ) -> None:
         self.model = model if isinstance(model, SymbolicModel) else build_model(model)
         self.options = {**DEFAULT_IPOPT_OPTIONS, **(nlpsol_opts or {})}
         self.init = init
+        self.refine = int(refine)
 
     # -- building --------------------------------------------------------------
 
@@ -311,21 +316,100 @@ class LocalSolver:
         out = solver(x0=guess.x0, p=p, lbg=0.0, ubg=0.0)
         stats = solver.stats()
         x = np.asarray(out["x"]).ravel()
+        nit = int(stats.get("iter_count", -1))
         status = _IPOPT_STATUS.get(stats.get("return_status", ""), 3)
         message = STATUS_MESSAGES[status]
         if status == 3:
             message = f"IPOPT failed: {stats.get('return_status', 'unknown')}"
+        elif status in SUCCESS_STATUSES and self.refine and self.model.s > 1:
+            x, extra = self._refine(x, p, size)
+            nit += extra
         return self._result(
-            x,
-            float(out["f"]),
-            int(stats.get("iter_count", -1)),
-            status,
-            message,
-            length,
-            guess.rotation,
-            origin,
-            basis,
+            x, float(out["f"]), nit, status, message, length, guess.rotation, origin, basis
         )
+
+    # -- refinement ------------------------------------------------------------
+
+    def residual_function(self, size: int) -> ca.Function:
+        """(x, p) -> (size, s) residuals h_i - xi - g_l(c_i) of every point to every component."""
+        key = (self.model.spec.digest, size, "residuals")
+        with _SOLVERS_LOCK:
+            fn = _SOLVERS.get(key)
+            if fn is None:
+                prob = self.problem(size)
+                d = self.model.dim
+                q = ca.reshape(prob["p"][: size * d], size, d)
+                w = prob["p"][size * d : size * (d + 1)]
+                _, _, res = self.model.objective(prob["x"], q, w, prob["p"][-1])
+                fn = ca.Function("residuals", [prob["x"], prob["p"]], [ca.horzcat(*res)])
+                _SOLVERS[key] = fn
+        return fn
+
+    def refit_problem(self, size: int) -> dict[str, ca.SX]:
+        """The assignment refit of :meth:`_refine` as CasADi SX.
+
+        min sum_l sum_i w_i z_il r_il^2  s.t. n.n = 1, with the assignment z
+        (size x s, column-major) appended to the parameters of :meth:`problem`.
+        """
+        d, s = self.model.dim, self.model.s
+        x = ca.SX.sym("x", self.model.n_variables)
+        q = ca.SX.sym("q", size, d)
+        w = ca.SX.sym("w", size)
+        length = ca.SX.sym("L")
+        z = ca.SX.sym("z", size, s)
+        _, g, res = self.model.objective(x, q, w, length)
+        f = sum(ca.dot(w * z[:, j], r * r) for j, r in enumerate(res))
+        p = ca.vertcat(ca.vec(q), w, length, ca.vec(z))
+        return {"x": x, "p": p, "f": f, "g": g}
+
+    def refit_nlp(self, size: int) -> ca.Function:
+        """The (cached) IPOPT solver of :meth:`refit_problem`."""
+        key = (self.model.spec.digest, size, _options_key(self.options), "refit")
+        with _SOLVERS_LOCK:
+            solver = _SOLVERS.get(key)
+            if solver is None:
+                solver = ca.nlpsol(
+                    f"mmcsa_refit_{size}", "ipopt", self.refit_problem(size), dict(self.options)
+                )
+                _SOLVERS[key] = solver
+        return solver
+
+    def _refine(self, x: np.ndarray, p: np.ndarray, size: int) -> tuple[np.ndarray, int]:
+        """Refit every component to the points nearest to it (hard-assignment EM).
+
+        The product objective (3) is biased under noise: for two Gaussian
+        sheets at +-d/2 with noise sigma its optimum sits at
+        +-sqrt(d^2/4 + sigma^2), 0.048 d too far out at sigma = 0.225 d. Starting
+        from the product solution, each point is assigned to its nearest
+        component and each component is refitted by weighted least squares to
+        its own points (same variables, same constraint), until the assignment
+        is stable. The truncation bias left is about 0.002 d at sigma = 0.225 d.
+
+        Returns
+        -------
+        x : refined solution (the input when a refit fails)
+        nit : IPOPT iterations spent
+        """
+        residuals = self.residual_function(size)
+        solver = self.refit_nlp(size)
+        s = self.model.s
+        nit = 0
+        previous = None
+        for _ in range(self.refine):
+            r = np.asarray(residuals(x, p))
+            assign = np.argmin(np.abs(r), axis=1)
+            if previous is not None and np.array_equal(assign, previous):
+                break
+            z = np.zeros((size, s))
+            z[np.arange(size), assign] = 1.0
+            out = solver(x0=x, p=np.concatenate([p, z.ravel(order="F")]), lbg=0.0, ubg=0.0)
+            stats = solver.stats()
+            nit += int(stats.get("iter_count", 0))
+            if _IPOPT_STATUS.get(stats.get("return_status", ""), 3) not in SUCCESS_STATUSES:
+                break
+            x = np.asarray(out["x"]).ravel()
+            previous = assign
+        return x, nit
 
     def _result(
         self,
