@@ -5,8 +5,9 @@ Curves (plane curves, d = 2, and space curves, d = 3)
     longest path; every point is then projected onto a lightly smoothed copy of that path),
     parameterised by chord length on [0, 1] and fitted with
     :func:`scipy.interpolate.make_splprep` (FITPACK's ``splprep`` before SciPy 1.15). A curve whose
-    ends are no farther apart than 3 times the median spacing of consecutive points is closed and
-    gets a periodic spline.
+    ends are no farther apart than 1.5 times the longest step between consecutive ordered points
+    or the sum of the ends' 3rd-nearest-neighbour distances (and than a fifth of its length) is
+    closed and gets a periodic spline.
 
 Surfaces (d = 3)
     A sheet is a height field h(u, v) over its best-fit (PCA) plane, fitted with FITPACK's smoothing
@@ -16,12 +17,14 @@ Surfaces (d = 3)
 
 Smoothing rule
     With ``smoothing=None`` the FITPACK smoothing factor is s = p·σ̂², p the number of points and
-    σ̂² the mean squared leave-one-out residual of a local polynomial fit (a cubic in the chord
-    parameter over 9 consecutive points for curves; a quadratic height over the 12 nearest
-    neighbours in the plane for surfaces), divided by 1 + leverage so that it estimates the noise
-    variance. Residuals above 25 times their median are clipped first, so a few outliers do not
-    make the spline stiff. Polynomial fits follow smooth sheets to high order, so clean data give
-    σ̂ ≈ 0 and a (near-)interpolating spline. A float ``smoothing`` is used as s directly.
+    σ̂² the mean squared leave-one-out residual of a local polynomial fit, divided by
+    1 + leverage so that it estimates the noise variance: for curves a cubic in the curve
+    parameter over 9 consecutive points; for surfaces a cubic height over the 20 nearest
+    neighbours in the plane (a quadratic over 12 below 40 points). Residuals above 25 times their
+    median are clipped first, so a few outliers do not make the spline stiff. These local fits
+    follow smooth sheets to high order, so clean data give σ̂ ≈ 0 and a (near-)interpolating
+    spline; on a coarsely sampled curved sheet the remaining model error acts as σ̂. A float
+    ``smoothing`` is used as s directly.
 """
 
 from __future__ import annotations
@@ -58,8 +61,8 @@ __all__ = [
 _MAX_TILT_DEG = 80.0
 # Fraction of points allowed to fail a fold test before the sheet is rejected (noise, rim effects).
 _FOLD_FRACTION = 0.01
-# Curves: ends closer than this many median spacings make the curve closed.
-_CLOSE_GAP = 3.0
+# Curves: ends closer than this many times the longest link of the ordered chain meet.
+_CLOSE_GAP = 1.5
 # Upper bound on the knots of a curve; more only costs time on dense sheets.
 _MAX_CURVE_KNOTS = 400
 
@@ -161,7 +164,7 @@ def order_curve_points(
     position : (p,) float
         Arc-length position of ``points[order]`` along the backbone, non-decreasing.
     closed : bool
-        The two ends meet (gap at most 3 median spacings): a closed curve.
+        The two ends meet (see the module docstring): a closed curve.
     """
     points = np.asarray(points, dtype=float)
     p = len(points)
@@ -184,7 +187,14 @@ def order_curve_points(
     ordered = points[order]
     steps = np.linalg.norm(np.diff(ordered, axis=0), axis=1)
     gap = np.linalg.norm(ordered[-1] - ordered[0])
-    closed = bool(p >= 8 and gap <= _CLOSE_GAP * np.median(steps) and steps.sum() > 6.0 * gap)
+    # Cutting a closed curve open removes one of its shortest links, so the end-to-end gap is no
+    # longer than the longest link already in the chain (with random sampling that may be many
+    # median spacings), or, in a noisy band whose backbone ends overlap, than the ends' local
+    # neighbourhood radii. An open curve's gap is its whole span.
+    ends = ordered[[0, -1]]
+    reach = tree.query(ends, k=min(4, p))[0][:, -1].sum()
+    closed = bool(p >= 8 and gap <= _CLOSE_GAP * max(steps.max(), reach)
+                  and steps.sum() > 5.0 * gap)
     return order, pos, closed
 
 
@@ -531,10 +541,18 @@ def _check_height_field(pts: np.ndarray, q: np.ndarray, normal: np.ndarray) -> N
         )
 
 
-def _surface_scatter(q: np.ndarray, k: int = 12) -> float:
-    """Noise variance of heights q[:, 2] over plane coordinates q[:, :2], from local quadratics."""
+def _surface_scatter(q: np.ndarray) -> float:
+    """Noise variance of heights q[:, 2] over plane coordinates q[:, :2], from local polynomials.
+
+    Each height is predicted from its nearest neighbours in the plane (20 with a cubic, or 12 with a
+    quadratic when there are fewer than 40 points), leaving the point itself out.
+    """
     p = len(q)
-    if p < k + 2:
+    if p >= 40:
+        k, cubic = 20, True
+    elif p >= 14:
+        k, cubic = 12, False
+    else:
         return 0.0
     _, nb = cKDTree(q[:, :2]).query(q[:, :2], k=k + 1)
     nb = nb[:, 1:]  # leave the point itself out
@@ -542,8 +560,10 @@ def _surface_scatter(q: np.ndarray, k: int = 12) -> float:
     scale = np.maximum(np.abs(rel).max(axis=(1, 2)), np.finfo(float).tiny)[:, None, None]
     rel = rel / scale
     a, b = rel[..., 0], rel[..., 1]
-    A = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=-1)  # (p, k, 6)
-    G = np.linalg.pinv(A)  # (p, 6, k)
+    cols = [np.ones_like(a), a, b, a * a, a * b, b * b]
+    if cubic:
+        cols += [a**3, a * a * b, a * b * b, b**3]
+    G = np.linalg.pinv(np.stack(cols, axis=-1))  # (p, n_coef, k)
     coef = G @ q[nb, 2][..., None]
     r = q[:, 2] - coef[:, 0, 0]  # the prediction at the point itself is the constant term
     lev = np.einsum("ik,ik->i", G[:, 0, :], G[:, 0, :])

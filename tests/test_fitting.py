@@ -301,3 +301,18 @@ def test_fit_sheets_bad_arguments():
     with pytest.raises(InputError, match="targets"):
         fit_sheets(np.zeros((5, 3)), kind="curve")
     assert issubclass(SheetFitError, InputError)
+
+
+def test_closure_detection_with_random_sampling_and_noise(rng):
+    # Random angles leave gaps many median spacings wide; the ends must still be found to meet.
+    theta = rng.uniform(0, 2 * np.pi, 1000)
+    pts = np.c_[np.cos(theta), np.sin(theta)] * (1 + rng.normal(0, 0.005, 1000))[:, None]
+    curve = fit_curve(pts)
+    assert curve.closed
+    assert _circle_error(curve, 0.0, 1.0) < 4 * 0.005
+    # An arc with an opening of 1.8 rad stays open.
+    theta = rng.uniform(0, 4.5, 1000)
+    pts = np.c_[np.cos(theta), np.sin(theta)] * (1 + rng.normal(0, 0.005, 1000))[:, None]
+    assert not fit_curve(pts).closed
+    assert not fit_curve(pts, closed=False).closed
+    assert fit_curve(pts, closed=True).closed
