@@ -90,10 +90,28 @@ def plot_fit(
         c = points.mean(axis=0)
         _, _, vt = np.linalg.svd(points[:: max(1, len(points) // 5000)] - c, full_matrices=False)
         views = [(vt, c, (0, 1)), (vt, c, (0, 2))]
-    for ax, (basis, centre, axes) in zip(axs, views, strict=True):
-        scatter_sheets(ax, pts, labels, basis=basis, centre=centre, axes=axes)
+    for panel, (ax, (basis, centre, axes)) in enumerate(zip(axs, views, strict=True)):
+        keep_pts = np.ones(len(pts), dtype=bool)
+        keep_t = np.ones(len(targets), dtype=bool)
+        if panel == 1:
+            # A section: only what lies in a slab across the middle of the wall.
+            v_pts = (pts - centre) @ basis[1]
+            v_ref = (np.nanmean(targets, axis=1) - centre) @ basis[1]
+            half = 0.04 * np.ptp(v_pts)
+            spacing = np.nanmedian(np.abs(np.diff(np.sort(v_ref)))) if len(v_ref) > 1 else 0
+            keep_pts = np.abs(v_pts) < half
+            keep_t = np.abs(v_ref) < max(half, 2 * spacing)
+        scatter_sheets(
+            ax,
+            pts[keep_pts],
+            labels[keep_pts],
+            basis=basis,
+            centre=centre,
+            axes=axes,
+            size=2.0 if panel else 1.0,
+        )
         for j in range(s):
-            tj = targets[:, j]
+            tj = targets[keep_t, j]
             tj = tj[np.all(np.isfinite(tj), axis=1)]
             if basis is not None:
                 tj = (tj - centre) @ basis.T
@@ -110,7 +128,7 @@ def plot_fit(
         ax.legend(loc="best", fontsize=8, markerscale=1.5)
     if d == 3:
         axs[0].set_title("plan (two main directions)")
-        axs[1].set_title("section across the wall (normal exaggerated by the aspect)")
+        axs[1].set_title("section: a slab across the middle (normal axis stretched)")
         axs[1].set_aspect("auto")
     n_fail = int(np.count_nonzero(~est.success_))
     fig.suptitle(
