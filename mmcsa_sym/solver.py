@@ -148,6 +148,10 @@ class LocalSolver:
     refine : int
         Rounds of assignment refit after the product solve (0: the paper's
         method as is). See :meth:`_refine`.
+    compiled : bool or None
+        Evaluate the NLP with compiled kernels (:mod:`mmcsa_sym.compiled`).
+        None (default): when a C compiler works; ``MMCSA_SYM_NO_COMPILE=1``
+        disables it.
     """
 
     def __init__(
@@ -157,11 +161,15 @@ class LocalSolver:
         nlpsol_opts: Mapping[str, Any] | None = None,
         init: str = "cluster",
         refine: int = 0,
+        compiled: bool | None = None,
     ) -> None:
+        from mmcsa_sym.compiled import compile_enabled
+
         self.model = model if isinstance(model, SymbolicModel) else build_model(model)
         self.options = {**DEFAULT_IPOPT_OPTIONS, **(nlpsol_opts or {})}
         self.init = init
         self.refine = int(refine)
+        self.compiled = compile_enabled(compiled)
 
     # -- building --------------------------------------------------------------
 
@@ -181,11 +189,19 @@ class LocalSolver:
 
     def nlp(self, size: int) -> ca.Function:
         """The (cached) IPOPT solver for padded size ``size``."""
-        key = (self.model.spec.digest, size, _options_key(self.options))
+        key = (self.model.spec.digest, size, _options_key(self.options), self.compiled)
         with _SOLVERS_LOCK:
             solver = _SOLVERS.get(key)
             if solver is None:
-                solver = ca.nlpsol(f"mmcsa_{size}", "ipopt", self.problem(size), dict(self.options))
+                if self.compiled:
+                    from mmcsa_sym.compiled import compiled_nlpsol
+
+                    # None when no compiler works (warned once): interpreted below.
+                    solver = compiled_nlpsol(self.model, size, self.options)
+                if solver is None:
+                    solver = ca.nlpsol(
+                        f"mmcsa_{size}", "ipopt", self.problem(size), dict(self.options)
+                    )
                 _SOLVERS[key] = solver
         return solver
 
