@@ -63,11 +63,11 @@ __all__ = [
 # stay ≈ d for balanced noisy sheets and so would not grow with the noise.
 WIDTH_QUANTILES = (0.025, 0.975)
 DEFAULT_SCALE_FACTOR = 2.5  # the paper's radius / thickness ratio (Sect. 4)
-DEFAULT_K0 = 16  # neighbours of the smallest scale of the scan
+DEFAULT_K0 = 32  # neighbours of the smallest scale of the scan
 SAMPLE_POINTS = 256  # points per ball used by the thickness fits
 CURVATURE_MIN_POINTS_PER_TERM = 10  # curvature of a quadratic fit needs 10 points per term
-SCAN_STEP = 2.0**0.25  # ratio of consecutive scan radii
-FRAME_LAG = 4  # the local frame is the PCA of a ball SCAN_STEP^FRAME_LAG = 2 times wider
+SCAN_STEP = 2.0 ** (1 / 3)  # ratio of consecutive scan radii
+FRAME_LAG = 3  # the local frame is the PCA of a ball SCAN_STEP^FRAME_LAG = 2 times wider
 FRAME_FACTOR = SCAN_STEP**FRAME_LAG
 SCAN_CHUNK = 256  # centres per block of the scan (bounds memory)
 MAX_RADIUS_FRACTION = 0.25  # largest scanned radius, as a fraction of the bounding-box diagonal
@@ -476,13 +476,17 @@ def _scan(
         del samples[j]
         if j == 0:
             first = fit.width
-        # Stop where the wall bends by more than a radian inside the ball and the bending is
-        # larger than the width (a fold, not the noise of a small fit): beyond it the "width"
-        # is the size of the object (a pipe's diameter), not its wall.
+        # Stop where the wall bends by more than a radian across the frame ball (|κ| 2r > 1) of a
+        # ball clearly wider than the wall (c w < r), by more than the width: a fold, beyond which
+        # the "width" is the size of the object (a pipe's or a helix's diameter), not its wall.
+        # In balls barely wider than the wall (c w >= r) a quadratic bends to reach the few
+        # points of the far sheet near the centre (|κ| r up to 7 seen on flat walls), so they are
+        # not tested; the largest fixed point is never in such a fold-free ball beyond a fold.
         kr = fit.curvature * r
-        bent = (kr > 1) & (0.5 * kr * r > fit.width)
+        consistent = scale_factor * fit.width >= r
+        bent = (FRAME_FACTOR * kr > 1) & (0.5 * kr * r > fit.width) & ~consistent
         admissible &= ~(active & bent)
-        ok = active & ~bent & (scale_factor * fit.width >= r)
+        ok = active & consistent
         best[ok] = fit.width[ok]
     return np.where(np.isnan(best), first, best)
 
@@ -571,7 +575,7 @@ def estimate_thickness(
     tree : cKDTree, optional
         Tree of ``points``, reused if given.
     k0 : int, optional
-        The smallest scale is the distance to the k0-th nearest point (default 16).
+        The smallest scale is the distance to the k0-th nearest point (default 32).
     dim_manifold : {1, 2}, optional
         1 for curves (plane or space), 2 for surfaces; default ``d - 1``.
     prior : float, optional
