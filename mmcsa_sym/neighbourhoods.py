@@ -119,24 +119,28 @@ def _bbox_diagonal(points: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------- helpers
-def _masked_quantile(values: np.ndarray, mask: np.ndarray, q: float) -> np.ndarray:
-    """Row-wise quantile of ``values[i, mask[i]]`` with NumPy's default linear interpolation.
+def _masked_quantile(values: np.ndarray, mask: np.ndarray, *qs: float) -> np.ndarray:
+    """Row-wise quantiles of ``values[i, mask[i]]`` with NumPy's default linear interpolation.
 
-    values, mask : (m, k); returns (m,), NaN for empty rows.
+    values, mask : (m, k); returns (len(qs), m), NaN for empty rows. One sort for all ``qs``.
     """
     v = np.where(mask, values, np.inf)
     v.sort(axis=1)
     cnt = mask.sum(axis=1)
-    pos = q * np.maximum(cnt - 1, 0)
-    lo = np.floor(pos).astype(np.intp)
-    hi = np.minimum(lo + 1, np.maximum(cnt - 1, 0))
     rows = np.arange(len(v))
-    a, b = v[rows, lo], v[rows, hi]
-    frac = pos - lo
-    with np.errstate(invalid="ignore"):
-        out = a + (b - a) * frac
-    out = np.where(frac == 0, a, out)  # avoids inf - inf when lo is the last valid entry
-    return np.where(cnt > 0, out, np.nan)
+    last = np.maximum(cnt - 1, 0)
+    out = np.empty((len(qs), len(v)))
+    for j, q in enumerate(qs):
+        pos = q * last
+        lo = np.floor(pos).astype(np.intp)
+        hi = np.minimum(lo + 1, last)
+        a, b = v[rows, lo], v[rows, hi]
+        frac = pos - lo
+        with np.errstate(invalid="ignore"):
+            val = a + (b - a) * frac
+        val = np.where(frac == 0, a, val)  # avoids inf - inf when lo is the last valid entry
+        out[j] = np.where(cnt > 0, val, np.nan)
+    return out
 
 
 def _k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray:
@@ -325,7 +329,7 @@ def _local_fit(
     # sheet of a wall the ball reaches the other sheet only over a smaller disc, and without the
     # cylinder the extra rim of the near sheet would tilt the fit (bias seen: +20 % width).
     habs = np.linalg.norm(h, axis=2)
-    far = _masked_quantile(habs, valid, 0.99)
+    far = _masked_quantile(habs, valid, 0.99)[0]
     far = np.where(np.isfinite(far), far, 0.0)
     rt = np.sqrt(np.maximum(radii**2 - far**2, 0.0))
     tn = np.linalg.norm(t, axis=2)
@@ -407,9 +411,8 @@ def _graph_fit(
     else:
         _, rvecs = _pca(resid, use)
         e = (resid @ rvecs[:, -1, :, None])[..., 0]
-    width = _masked_quantile(e, use, WIDTH_QUANTILES[1]) - _masked_quantile(
-        e, use, WIDTH_QUANTILES[0]
-    )
+    lo, hi = _masked_quantile(e, use, *WIDTH_QUANTILES)
+    width = hi - lo
     return coef, np.where(np.isfinite(width), width, 0.0)
 
 

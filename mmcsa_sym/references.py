@@ -5,9 +5,10 @@ reached in two steps:
 
 1. **Even spread.** Greedy Poisson-disk sampling at ``spacing``: candidates are one point per
    voxel of edge spacing / 4 (the point nearest to its voxel's mean), taken in a seeded random
-   order; a candidate is kept if no kept one lies within ``spacing``. Every point of the cloud is
-   then within ``spacing`` of a reference point, and no two reference points are closer than
-   ``spacing``. The candidates depend on the set of points, not their order.
+   order; a candidate is kept if no kept one lies within ``spacing``. No two kept points are
+   closer than ``spacing`` and every point of the cloud is within (1 + √d / 4) · spacing of one
+   (its voxel's candidate is within a voxel diagonal). The candidates depend on the set of points,
+   not their order.
 2. **Pull onto the middle.** A few iterations of a local projection along the normal: in the ball
    of radius 2.5 × thickness around X, a local graph (plane or quadratic, the one with the smaller
    residual width, see :mod:`mmcsa_sym.neighbourhoods`) is fitted over the normal cylinder through
@@ -59,8 +60,8 @@ def poisson_disk(points: Any, spacing: float, *, seed: int = 0) -> np.ndarray:
     ----------
     points : (n, d) float
     spacing : float
-        Minimum distance between two chosen points; every point is within ``spacing`` of a
-        chosen one.
+        Minimum distance between two chosen points; every point is within
+        (1 + √d / 4) · ``spacing`` of a chosen one.
     seed : int
         Seed of the visiting order of the candidates.
 
