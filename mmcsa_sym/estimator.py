@@ -63,7 +63,10 @@ class MMCSA:
     n_jobs : int, default 1
         Worker processes for the local solves. Results do not depend on it.
     executor : {"processes", "dask"} or callable, optional
-        Where the local solves run. A callable ``map(fn, args)`` is used as is.
+        Where the local solves run. "dask": a dask ``LocalCluster`` of
+        ``n_jobs`` workers, or the scheduler at dask's configured
+        ``scheduler-address``; :func:`mmcsa_sym.distributed.dask_map` gives
+        other clusters. A callable ``map(fn, args)`` is used as is.
     nlpsol_opts : dict, optional
         Passed through to ``casadi.nlpsol`` (e.g. ``{"ipopt.max_iter": 500}``).
     fit_sheets : bool, default True
@@ -330,7 +333,9 @@ class MMCSA:
             return self.executor
         from mmcsa_sym.distributed import dask_map
 
-        return dask_map()
+        # As --executor dask --workers N: n_jobs workers in the LocalCluster
+        # (or dask's configured scheduler-address, where n_jobs does not apply).
+        return dask_map(n_workers=self.n_jobs)
 
     # -- results ---------------------------------------------------------------
 
