@@ -144,10 +144,15 @@ def _masked_quantile(values: np.ndarray, mask: np.ndarray, *qs: float) -> np.nda
 
 
 def _k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray:
-    """Distance from every centre to its k-th nearest point (inf if fewer points)."""
+    """Distance from every centre to its k-th nearest point (inf if fewer points).
+
+    Widened by a relative 1e-9: a ball of exactly this radius has the k-th point on its
+    boundary, where rounding alone decides whether it is inside, so a translated or scaled
+    copy of the cloud would get other balls (and another thickness).
+    """
     k = min(k, tree.n)
     dist, _ = tree.query(centers, k=[k])
-    return dist[:, 0]
+    return dist[:, 0] * (1 + 1e-9)
 
 
 class _BallSampler:
