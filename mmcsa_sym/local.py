@@ -219,7 +219,8 @@ def solve_chunk(
             w = WEIGHTS[wname](nb, x_ref)
             hint = None if chunk.normals is None else chunk.normals[i]
             res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
-            if res.success or j == len(steps) - 1:
+            # Status 5 ends the chain early (below); its status must be recorded all the same.
+            if res.success or res.status == 5 or j == len(steps) - 1:
                 out.normals[i] = res.normal
                 out.origins[i] = res.origin
                 out.targets[i] = res.targets if res.success else np.nan
