@@ -219,8 +219,8 @@ def solve_chunk(
             w = WEIGHTS[wname](nb, x_ref)
             hint = None if chunk.normals is None else chunk.normals[i]
             res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
-            # Status 5 ends the chain early (below); its status must be recorded all the same.
-            if res.success or res.status == 5 or j == len(steps) - 1:
+            # Statuses 5 and 7 end the chain early (below); they must be recorded all the same.
+            if res.success or res.status in (5, 7) or j == len(steps) - 1:
                 out.normals[i] = res.normal
                 out.origins[i] = res.origin
                 out.targets[i] = res.targets if res.success else np.nan
@@ -233,8 +233,8 @@ def solve_chunk(
                 out.messages[i] = name
                 break
             reasons.append(f"{name}: {res.message}")
-            if res.status == 5:
-                break  # no weighting can add the missing neighbours
+            if res.status in (5, 7):
+                break  # no weighting or start can add neighbours or lift a degeneracy
         if not out.success[i]:
             out.messages[i] = "; ".join(reasons)
         if progress is not None:

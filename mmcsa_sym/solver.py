@@ -52,6 +52,11 @@ _IPOPT_STATUS = {
 #: hint has fitted something other than the wall (e.g. the border of the cloud).
 MAX_NORMAL_TURN = 60.0
 
+#: A surface neighbourhood whose weighted spread across its main direction is below this
+#: fraction of the spread along it lies on a line: every plane through the line fits it, so the
+#: normal is undetermined (status 7). Rounding leaves about 1e-16; a patch of a wall is near 1.
+MIN_SURFACE_SPREAD = 1e-6
+
 #: Targets farther than this from X, in units of the neighbourhood radius, are
 #: not supported by the data: the local model has wandered off.
 MAX_TARGET_DISTANCE = 1.5
@@ -67,6 +72,14 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
 }
 
 _BUCKETS = (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048)
+
+
+def _line_spread(q: np.ndarray, w: np.ndarray) -> float:
+    """Weighted spread of q (k, d) along its second principal direction over its first."""
+    centroid = w @ q / w.sum()
+    dq = q - centroid
+    spread = np.linalg.eigvalsh((dq * w[:, None]).T @ dq)
+    return float(np.sqrt(max(spread[-2], 0.0) / spread[-1])) if spread[-1] > 0 else 0.0
 
 
 def padded_size(k: int) -> int:
@@ -299,6 +312,8 @@ class LocalSolver:
             )
         if not (length > 0) or not np.all(np.isfinite(q)):
             return self._failure(7, origin, basis, "all neighbours coincide with X")
+        if model.dim == 3 and _line_spread(q, w) < MIN_SURFACE_SPREAD:
+            return self._failure(7, origin, basis, "the neighbours are collinear")
         if guess is None:
             guess = initial_guess(
                 model, q, w, scheme=init or self.init, side=side, length=length, normal=normal_hint
