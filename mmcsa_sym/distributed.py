@@ -120,8 +120,8 @@ def _open(scheduler: str | None, n_workers: int | None, threads_per_worker: int)
             threads_per_worker=threads_per_worker,
             # CasADi/IPOPT objects live in their process: no thread sharing.
             processes=True,
-            # A throwaway cluster: no port to collide with a user's dashboard.
-            dashboard_address=None,
+            # Any free port: a fixed one (8787) may be taken by another cluster.
+            dashboard_address=":0",
         )
         try:
             return distributed.Client(cluster, set_as_default=False), cluster
