@@ -48,7 +48,10 @@ __all__ = ["auto_references", "poisson_disk"]
 
 PULL_SAMPLE_POINTS = 2048  # points per ball used by the projection (sampled above that)
 PULL_POINTS = 1024  # the projection ball holds about this many points ...
-PULL_RADIUS_CAP = 4.0  # ... unless that takes more than 4 neighbourhood radii
+PULL_RADIUS_CAP = 4.0  # ... unless that takes more than 4 neighbourhood radii (surfaces)
+# A curve reaches PULL_POINTS only over a long arc, along which a quadratic stops holding (a
+# helix of radius 1 seen over 4 radii bends by a third of a turn), so its ball stays smaller.
+PULL_RADIUS_CAP_CURVE = 1.5
 VOXELS_PER_SPACING = 4  # candidate voxel edge = spacing / 4
 DEFAULT_MAX_REFERENCES = 5000
 
@@ -203,7 +206,8 @@ def auto_references(
     # more than PULL_RADIUS_CAP neighbourhood radii, where a quadratic still holds. The radii are
     # set once: the reference points move by about half a wall thickness.
     r_nb = np.maximum(radius, _k_nearest_distance(tree, refs, k))
-    r = np.clip(_k_nearest_distance(tree, refs, PULL_POINTS), r_nb, PULL_RADIUS_CAP * r_nb)
+    cap = PULL_RADIUS_CAP if dm == 2 else PULL_RADIUS_CAP_CURVE
+    r = np.clip(_k_nearest_distance(tree, refs, PULL_POINTS), r_nb, cap * r_nb)
     r_k0 = _k_nearest_distance(tree, refs, k0)
     for _ in range(n_iter):
         fit = _fit_balls(sampler, refs, r, r_k0, k0)
