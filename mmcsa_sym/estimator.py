@@ -22,7 +22,7 @@ from mmcsa_sym.spec import ModelSpec, load_model
 __all__ = ["MMCSA", "SOLVERS"]
 
 #: Names accepted by ``solver=``.
-SOLVERS = ("ipopt",)
+SOLVERS = ("ipopt", "batch")
 EXECUTORS = ("processes", "dask")
 
 
@@ -295,7 +295,11 @@ class MMCSA:
         t0 = time.perf_counter()
         normals = orient_normals(refs, sol.normals, valid=sol.success)
         targets, _ = order_sheets(sol.targets, normals)
-        labels = label_points(pn, refs, normals, targets)
+        # Curves: the two references that bracket a point decide; the quadratic
+        # correction of the tangent-line heights needs references on both sides
+        # in every tangent direction, which a curve (one direction) lacks.
+        label_opts = {"k": 2, "curvature": False} if spec.kind == "curve" else {}
+        labels = label_points(pn, refs, normals, targets, **label_opts)
         timings["sheets"] = time.perf_counter() - t0
 
         self.spec_ = spec

@@ -18,7 +18,7 @@ reached in two steps:
    Both sheets of a wall enter the cylinder in equal measure, so the fit is their middle.
 
 Default spacing: the neighbourhood radius (2.5 × thickness, never less than the radius holding
-``min_k`` points). Spacing = radius makes consecutive neighbourhoods overlap by half and puts
+``min_k`` points); half of it for curves. Spacing = radius makes consecutive neighbourhoods overlap by half and puts
 every input point inside at least one B_x, so every point can be labelled; on the paper's plane
 test (d = 0.02 over [−0.5, 0.5]², 22.5 % noise) it gives about 100 reference points. A wall very
 thin for its size would get very many; the default spacing is then grown to keep at most
@@ -52,6 +52,7 @@ PULL_RADIUS_CAP = 4.0  # ... unless that takes more than 4 neighbourhood radii (
 # A curve reaches PULL_POINTS only over a long arc, along which a quadratic stops holding (a
 # helix of radius 1 seen over 4 radii bends by a third of a turn), so its ball stays smaller.
 PULL_RADIUS_CAP_CURVE = 1.5
+CURVE_SPACING_FACTOR = 0.5  # default spacing of curve references, in neighbourhood radii
 VOXELS_PER_SPACING = 4  # candidate voxel edge = spacing / 4
 DEFAULT_MAX_REFERENCES = 5000
 
@@ -184,6 +185,11 @@ def auto_references(
         rng = np.random.default_rng(seed)
         probe = pts[rng.choice(len(pts), size=min(len(pts), 256), replace=False)]
         spacing = max(radius, float(np.median(_k_nearest_distance(tree, probe, k))))
+        if dm == 1:
+            # A curve needs few reference points anyway (their count grows as 1/spacing),
+            # and labels between references follow the bending sheets better at half the
+            # spacing: on the paper's sine and B-spline pairs, 98 % instead of 93 %.
+            spacing *= CURVE_SPACING_FACTOR
         if spacing <= 0:
             raise InputError("points: all points coincide, no spacing can be derived")
         chosen = poisson_disk(pts, spacing, seed=seed)
