@@ -168,47 +168,77 @@ def _compiler_id(cmd: list[str]) -> str:
 
 
 @dataclass(frozen=True)
-class _KernelDefs:
+class _Objective:
+    """Per-point kernels of one objective: a weighted sum over the points."""
+
     value: ca.Function  # (x, q, w, L) -> phi
     derivatives: ca.Function  # (x, q, w, L) -> (phi, grad, triu-Hessian nonzeros)
-    rows: np.ndarray  # row of each Hessian nonzero (upper triangle)
+    n_weights: int  # entries of w per point
+    rows: np.ndarray  # row of each Hessian nonzero (upper triangle, column-major order)
     cols: np.ndarray
     sparsity: ca.Sparsity  # of the upper triangle
 
 
+@dataclass(frozen=True)
+class _KernelDefs:
+    objectives: dict[str, _Objective]
+    residuals: ca.Function  # (x, q, L) -> (s,) residuals r_l of one point
+
+    def functions(self) -> list[ca.Function]:
+        out = []
+        for obj in self.objectives.values():
+            out += [obj.value, obj.derivatives]
+        return [*out, self.residuals]
+
+
+#: The objectives with kernels: (3), and the assignment refit of
+#: :meth:`mmcsa_sym.solver.LocalSolver.refit_problem` (one weight per component).
+OBJECTIVES = ("product", "refit")
+
 _DEFS: dict[str, _KernelDefs] = {}
 
 
-def point_kernels(model: SymbolicModel) -> _KernelDefs:
-    """Symbolic per-point kernels of objective (3) (cached per model).
+def _objective(name: str, x, q, w, length, f, n_weights: int) -> _Objective:
+    hess, grad = ca.hessian(f, x)
+    upper = ca.triu(hess)
+    sp = upper.sparsity()
+    rows, cols = (np.asarray(a, dtype=np.int64) for a in sp.get_triplet())
+    value = ca.Function(f"{name}_f", [x, q, w, length], [f])
+    deriv = ca.Function(f"{name}_fgh", [x, q, w, length], [f, grad, ca.vertcat(*upper.nonzeros())])
+    return _Objective(value, deriv, n_weights, rows, cols, sp)
 
-    The value kernel is ``(x (n_var,), q (d,), w, L) -> w prod_l r_l^2``; the
-    derivative kernel adds its gradient (n_var,) and the nonzeros of the
-    upper triangle of its Hessian, column by column.
+
+def point_kernels(model: SymbolicModel) -> _KernelDefs:
+    """Symbolic per-point kernels of a model (cached per model).
+
+    ``product``: ``(x (n_var,), q (d,), w, L) -> w prod_l r_l^2``, objective (3).
+    ``refit``: ``(x, q, w (s,), L) -> sum_l w_l r_l^2``, the assignment refit.
+    Each derivative kernel adds the gradient (n_var,) and the nonzeros of the
+    upper triangle of the Hessian in x, column by column. ``residuals`` is
+    ``(x, q, L) -> (r_1 .. r_s)``.
     """
     key = model.spec.digest
     if key not in _DEFS:
-        nv, d = model.n_variables, model.dim
+        nv, d, s = model.n_variables, model.dim, model.s
         x = ca.SX.sym("x", nv)
         q = ca.SX.sym("q", d)
-        w = ca.SX.sym("w")
         length = ca.SX.sym("L")
-        f, _, _ = model.objective(x, q.T, w, length)
-        hess, grad = ca.hessian(f, x)
-        upper = ca.triu(hess)
-        sp = upper.sparsity()
-        rows, cols = (np.asarray(a, dtype=np.int64) for a in sp.get_triplet())
-        tag = key[:12]
-        value = ca.Function(f"mmcsa_{tag}_f", [x, q, w, length], [f])
-        deriv = ca.Function(
-            f"mmcsa_{tag}_fgh", [x, q, w, length], [f, grad, ca.vertcat(*upper.nonzeros())]
-        )
-        _DEFS[key] = _KernelDefs(value, deriv, rows, cols, sp)
+        w1 = ca.SX.sym("w")
+        ws = ca.SX.sym("w", s)
+        f, _, res = model.objective(x, q.T, w1, length)
+        refit = sum(ws[j] * r * r for j, r in enumerate(res))
+        tag = f"mmcsa_{key[:12]}"
+        objectives = {
+            "product": _objective(f"{tag}_product", x, q, w1, length, f, 1),
+            "refit": _objective(f"{tag}_refit", x, q, ws, length, refit, s),
+        }
+        residuals = ca.Function(f"{tag}_res", [x, q, length], [ca.vertcat(*res)])
+        _DEFS[key] = _KernelDefs(objectives, residuals)
     return _DEFS[key]
 
 
-_DRIVER = r"""
-/* Sums of the per-point kernels over the points of many models (mmcsa_sym). */
+_DRIVER_HEAD = r"""
+/* Sums of per-point kernels over the points of many models (mmcsa_sym). */
 #include <string.h>
 #ifndef casadi_real
 #define casadi_real double
@@ -216,38 +246,44 @@ _DRIVER = r"""
 #ifndef casadi_int
 #define casadi_int long long int
 #endif
-int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int {fgh}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+typedef int (*kernel_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_real*, int);
 #define NV {nv}
 #define D {d}
-#define NH {nh}
-#define NOUT (1 + NV + NH)
+#define S {s}
+#define SZ_ARG {sz_arg}
+#define SZ_RES {sz_res}
+#define SZ_IW {sz_iw}
+#define SZ_W {sz_w}
+#define NOUT_MAX {nout_max}
 
-/* Model j owns points lo[j] <= i < hi[j] of q (row i: D coordinates) and w.
-   out[j] (1 or NOUT values) receives the sum of the kernel over them.
-   Zero-weight points are skipped: they are padding. */
-static int sum_kernel(int full, long long m, const long long* lo, const long long* hi,
-                      const double* x, const double* q, const double* w, const double* L,
-                      double* out) {{
-  const casadi_real* arg[{sz_arg}];
-  casadi_real* res[{sz_res}];
-  casadi_int iw[{sz_iw}];
-  casadi_real work[{sz_w}];
-  casadi_real tmp[NOUT];
-  long long nout = full ? NOUT : 1;
+/* Model j owns points lo[j] <= i < hi[j] of q (row i: D coordinates) and of w
+   (row i: nw weights). out[j] (nout values) receives the sum of the kernel
+   over them, in point order. Points whose weights are all zero are padding. */
+static int sum_kernel(kernel_t kernel, long long nw, long long nh, int full, long long m,
+                      const long long* lo, const long long* hi, const double* x,
+                      const double* q, const double* w, const double* L, double* out) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  casadi_real tmp[NOUT_MAX];
+  long long nout = full ? 1 + NV + nh : 1;
   for (long long j = 0; j < m; ++j) {{
     double* o = out + j * nout;
     memset(o, 0, sizeof(double) * nout);
     arg[0] = x + j * NV;
     arg[3] = L + j;
     for (long long i = lo[j]; i < hi[j]; ++i) {{
-      if (w[i] == 0.0) continue;
+      const double* wi = w + i * nw;
+      int any = 0;
+      for (long long c = 0; c < nw; ++c) any |= (wi[c] != 0.0);
+      if (!any) continue;
       arg[1] = q + i * D;
-      arg[2] = w + i;
+      arg[2] = wi;
       res[0] = tmp;
       res[1] = tmp + 1;
       res[2] = tmp + 1 + NV;
-      int status = full ? {fgh}(arg, res, iw, work, 0) : {f}(arg, res, iw, work, 0);
+      int status = kernel(arg, res, iw, work, 0);
       if (status) return status;
       for (long long c = 0; c < nout; ++c) o[c] += tmp[c];
     }}
@@ -255,31 +291,65 @@ static int sum_kernel(int full, long long m, const long long* lo, const long lon
   return 0;
 }}
 
+int {res}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+
+/* Residuals of every point of every model, rows in model order. */
+int {res}_eval(long long m, const long long* lo, const long long* hi, const double* x,
+               const double* q, const double* L, double* out) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  long long row = 0;
+  for (long long j = 0; j < m; ++j) {{
+    arg[0] = x + j * NV;
+    arg[2] = L + j;
+    for (long long i = lo[j]; i < hi[j]; ++i, ++row) {{
+      arg[1] = q + i * D;
+      res[0] = out + row * S;
+      int status = {res}(arg, res, iw, work, 0);
+      if (status) return status;
+    }}
+  }}
+  return 0;
+}}
+"""
+
+_DRIVER_OBJECTIVE = r"""
+int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {fgh}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+
 int {f}_sum(long long m, const long long* lo, const long long* hi, const double* x,
             const double* q, const double* w, const double* L, double* out) {{
-  return sum_kernel(0, m, lo, hi, x, q, w, L, out);
+  return sum_kernel({f}, {nw}, {nh}, 0, m, lo, hi, x, q, w, L, out);
 }}
 
 int {fgh}_sum(long long m, const long long* lo, const long long* hi, const double* x,
               const double* q, const double* w, const double* L, double* out) {{
-  return sum_kernel(1, m, lo, hi, x, q, w, L, out);
+  return sum_kernel({fgh}, {nw}, {nh}, 1, m, lo, hi, x, q, w, L, out);
 }}
 """
 
 
-def _driver_source(defs: _KernelDefs, nv: int, d: int) -> str:
-    fns = (defs.value, defs.derivatives)
-    return _DRIVER.format(
-        f=defs.value.name(),
-        fgh=defs.derivatives.name(),
+def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
+    fns = defs.functions()
+    nv = model.n_variables
+    text = _DRIVER_HEAD.format(
         nv=nv,
-        d=d,
-        nh=len(defs.rows),
+        d=model.dim,
+        s=model.s,
+        res=defs.residuals.name(),
         sz_arg=max(max(fn.sz_arg() for fn in fns), 4),
         sz_res=max(max(fn.sz_res() for fn in fns), 3),
         sz_iw=max(max(fn.sz_iw() for fn in fns), 1),
         sz_w=max(max(fn.sz_w() for fn in fns), 1),
+        nout_max=max(1 + nv + len(o.rows) for o in defs.objectives.values()),
     )
+    for obj in defs.objectives.values():
+        text += _DRIVER_OBJECTIVE.format(
+            f=obj.value.name(), fgh=obj.derivatives.name(), nw=obj.n_weights, nh=len(obj.rows)
+        )
+    return text
 
 
 # ---------------------------------------------------------------------------
@@ -320,8 +390,7 @@ def _library_key(defs: _KernelDefs, driver: str, compiler: list[str]) -> str:
         ca.__version__,
         _compiler_id(compiler),
         " ".join(COMPILE_FLAGS),
-        defs.value.serialize(),
-        defs.derivatives.serialize(),
+        *(fn.serialize() for fn in defs.functions()),
         driver,
     ):
         h.update(part.encode())
@@ -335,11 +404,11 @@ def _build(defs: _KernelDefs, driver: str, compiler: list[str], target: Path) ->
     build = Path(tempfile.mkdtemp(prefix=".build-", dir=folder))
     try:
         gen = ca.CodeGenerator("kernels.c", {"with_header": False})
-        gen.add(defs.value)
+        for fn in defs.functions():
+            gen.add(fn)
         # CasADi differentiates the value kernel through the NLP oracle when it
         # builds IPOPT's auxiliary functions; its Jacobian makes that possible.
-        gen.add(defs.value.jacobian())
-        gen.add(defs.derivatives)
+        gen.add(defs.objectives["product"].value.jacobian())
         gen.generate(str(build) + os.sep)
         (build / "driver.c").write_text(driver)
         tmp = build / ("lib" + _SUFFIX)
@@ -372,7 +441,7 @@ def kernel_library(
         )
         return None, False
     defs = point_kernels(model)
-    driver = _driver_source(defs, model.n_variables, model.dim)
+    driver = _driver_source(defs, model)
     key = _library_key(defs, driver, compiler)
     folder = cache_dir()
     target = folder / f"{_safe(model.spec.name)}-{key[:24]}{_SUFFIX}"
@@ -401,7 +470,17 @@ def _safe(name: str) -> str:
 # Evaluation
 # ---------------------------------------------------------------------------
 
-_ARGTYPES = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
+_ARGTYPES_SUM = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
+_ARGTYPES_EVAL = [ctypes.c_longlong] + [ctypes.c_void_p] * 6
+
+
+def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Concatenated ``arange(lo[j], hi[j])``."""
+    counts = hi - lo
+    if counts.sum() == 0:
+        return np.zeros(0, dtype=np.int64)
+    starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    return starts + np.arange(counts.sum())
 
 
 class Kernels:
@@ -418,6 +497,7 @@ class Kernels:
     -----
     Model j owns the points ``lo[j] <= i < hi[j]`` of ``q`` and ``w``. Points
     are summed in order, so results do not depend on how models are grouped.
+    The weights ``w`` are (N,) for ``"product"`` and (N, s) for ``"refit"``.
     """
 
     def __init__(self, model: SymbolicModel, library: Path | None = None) -> None:
@@ -425,116 +505,140 @@ class Kernels:
         self.defs = point_kernels(model)
         self.n_variables = model.n_variables
         self.dim = model.dim
-        self.rows, self.cols = self.defs.rows, self.defs.cols
         self.library = library
         self._lib = None
+        self._c: dict[tuple[str, bool], Any] = {}
         if library is not None:
             lib = ctypes.CDLL(str(library))
-            self._sum_f = getattr(lib, self.defs.value.name() + "_sum")
-            self._sum_fgh = getattr(lib, self.defs.derivatives.name() + "_sum")
-            for fn in (self._sum_f, self._sum_fgh):
-                fn.argtypes = _ARGTYPES
-                fn.restype = ctypes.c_int
+            for name, obj in self.defs.objectives.items():
+                for full, fn in ((False, obj.value), (True, obj.derivatives)):
+                    cfn = getattr(lib, fn.name() + "_sum")
+                    cfn.argtypes, cfn.restype = _ARGTYPES_SUM, ctypes.c_int
+                    self._c[name, full] = cfn
+            cfn = getattr(lib, self.defs.residuals.name() + "_eval")
+            cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
+            self._c["residuals", False] = cfn
             self._lib = lib
-        self._maps: dict[tuple[int, int], ca.Function] = {}
+        self._maps: dict[tuple[str, int], ca.Function] = {}
 
     @property
     def compiled(self) -> bool:
+        """Whether the kernels run compiled (else interpreted CasADi)."""
         return self._lib is not None
 
-    @property
-    def n_hessian(self) -> int:
-        """Number of nonzeros of the upper triangle of the Hessian."""
-        return len(self.rows)
+    def structure(self, objective: str = "product") -> tuple[np.ndarray, np.ndarray]:
+        """Rows and columns of the Hessian upper-triangle nonzeros."""
+        obj = self.defs.objectives[objective]
+        return obj.rows, obj.cols
 
-    def value(self, lo, hi, x, q, w, length) -> np.ndarray:
-        """Objective (3) of each model.
+    def value(self, lo, hi, x, q, w, length, objective: str = "product") -> np.ndarray:
+        """The objective of each model.
 
         Parameters
         ----------
         lo, hi : (m,) int
         x : (m, n_var) float
         q : (N, d) float      normalised, rotated coordinates of all points
-        w : (N,) float
+        w : (N,) or (N, s) float
         length : (m,) float
+        objective : {"product", "refit"}
 
         Returns
         -------
         (m,) float
         """
-        return self._sum(False, lo, hi, x, q, w, length)[:, 0]
+        return self._sum(objective, False, lo, hi, x, q, w, length)[:, 0]
 
-    def derivatives(self, lo, hi, x, q, w, length) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Objective, gradient (m, n_var) and Hessian upper-triangle nonzeros (m, n_hessian)."""
-        out = self._sum(True, lo, hi, x, q, w, length)
+    def derivatives(
+        self, lo, hi, x, q, w, length, objective: str = "product"
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Objective (m,), gradient (m, n_var) and Hessian upper-triangle nonzeros (m, nh)."""
+        out = self._sum(objective, True, lo, hi, x, q, w, length)
         nv = self.n_variables
         return out[:, 0], out[:, 1 : 1 + nv], out[:, 1 + nv :]
 
-    def dense_hessian(self, h: np.ndarray) -> np.ndarray:
-        """(m, n_var, n_var) symmetric Hessians from upper-triangle nonzeros (m, n_hessian)."""
-        m = h.shape[0]
+    def dense_hessian(self, h: np.ndarray, objective: str = "product") -> np.ndarray:
+        """(m, n_var, n_var) symmetric Hessians from upper-triangle nonzeros (m, nh)."""
+        rows, cols = self.structure(objective)
         nv = self.n_variables
-        out = np.zeros((m, nv, nv))
-        out[:, self.rows, self.cols] = h
-        out[:, self.cols, self.rows] = h
+        out = np.zeros((h.shape[0], nv, nv))
+        out[:, rows, cols] = h
+        out[:, cols, rows] = h
         return out
 
-    def _sum(self, full, lo, hi, x, q, w, length) -> np.ndarray:
-        lo = np.ascontiguousarray(lo, dtype=np.int64)
-        hi = np.ascontiguousarray(hi, dtype=np.int64)
-        x = np.ascontiguousarray(x, dtype=float)
-        q = np.ascontiguousarray(q, dtype=float)
-        w = np.ascontiguousarray(w, dtype=float)
-        length = np.ascontiguousarray(length, dtype=float)
+    def residuals(self, lo, hi, x, q, length) -> np.ndarray:
+        """Residuals r_l of every point of every model.
+
+        Returns
+        -------
+        (sum(hi - lo), s) float
+            Rows of model 0's points, then model 1's, ...
+        """
+        lo, hi, x, q, length = _contiguous(lo, hi, x, q, length)
+        s = self.model.s
+        idx = _ranges(lo, hi)
+        out = np.empty((len(idx), s))
+        if len(idx) == 0:
+            return out
+        if self._lib is not None:
+            args = (lo, hi, x, q, length, out)
+            status = self._c["residuals", False](len(lo), *(a.ctypes.data for a in args))
+            if status:
+                raise RuntimeError(f"kernel evaluation failed with status {status}")
+            return out
+        owner = np.repeat(np.arange(len(lo)), hi - lo)
+        fn = self._map("residuals", len(idx), self.defs.residuals)
+        return np.asarray(fn(x[owner].T, q[idx].T, length[owner][None, :])).T.copy()
+
+    def _sum(self, objective, full, lo, hi, x, q, w, length) -> np.ndarray:
+        lo, hi, x, q, w, length = _contiguous(lo, hi, x, q, w, length)
+        obj = self.defs.objectives[objective]
         m = len(lo)
-        nout = 1 + self.n_variables + self.n_hessian if full else 1
+        nout = 1 + self.n_variables + len(obj.rows) if full else 1
         if m == 0:
             return np.zeros((0, nout))
         if self._lib is None:
-            return self._sum_interpreted(full, lo, hi, x, q, w, length, nout)
+            return self._sum_interpreted(obj, full, lo, hi, x, q, w, length, nout)
         out = np.empty((m, nout))
-        fn = self._sum_fgh if full else self._sum_f
-        status = fn(
-            m,
-            lo.ctypes.data,
-            hi.ctypes.data,
-            x.ctypes.data,
-            q.ctypes.data,
-            w.ctypes.data,
-            length.ctypes.data,
-            out.ctypes.data,
-        )
+        args = (lo, hi, x, q, w, length, out)
+        status = self._c[objective, full](m, *(a.ctypes.data for a in args))
         if status:
             raise RuntimeError(f"kernel evaluation failed with status {status}")
         return out
 
-    def _sum_interpreted(self, full, lo, hi, x, q, w, length, nout) -> np.ndarray:
+    def _sum_interpreted(self, obj, full, lo, hi, x, q, w, length, nout) -> np.ndarray:
         out = np.zeros((len(lo), nout))
-        counts = hi - lo
-        idx = np.concatenate([np.arange(a, b) for a, b in zip(lo, hi, strict=True)])
-        owner = np.repeat(np.arange(len(lo)), counts)
-        keep = w[idx] != 0.0  # as the C loop: zero-weight points are padding
+        idx = _ranges(lo, hi)
+        owner = np.repeat(np.arange(len(lo)), hi - lo)
+        w = w.reshape(len(w), obj.n_weights)
+        keep = np.any(w[idx] != 0.0, axis=1)  # as the C loop: zero weights are padding
         idx, owner = idx[keep], owner[keep]
-        if len(idx) == 0:
-            return out
-        fn = self.defs.derivatives if full else self.defs.value
-        block = 4096  # bounds the temporaries (n_hessian x block doubles)
+        fn = obj.derivatives if full else obj.value
+        block = 4096  # bounds the temporaries (nh x block doubles)
         for s in range(0, len(idx), block):
             i, j = idx[s : s + block], owner[s : s + block]
             n = len(i)
-            mapped = self._map(full, n, fn)
-            res = mapped(x[j].T, q[i].T, w[i][None, :], length[j][None, :])
+            mapped = self._map(fn.name(), n, fn)
+            res = mapped(x[j].T, q[i].T, w[i].T, length[j][None, :])
             res = res if isinstance(res, tuple | list) else [res]
             vals = np.vstack([np.asarray(r).reshape(-1, n) for r in res])
             # Unbuffered, in point order: the same sequential sums as the C loop.
             np.add.at(out, j, vals.T)
         return out
 
-    def _map(self, full: bool, n: int, fn: ca.Function) -> ca.Function:
-        key = (int(full), n)
+    def _map(self, name: str, n: int, fn: ca.Function) -> ca.Function:
+        key = (name, n)
         if key not in self._maps:
+            if len(self._maps) > 64:
+                self._maps.clear()
             self._maps[key] = fn.map(n)
         return self._maps[key]
+
+
+def _contiguous(*arrays):
+    return tuple(
+        np.ascontiguousarray(a, dtype=np.int64 if i < 2 else float) for i, a in enumerate(arrays)
+    )
 
 
 _KERNELS: dict[tuple[str, bool], Kernels] = {}
@@ -585,9 +689,9 @@ def compiled_nlpsol(
     library, _ = kernel_library(model)
     if library is None:
         return None
-    defs = point_kernels(model)
-    value = ca.external(defs.value.name(), str(library))
-    deriv = ca.external(defs.derivatives.name(), str(library))
+    obj = point_kernels(model).objectives["product"]
+    value = ca.external(obj.value.name(), str(library))
+    deriv = ca.external(obj.derivatives.name(), str(library))
     nv, d = model.n_variables, model.dim
     x = ca.MX.sym("x", nv)
     p = ca.MX.sym("p", size * d + size + 1)
@@ -606,7 +710,7 @@ def compiled_nlpsol(
     constraint = ca.DM(nv, nv)
     for i in range(d):
         constraint[i, i] = 2.0  # Hessian of n.n - 1
-    hess = lam_f * ca.MX(defs.sparsity, ca.sum2(hk)) + lam_g * ca.MX(constraint)
+    hess = lam_f * ca.MX(obj.sparsity, ca.sum2(hk)) + lam_g * ca.MX(constraint)
     hess_lag = ca.Function(
         "nlp_hess_l",
         [x, p, lam_f, lam_g],
