@@ -71,6 +71,10 @@ FRAME_LAG = 3  # the local frame is the PCA of a ball SCAN_STEP^FRAME_LAG = 2 ti
 FRAME_FACTOR = SCAN_STEP**FRAME_LAG
 SCAN_CHUNK = 256  # centres per block of the scan (bounds memory)
 MAX_RADIUS_FRACTION = 0.25  # largest scanned radius, as a fraction of the bounding-box diagonal
+# Smallest scanned radius, as a fraction of the largest: k0 duplicated points put the k0-th
+# neighbour at distance 0, from where a geometric scan never starts. 1e-6 is 60 scan steps, and
+# far below the k0-th neighbour distance of any cloud short of 1e11 points.
+MIN_RADIUS_FRACTION = 1e-6
 GLOBAL_CENTERS = 128  # centres of the global (median) thickness estimate
 RHO_MAX_POINTS = 2000  # above this many points, rho of (4) is computed on a stride subsample
 INVERSE_SQUARE_EPS = 0.1  # floor distance of 1/|P-X|^2, relative to rho
@@ -624,6 +628,7 @@ def estimate_thickness(
     if not (np.isfinite(r_hi) and r_hi > 0):
         # All points coincide: no thickness at any scale.
         return np.zeros(m)
+    r_k0 = np.maximum(r_k0, MIN_RADIUS_FRACTION * r_hi)
 
     if prior is not None:
         prior = float(prior)
