@@ -74,12 +74,11 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
 _BUCKETS = (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048)
 
 
-def _line_spread(q: np.ndarray, w: np.ndarray) -> float:
-    """Weighted spread of q (k, d) along its second principal direction over its first."""
+def _spreads(q: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted standard deviations (d,) of q (k, d) along its principal directions, descending."""
     centroid = w @ q / w.sum()
     dq = q - centroid
-    spread = np.linalg.eigvalsh((dq * w[:, None]).T @ dq)
-    return float(np.sqrt(max(spread[-2], 0.0) / spread[-1])) if spread[-1] > 0 else 0.0
+    return np.sqrt(np.maximum(np.linalg.eigvalsh((dq * w[:, None]).T @ dq)[::-1], 0.0))
 
 
 def padded_size(k: int) -> int:
@@ -312,8 +311,11 @@ class LocalSolver:
             )
         if not (length > 0) or not np.all(np.isfinite(q)):
             return self._failure(7, origin, basis, "all neighbours coincide with X")
-        if model.dim == 3 and _line_spread(q, w) < MIN_SURFACE_SPREAD:
-            return self._failure(7, origin, basis, "the neighbours are collinear")
+        spread = _spreads(q, w)
+        if not spread[0] > 0:
+            return self._failure(7, origin, basis, "the weighted neighbours coincide")
+        if model.dim == 3 and spread[1] < MIN_SURFACE_SPREAD * spread[0]:
+            return self._failure(7, origin, basis, "the weighted neighbours are collinear")
         if guess is None:
             guess = initial_guess(
                 model, q, w, scheme=init or self.init, side=side, length=length, normal=normal_hint
