@@ -196,14 +196,17 @@ def solve_chunk(
     fallback : bool
         Run the fallback chain on failure.
     nlpsol_opts : dict, optional
-    solver : {"ipopt"}
+    solver : {"ipopt", "batch"}
+        "batch" solves the first step of the chain for the whole chunk with the
+        batched Newton method (:mod:`mmcsa_sym.batch`); IPOPT solves the
+        reference points it hands back and the rest of the chain.
     progress : callable, optional
         Called with 1 after each reference point.
     """
     from mmcsa_sym.neighbourhoods import WEIGHTS
     from mmcsa_sym.solver import LocalSolver
 
-    if solver != "ipopt":
+    if solver not in ("ipopt", "batch"):
         raise ValueError(f"solver: unknown solver {solver!r}")
     spec = load_model(spec)
     local = LocalSolver(spec, nlpsol_opts=nlpsol_opts, init=init, refine=refine)
@@ -211,14 +214,28 @@ def solve_chunk(
     c = len(chunk.references)
     dim = chunk.references.shape[1]
     out = _empty(c, spec.s, dim, [name for name, _, _ in steps])
+    batched = [None] * c
+    if solver == "batch":
+        from mmcsa_sym import batch
+
+        _, wname, side = steps[0]
+        nbs = [chunk.points[ix] for ix in chunk.index]
+        batched = batch.solve_batch(
+            local, chunk.references, nbs,
+            [WEIGHTS[wname](nb, x) for nb, x in zip(nbs, chunk.references, strict=True)],
+            scales=chunk.scale, side=side, normal_hints=chunk.normals,
+        )  # fmt: skip
     for i in range(c):
         x_ref = chunk.references[i]
         nb = chunk.points[chunk.index[i]]
         reasons = []
         for j, (name, wname, side) in enumerate(steps):
-            w = WEIGHTS[wname](nb, x_ref)
-            hint = None if chunk.normals is None else chunk.normals[i]
-            res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
+            if j == 0 and batched[i] is not None:
+                res = batched[i]
+            else:
+                w = WEIGHTS[wname](nb, x_ref)
+                hint = None if chunk.normals is None else chunk.normals[i]
+                res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
             # Status 5 ends the chain early (below); it must be recorded all the same.
             if res.success or res.status == 5 or j == len(steps) - 1:
                 out.normals[i] = res.normal
