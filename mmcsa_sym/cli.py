@@ -197,6 +197,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     spec = load_model(args.model)
     pf = load_points(args.input, drop_invalid=args.drop_invalid)
     refs = read_points(args.references) if args.references else None
+    _check_dims(spec, pf.points, args.input, refs, args.references)
     _check_out(args.out, args.overwrite)
     est = _estimator(args, spec).fit(pf.points, references=refs)
     extra = {
@@ -220,6 +221,20 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     if not args.quiet:
         _report(est, Path(args.out), files)
     return 0
+
+
+def _check_dims(spec, points, path: str, refs, refs_path: str | None) -> None:
+    # The estimator only knows the arrays; name the files at fault here.
+    dim = points.shape[1]
+    if dim not in spec.point_dims:
+        want = " or ".join(f"{d}-D" for d in spec.point_dims)
+        raise InputError(f"{path}: model '{spec.name}' expects {want} points, got {dim}-D")
+    if not (points.max(axis=0) > points.min(axis=0)).any():
+        raise InputError(f"{path}: all points coincide")
+    if refs is not None and refs.shape[1] != dim:
+        raise InputError(
+            f"{refs_path}: expected {dim}-D reference points like {path}, got {refs.shape[1]}-D"
+        )
 
 
 def _check_out(out: str, overwrite: bool) -> None:
