@@ -13,8 +13,8 @@ B(c, r) across the local manifold (a surface, or a plane or space curve):
 1. a PCA of the ball gives the tangent space (``dim_manifold`` directions) and the normal space;
 2. the points inside a cylinder around the normal line through c are kept, so that both sheets of
    a wall enter in equal measure even when c lies on one of them;
-3. a quadratic graph h = q(t) is fitted by least squares and subtracted, so that the bending of a
-   curved wall does not count as thickness;
+3. a graph h = q(t) (constant or quadratic) is fitted by least squares and subtracted, so that
+   the bending of a curved wall does not count as thickness;
 4. w is the 2.5 %–97.5 % quantile range of the residuals along the normal (for space curves, along
    the direction of largest residual spread in the normal plane).
 
@@ -23,8 +23,14 @@ The scale is chosen by consistency: the thickness T is a width measured in a bal
 stable fixed point of r = scale_factor · w(r). Scanning from small to large scales and taking the
 largest fixed point matters: a ball smaller than the offset of two clean sheets sees only one of
 them and its width is 0, so a fixed-point iteration started from a small k-NN radius would stop
-there. The scan stops where the wall bends more than a radian inside the ball (|κ| r > 1), so a
-folded shape (a pipe, a closed shell) does not report its diameter.
+there. Beyond the consistent scales (c · w(r) < r) the scan stops where the wall bends by more
+than a radian across the frame ball (|κ| · 2r > 1) and by more than its width, so a folded shape
+(a pipe, a helix) does not report its diameter.
+
+Two more details keep w(r) honest: the PCA frame of scale r is taken from the ball of radius 2r
+(a ball hardly wider than the wall is as thick as it is wide, and its PCA may swap normal and
+tangent), and the residual width is the smaller of those of a constant and of a quadratic graph
+(on a flat wall a quadratic through a few hundred points of two sheets overfits them).
 
 Large balls are sampled, not enumerated: the widths only need a few hundred points, so a ball
 holding many points is read from a nested uniform random subsample of the cloud (a "pyramid" of
@@ -147,6 +153,15 @@ def _masked_quantile(values: np.ndarray, mask: np.ndarray, *qs: float) -> np.nda
     return out
 
 
+def _search_bound(radius: float | np.ndarray) -> np.ndarray:
+    """A search radius just above ``radius`` (the exact ball is cut afterwards).
+
+    Never below 1e-150: cKDTree compares squared distances, and a bound of 1e-300 squares to 0,
+    which finds nothing even at distance 0.
+    """
+    return np.maximum(np.asarray(radius, dtype=float) * (1 + 1e-9), 1e-150)
+
+
 def _k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray:
     """Distance from every centre to its k-th nearest point (inf if fewer points).
 
@@ -208,7 +223,7 @@ class _BallSampler:
         n_sample = self.n_sample if n_sample is None else n_sample
         cap = min(2 * n_sample, self.n)
         n_levels = 1
-        while -(-self.n // 2**n_levels) >= cap:
+        while -(-self.n // 2**n_levels) >= max(cap, 2):
             n_levels += 1
         m = len(centers)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -837,7 +852,12 @@ def find_neighbourhoods(
     if m:
         radius = np.maximum(radius, _k_nearest_distance(tree, refs, min(min_k, n)))
 
-    counts = np.asarray(tree.query_ball_point(refs, radius, return_length=True), dtype=np.intp)
+    # Counts on slightly larger balls (a ball of radius 0 finds nothing in cKDTree); the exact
+    # ball |P - X| <= r is cut from the query below.
+    counts = np.asarray(
+        tree.query_ball_point(refs, _search_bound(radius), return_length=True),
+        dtype=np.intp,
+    ).reshape(m)
     kmax = int(counts.max(initial=0))
     width = kmax if max_k is None else min(kmax, max_k)
     index = np.full((m, width), -1, dtype=np.intp)
@@ -854,7 +874,7 @@ def find_neighbourhoods(
         k_chunk = int(counts[rows].max())
         if k_chunk == 0:
             continue
-        bound = float(radius[rows].max()) * (1 + 1e-9) + 1e-300
+        bound = float(_search_bound(radius[rows].max()))
         _, idx = tree.query(refs[rows], k=[*range(1, k_chunk + 1)], distance_upper_bound=bound)
         # Exact distances and a deterministic (distance, index) order; the ball is |P - X| <= r.
         safe = np.minimum(idx, n - 1)
@@ -879,6 +899,7 @@ def find_neighbourhoods(
         else:
             index[rows, :k_chunk] = idx_sorted
         counts[rows] = cnt
+    index = index[:, : int(counts.max(initial=0))]
     return Neighbourhoods(index=index, count=counts, radius=radius, thickness=thick)
 
 

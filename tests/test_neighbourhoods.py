@@ -373,3 +373,12 @@ def test_neighbourhood_weights_are_padded_rows_of_the_weights(rng, kind):
         )
     with pytest.raises(InputError, match="weight"):
         neighbourhood_weights(pts, refs, nb, "cauchy")
+
+
+def test_coincident_points_form_one_ball_of_radius_zero():
+    pts = np.ones((50, 3))
+    assert global_thickness(pts) == 0.0
+    nb = find_neighbourhoods(pts, np.ones((2, 3)))
+    np.testing.assert_array_equal(nb.radius, 0.0)
+    np.testing.assert_array_equal(nb.count, 50)
+    assert np.array_equal(nb.neighbours(0), np.arange(50))
