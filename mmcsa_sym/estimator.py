@@ -108,6 +108,7 @@ class MMCSA:
         solver: str = "ipopt",
         init: str = "cluster",
         refine: int = 3,
+        max_neighbours: int | None = 1024,
         spacing: float | None = None,
         thickness: float | str | None = None,
         fallback: bool = True,
@@ -123,6 +124,7 @@ class MMCSA:
         self.solver = solver
         self.init = init
         self.refine = refine
+        self.max_neighbours = max_neighbours
         self.spacing = spacing
         self.thickness = thickness
         self.fallback = fallback
@@ -145,6 +147,7 @@ class MMCSA:
                 "solver",
                 "init",
                 "refine",
+                "max_neighbours",
                 "spacing",
                 "thickness",
                 "fallback",
@@ -177,6 +180,10 @@ class MMCSA:
             isinstance(self.spacing, int | float) and self.spacing > 0
         ):
             raise _bad("spacing", self.spacing, "a positive number or None")
+        if self.max_neighbours is not None and not (
+            isinstance(self.max_neighbours, int) and self.max_neighbours >= 16
+        ):
+            raise _bad("max_neighbours", self.max_neighbours, "an integer >= 16 or None")
         if not (isinstance(self.n_jobs, int) and self.n_jobs >= 1):
             raise _bad("n_jobs", self.n_jobs, "a positive integer")
         if (
@@ -263,6 +270,7 @@ class MMCSA:
             tree=tree,
             dim_manifold=dim_manifold,
             min_k=max(3 * model_vars, 16),
+            max_k=self.max_neighbours,
         )
         index = [nb.neighbours(i) for i in range(len(nb))]
         hints = None
