@@ -13,10 +13,11 @@ iterate returns to the sphere by normalising n (a retraction). Per-point
 kernels with their exact Hessians (:mod:`mmcsa_sym.compiled`) are summed for
 all models by one C call; the small dense linear algebra is batched numpy.
 
-Globalisation: eigenvalues of the reduced Hessian below a floor are replaced
-by their absolute value (at least the floor), so every step is a descent
-direction, and an Armijo backtracking line search on f along the retraction
-accepts it. Convergence is IPOPT's test at ``tol`` 1e-12: the scaled dual
+Globalisation: where the reduced Hessian is not positive definite it is
+shifted by delta I, with delta chosen from IPOPT's own trial sequence for its
+inertia correction (so that both methods take the same steps), which makes
+every step a descent direction; an Armijo backtracking line search on f along
+the retraction accepts it. Convergence is IPOPT's test at ``tol`` 1e-12: the scaled dual
 infeasibility max|grad f + lambda grad c| / s_d and the constraint violation
 |c| are both below tol. A converged point must also be a strict local minimum
 (positive definite reduced Hessian).
@@ -51,7 +52,7 @@ _ARMIJO = 1e-4
 _MAX_BACKTRACKS = 40
 #: Largest change of the normal in one step (radians, tangent length).
 _MAX_TURN = 0.5
-#: Eigenvalues of the reduced Hessian are kept above this fraction of the largest.
+#: The reduced Hessian counts as positive definite above this fraction of its largest eigenvalue.
 _EIG_FLOOR = 1e-12
 _EPS = np.finfo(float).eps
 #: Steps shorter than this (relative to 1 + |x|) end the iterations past the KKT test.
@@ -180,18 +181,16 @@ def newton_sphere(
         error[active] = np.where(finite, err, np.inf)
         # Status at the current point; revised after every accepted step.
         converged[active] = kkt & (evals[:, 0] > floor)
-        if _MODE == "abs":
-            denom = np.maximum(np.abs(evals), floor[:, None])
-        else:
-            shift = _inertia_shift(evals[:, 0], floor, delta_last[active])
-            delta_last[active] = shift
-            denom = evals + shift[:, None]
-        coef = np.einsum("mab,ma->mb", evecs, grad_r) / denom
+        # Newton step in the tangent space, shifted where the reduced Hessian is
+        # not positive definite (then it is a descent direction).
+        shift = _inertia_shift(evals[:, 0], floor, delta_last[active])
+        delta_last[active] = np.where(shift > 0, shift, delta_last[active])  # as IPOPT
+        coef = np.einsum("mab,ma->mb", evecs, grad_r) / (evals + shift[:, None])
         step = -np.einsum("mia,ma->mi", basis, np.einsum("mab,mb->ma", evecs, coef))
         turn = np.linalg.norm(step[:, :d], axis=1)
         step *= np.minimum(1.0, _MAX_TURN / np.maximum(turn, 1e-300))[:, None]
-        # Past the KKT test, steps go on while they still move x: both this and
-        # IPOPT then sit at the same point to far better than tol.
+        # Past the KKT test, steps go on while they still move x: in flat
+        # directions tol alone leaves x far less accurate than the test suggests.
         small = np.max(np.abs(step), axis=1) <= _STEP_TOL * (1.0 + np.max(np.abs(xa), axis=1))
         go = finite & ~(kkt & small) & (it < max_iter)
         if not np.any(go):
@@ -207,9 +206,6 @@ def newton_sphere(
         # A failed line search ends a model: converged if it passed the test here.
         active = ids[ok]
     return NewtonResult(x=x, fun=fun, nit=nit, converged=converged, error=error)
-
-
-_MODE = "shift"
 
 
 def _inertia_shift(lowest: np.ndarray, floor: np.ndarray, last: np.ndarray) -> np.ndarray:
