@@ -358,8 +358,7 @@ def _local_fit(
     rt = np.sqrt(np.maximum(radii**2 - far**2, 0.0))
     tn = np.linalg.norm(t, axis=2)
     use = valid & (tn <= rt[:, None])
-    # A ball no wider than it is thick has an empty cylinder: measure it whole, without the
-    # quadratic (see the fallback below).
+    # A ball no wider than it is thick has an empty cylinder: measure the whole ball.
     empty = use.sum(axis=1) == 0
     use[empty] = valid[empty]
     rt = np.where(rt > 0, rt, radii)
@@ -372,7 +371,6 @@ def _local_fit(
     ts = t / rt[:, None, None]
     design = _quadratic_design(ts)
     count = use.sum(axis=1)
-    n_lin = 1 + dim_manifold
     coef_lin, width_lin = _graph_fit(design[..., :1], h, use)
     coef_quad, width_quad = _graph_fit(design, h, use)
     n_terms = design.shape[2]
@@ -387,7 +385,7 @@ def _local_fit(
     # enough points, since a quadratic through a few points of two sheets bends at random.
     p = dim_manifold
     hess = np.zeros((m, codim, p, p))
-    col = n_lin
+    col = 1 + p  # the quadratic terms follow the constant and the p linear ones
     for j in range(p):
         for l in range(j, p):
             c = coef_quad[:, col, :] / rt[:, None] ** 2

@@ -18,11 +18,11 @@ reached in two steps:
    Both sheets of a wall enter the cylinder in equal measure, so the fit is their middle.
 
 Default spacing: the neighbourhood radius (2.5 × thickness, never less than the radius holding
-``min_k`` points); half of it for curves. Spacing = radius makes consecutive neighbourhoods overlap by half and puts
-every input point inside at least one B_x, so every point can be labelled; on the paper's plane
-test (d = 0.02 over [−0.5, 0.5]², 22.5 % noise) it gives about 100 reference points. A wall very
-thin for its size would get very many; the default spacing is then grown to keep at most
-``max_references`` (5000) of them.
+``min_k`` points); half of it for curves. Spacing = radius makes consecutive neighbourhoods overlap
+by half and puts every input point inside at least one B_x, so every point can be labelled; on the
+paper's plane test (d = 0.02 over [−0.5, 0.5]², 22.5 % noise) it gives about 100 reference points.
+A wall very thin for its size would get very many; the default spacing is then grown to keep at
+most ``max_references`` (5000) of them.
 """
 
 from __future__ import annotations

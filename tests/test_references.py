@@ -153,8 +153,9 @@ def test_default_spacing_is_even_and_follows_the_thickness(rng):
 
 def test_max_references_caps_the_default_spacing(rng):
     pts = plane_pair(rng, 20000, 0.01, 0.0)
-    free = auto_references(pts, n_iter=0, max_references=None)
-    capped = auto_references(pts, n_iter=0, max_references=100)
+    t = global_thickness(pts)
+    free = auto_references(pts, n_iter=0, thickness=t, max_references=None)
+    capped = auto_references(pts, n_iter=0, thickness=t, max_references=100)
     assert len(free) > 200
     assert 50 <= len(capped) <= 100
     # An explicit spacing is used as given.
