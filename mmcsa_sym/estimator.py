@@ -232,7 +232,11 @@ class MMCSA:
         scale = float(np.sqrt(np.mean(np.sum((pts - center) ** 2, axis=1))))
         if not scale > 0:
             raise InputError("points: all points coincide")
-        pn = (pts - center) / scale
+        # Canonical (lexicographic) point order: every stage then sees the same
+        # array whatever order the points came in, so sampling inside the stages
+        # (thickness probes, ball subsamples) cannot depend on it.
+        order = np.lexsort(pts.T[::-1])
+        pn = (pts[order] - center) / scale
         dim_manifold = spec.local_dim - 1
         tree = cKDTree(pn)
 
@@ -320,7 +324,8 @@ class MMCSA:
         self.messages_ = sol.messages
         self.fallback_steps_ = sol.steps
         self.step_ = sol.step
-        self.labels_ = labels
+        self.labels_ = np.empty_like(labels)
+        self.labels_[order] = labels
         self.thickness_ = nb.thickness * scale
         self.radius_ = nb.radius * scale
         self.n_neighbours_ = nb.count
