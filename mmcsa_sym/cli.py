@@ -345,6 +345,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader of our output went away (e.g. `| head`): not an error of ours.
+        sys.stdout = open(os.devnull, "w")  # silences the flush at exit
+        return 0
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; no partial output was written", file=sys.stderr)
         return 130

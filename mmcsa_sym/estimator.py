@@ -213,7 +213,7 @@ class MMCSA:
         """
         from mmcsa_sym.io import validate_points
         from mmcsa_sym.local import solve_local_models
-        from mmcsa_sym.neighbourhoods import find_neighbourhoods, local_frames
+        from mmcsa_sym.neighbourhoods import find_neighbourhoods, global_thickness, local_frames
         from mmcsa_sym.references import auto_references
         from mmcsa_sym.sheets import label_points, order_sheets, orient_normals
         from mmcsa_sym.symbolic import build_model
@@ -246,6 +246,11 @@ class MMCSA:
             if not thickness > 0:
                 raise _bad("thickness", thickness, "a positive number, 'global', 'local' or None")
             thickness = float(thickness) / scale
+        elif thickness is None or thickness == "global":
+            # Once, for both the reference points and the neighbourhoods.
+            thickness = global_thickness(pn, tree=tree, dim_manifold=dim_manifold)
+        elif thickness != "local":
+            raise _bad("thickness", thickness, "a positive number, 'global', 'local' or None")
         if references is None:
             spacing = None if self.spacing is None else self.spacing / scale
             refs = auto_references(
