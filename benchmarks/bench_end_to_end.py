@@ -1,0 +1,72 @@
+"""End to end: `mmcsa-sym fit` on generated two-sheet clouds of 0.25, 0.5 and 1 million points.
+
+Run:  python benchmarks/bench_end_to_end.py [--sizes 250000,500000,1000000] [--workers 1]
+
+Each size is the noisy plane pair of the paper (d = 0.02, noise 22.5 % of d, (x, y) in
+[-0.5, 0.5]^2), written to a .npy file and fitted by the command line in a fresh process
+with automatic reference points; the peak resident memory of that process is read from
+getrusage. Prints seconds per stage (from summary.json), the total, the peak memory and
+the time ratio between consecutive sizes (linear cost: doubling n costs <= 2.2x).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmcsa_sym.datasets import plane_pair
+from mmcsa_sym.metrics import label_accuracy, target_error
+
+
+def run(n_points: int, workers: int, tmp: Path) -> dict:
+    data = plane_pair(n=n_points // 2, noise_fraction=0.225, seed=0)
+    src = tmp / f"cloud-{n_points}.npy"
+    np.save(src, data.points)
+    out = tmp / f"out-{n_points}"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "mmcsa_sym.cli", "fit", str(src), "--model", "two-planes",
+                    "--out", str(out), "--quiet", "--no-preview", "--workers", str(workers)],
+                   check=True)
+    wall = time.perf_counter() - t0
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB, max over children
+    summary = json.loads((out / "summary.json").read_text())
+    targets = np.loadtxt(out / "targets.csv", delimiter=",", skiprows=1)
+    m = summary["counts"]["references"]
+    t = targets[:, 2:5].reshape(m, 2, 3)
+    labels = np.loadtxt(out / "labels.csv", delimiter=",", skiprows=1, dtype=int)[:, 1]
+    return {"n": n_points, "wall": wall, "peak_gib": max(peak, before) / 2**20,
+            "stages": summary["run"]["timings"], "references": m,
+            "err_over_d": target_error(t, data) / data.offset,
+            "labels": label_accuracy(labels, data.side)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="250000,500000,1000000")
+    ap.add_argument("--workers", type=int, default=1)
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            rows.append(run(n, args.workers, Path(tmp)))
+            r = rows[-1]
+            stages = "  ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
+            print(f"n={n:>8d}  wall {r['wall']:.1f} s  peak {r['peak_gib']:.2f} GiB  "
+                  f"refs {r['references']}  err/d {r['err_over_d']:.3f}  "
+                  f"labels {100 * r['labels']:.2f} %  | {stages}", flush=True)
+    for a, b in zip(rows, rows[1:], strict=False):
+        print(f"n {a['n']} -> {b['n']}: time x{b['wall'] / a['wall']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
