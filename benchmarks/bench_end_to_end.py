@@ -12,6 +12,7 @@ the time ratio between consecutive sizes (linear cost: doubling n costs <= 2.2x)
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import resource
 import subprocess
@@ -33,9 +34,24 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
     out = tmp / f"out-{n_points}"
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "mmcsa_sym.cli", "fit", str(src), "--model", "two-planes",
-                    "--out", str(out), "--quiet", "--no-preview", "--workers", str(workers)],
-                   check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mmcsa_sym.cli",
+            "fit",
+            str(src),
+            "--model",
+            "two-planes",
+            "--out",
+            str(out),
+            "--quiet",
+            "--no-preview",
+            "--workers",
+            str(workers),
+        ],
+        check=True,
+    )
     wall = time.perf_counter() - t0
     peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss  # KiB, max over children
     summary = json.loads((out / "summary.json").read_text())
@@ -43,10 +59,15 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
     m = summary["counts"]["references"]
     t = targets[:, 2:5].reshape(m, 2, 3)
     labels = np.loadtxt(out / "labels.csv", delimiter=",", skiprows=1, dtype=int)[:, 1]
-    return {"n": n_points, "wall": wall, "peak_gib": max(peak, before) / 2**20,
-            "stages": summary["run"]["timings"], "references": m,
-            "err_over_d": target_error(t, data) / data.offset,
-            "labels": label_accuracy(labels, data.side)}
+    return {
+        "n": n_points,
+        "wall": wall,
+        "peak_gib": max(peak, before) / 2**20,
+        "stages": summary["run"]["timings"],
+        "references": m,
+        "err_over_d": target_error(t, data) / data.offset,
+        "labels": label_accuracy(labels, data.side),
+    }
 
 
 def main() -> None:
@@ -61,10 +82,13 @@ def main() -> None:
             rows.append(run(n, args.workers, Path(tmp)))
             r = rows[-1]
             stages = "  ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
-            print(f"n={n:>8d}  wall {r['wall']:.1f} s  peak {r['peak_gib']:.2f} GiB  "
-                  f"refs {r['references']}  err/d {r['err_over_d']:.3f}  "
-                  f"labels {100 * r['labels']:.2f} %  | {stages}", flush=True)
-    for a, b in zip(rows, rows[1:], strict=False):
+            print(
+                f"n={n:>8d}  wall {r['wall']:.1f} s  peak {r['peak_gib']:.2f} GiB  "
+                f"refs {r['references']}  err/d {r['err_over_d']:.3f}  "
+                f"labels {100 * r['labels']:.2f} %  | {stages}",
+                flush=True,
+            )
+    for a, b in itertools.pairwise(rows):
         print(f"n {a['n']} -> {b['n']}: time x{b['wall'] / a['wall']:.2f}")
 
 
