@@ -92,7 +92,10 @@ def poisson_disk(points: Any, spacing: float, *, seed: int = 0) -> np.ndarray:
         [np.bincount(inverse, weights=pts[:, j], minlength=n_cells) for j in range(pts.shape[1])],
         axis=1,
     ) / counts[:, None]
-    dist = np.linalg.norm(pts - means[inverse], axis=1)
+    # In voxel units, rounded: the two points of a two-point voxel are equally far from their
+    # mean, and rounding alone would pick one (another one for a translated or scaled copy of
+    # the cloud). Equal distances go to the coordinates instead.
+    dist = np.round(np.linalg.norm(pts - means[inverse], axis=1) * cell, 9)
     order = np.lexsort((*pts.T[::-1], dist, inverse))
     first = np.ones(len(order), dtype=bool)
     first[1:] = inverse[order[1:]] != inverse[order[:-1]]
