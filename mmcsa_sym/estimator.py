@@ -38,7 +38,8 @@ class MMCSA:
     ----------
     model : str, path or ModelSpec, default "two-planes"
         The local model: a built-in name (see ``mmcsa-sym models``), the path
-        of a TOML spec, or a loaded spec.
+        of a TOML spec, or a loaded spec. ``"auto"`` chooses the model (number
+        of sheets and families) per reference point, see :mod:`mmcsa_sym.selection`.
     radius_factor : float, default 2.5
         Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
     weight : {"gauss", "inverse-square"}, default "gauss"
@@ -73,13 +74,25 @@ class MMCSA:
         Fit a B-spline to every sheet.
     progress : bool, default False
         Show a progress bar over the local solves.
+    selection : dict, optional
+        Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
+        n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
 
     Attributes
     ----------
     spec_ : ModelSpec
+        The model; with ``model="auto"`` the most frequent choice.
+    models_ : list of str or None
+        ``model="auto"``: the model chosen at every reference point (else None).
+    n_sheets_ : (m,) int
+        Number of sheets of the local model at every reference point.
+    selection_ : mmcsa_sym.selection.Selection or None
+        ``model="auto"``: scores and choices of every candidate (else None).
     references_ : (m, d) float
     targets_ : (m, s, d) float
         Target point of sheet j at reference i; NaN where that local model failed.
+        With ``model="auto"``, s is the largest number of sheets chosen and a
+        reference point with fewer sheets fills sheets 0 .. s_i - 1 (lowest first).
     normals_ : (m, d) float
         Unit normals, oriented consistently over the cloud.
     success_ : (m,) bool
@@ -117,6 +130,7 @@ class MMCSA:
         nlpsol_opts: dict | None = None,
         fit_sheets: bool = True,
         progress: bool = False,
+        selection: dict | None = None,
     ) -> None:
         self.model = model
         self.radius_factor = radius_factor
@@ -133,6 +147,7 @@ class MMCSA:
         self.nlpsol_opts = nlpsol_opts
         self.fit_sheets = fit_sheets
         self.progress = progress
+        self.selection = selection
 
     # -- parameters ------------------------------------------------------------
 
@@ -156,14 +171,21 @@ class MMCSA:
                 "nlpsol_opts",
                 "fit_sheets",
                 "progress",
+                "selection",
             )
         }
 
-    def _validate_params(self) -> ModelSpec:
+    def _validate_params(self) -> ModelSpec | None:
+        """The loaded spec, or None for ``model="auto"``."""
         from mmcsa_sym.initial import INIT_SCHEMES
         from mmcsa_sym.neighbourhoods import WEIGHTS
+        from mmcsa_sym.selection import AUTO, check_selection
 
-        spec = load_model(self.model)
+        auto = isinstance(self.model, str) and self.model == AUTO
+        spec = None if auto else load_model(self.model)
+        if self.selection is not None and not auto:
+            raise _bad("selection", self.selection, "None unless model='auto'")
+        check_selection(self.selection)
         if not (isinstance(self.radius_factor, int | float) and self.radius_factor > 0):
             raise _bad("radius_factor", self.radius_factor, "a positive number")
         if self.weight not in WEIGHTS:
@@ -221,9 +243,16 @@ class MMCSA:
         spec = self._validate_params()
         pts = validate_points(points, name="points")
         dim = pts.shape[1]
-        if dim not in spec.point_dims:
-            want = " or ".join(f"{d}-D" for d in spec.point_dims)
-            raise InputError(f"points: model '{spec.name}' expects {want} points, got {dim}-D")
+        candidates = None
+        if spec is None:
+            from mmcsa_sym.selection import auto_candidates
+
+            candidates = auto_candidates(dim, self.selection)
+        # The largest candidate sets the kind, the dimensions and the neighbours needed.
+        lead = spec or max(candidates, key=lambda c: build_model(c).n_variables)
+        if dim not in lead.point_dims:
+            want = " or ".join(f"{d}-D" for d in lead.point_dims)
+            raise InputError(f"points: model '{lead.name}' expects {want} points, got {dim}-D")
         timings: dict[str, float] = {}
         # Work in coordinates centred and scaled to unit RMS radius, so that
         # tolerances inside the stages are relative and the result is
@@ -237,7 +266,7 @@ class MMCSA:
         # (thickness probes, ball subsamples) cannot depend on it.
         order = np.lexsort(pts.T[::-1])
         pn = (pts[order] - center) / scale
-        dim_manifold = spec.local_dim - 1
+        dim_manifold = lead.local_dim - 1
         tree = cKDTree(pn)
 
         t0 = time.perf_counter()
@@ -270,7 +299,7 @@ class MMCSA:
         timings["references"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        model_vars = build_model(spec).n_variables
+        model_vars = build_model(lead).n_variables
         nb = find_neighbourhoods(
             pn,
             refs,
@@ -283,43 +312,81 @@ class MMCSA:
         )
         index = [nb.neighbours(i) for i in range(len(nb))]
         hints = None
-        if spec.local_dim == dim:
+        if lead.local_dim == dim:
             # Normals seen at twice the radius: at the border of the cloud, B_x is
             # a half ball whose own plane fit can follow the border (solver.py).
             hints, _ = local_frames(pn, refs, 2.0 * nb.radius, tree=tree, dim_manifold=dim_manifold)
         timings["neighbourhoods"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        sol = solve_local_models(
-            spec,
-            pn,
-            refs,
-            index,
-            nb.radius,
-            weight=self.weight,
-            init=self.init,
-            refine=self.refine,
-            fallback=self.fallback,
-            nlpsol_opts=self.nlpsol_opts,
-            solver=self.solver,
-            n_jobs=self.n_jobs,
-            progress=self.progress,
-            map_chunks=self._map_chunks(),
-            normals=hints,
-        )
+        selection = None
+        if candidates is None:
+            sol = solve_local_models(
+                spec,
+                pn,
+                refs,
+                index,
+                nb.radius,
+                weight=self.weight,
+                init=self.init,
+                refine=self.refine,
+                fallback=self.fallback,
+                nlpsol_opts=self.nlpsol_opts,
+                solver=self.solver,
+                n_jobs=self.n_jobs,
+                progress=self.progress,
+                map_chunks=self._map_chunks(),
+                normals=hints,
+            )
+            n_sheets = np.full(len(refs), spec.s, dtype=np.int64)
+        else:
+            from mmcsa_sym.selection import check_selection, select_models
+
+            opts = check_selection(self.selection)
+            selection = select_models(
+                candidates,
+                pn,
+                refs,
+                index,
+                nb.radius,
+                weight=self.weight,
+                init=self.init,
+                refine=self.refine,
+                fallback=self.fallback,
+                nlpsol_opts=self.nlpsol_opts,
+                normals=hints,
+                score_weights=opts["score_weights"],
+                n_pool=opts["n_pool"],
+                bandwidth=opts["bandwidth"],
+                n_jobs=self.n_jobs,
+                map_chunks=self._map_chunks(),
+                progress=self.progress,
+            )
+            sol = selection.chosen()
+            n_sheets = selection.n_sheets
+            spec = candidates[selection.global_choice()]
         timings["local_solve"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
         normals = orient_normals(refs, sol.normals, valid=sol.success)
-        targets, _ = order_sheets(sol.targets, normals)
         # Curves: the two references that bracket a point decide; the quadratic
         # correction of the tangent-line heights needs references on both sides
         # in every tangent direction, which a curve (one direction) lacks.
         label_opts = {"k": 2, "curvature": False} if spec.kind == "curve" else {}
-        labels = label_points(pn, refs, normals, targets, **label_opts)
+        if selection is None:
+            targets, _ = order_sheets(sol.targets, normals)
+            labels = label_points(pn, refs, normals, targets, **label_opts)
+        else:
+            from mmcsa_sym.selection import label_by_level, order_by_level
+
+            targets = order_by_level(sol.targets, normals, n_sheets)
+            labels = label_by_level(pn, refs, normals, targets, n_sheets, **label_opts)
         timings["sheets"] = time.perf_counter() - t0
 
         self.spec_ = spec
+        self.selection_ = selection
+        self.models_ = None if selection is None else selection.names
+        self.n_sheets_ = n_sheets
         self.references_ = refs * scale + center
         self.targets_ = targets * scale + center
         self.normals_ = normals
@@ -390,13 +457,15 @@ class MMCSA:
             name: int(np.count_nonzero(self.step_ == i))
             for i, name in enumerate(self.fallback_steps_)
         }
-        return {
+        auto = getattr(self, "selection_", None) is not None
+        out = {
             "model": {
                 "name": self.spec_.name,
                 "kind": self.spec_.kind,
                 "s": self.spec_.s,
                 "families": [c.family for c in self.spec_.components],
                 "source": self.spec_.source,
+                "auto": auto,
             },
             "counts": {
                 "points": len(self.labels_),
@@ -405,7 +474,7 @@ class MMCSA:
                 "failed": self.n_failed_,
                 "labelled": {
                     str(j): int(np.count_nonzero(self.labels_ == j))
-                    for j in range(-1, self.spec_.s)
+                    for j in range(-1, self.targets_.shape[1])
                 },
             },
             "statuses": statuses,
@@ -439,3 +508,10 @@ class MMCSA:
             "options": params,
             "run": run,
         }
+        if auto:
+            # The global choice is the most frequent model; every reference point records its own.
+            out["selection"] = self.selection_.summary()
+            for row, name, s in zip(out["references"], self.models_, self.n_sheets_, strict=True):
+                row["model"] = name
+                row["s"] = int(s)
+        return out
