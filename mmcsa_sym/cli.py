@@ -99,6 +99,23 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
         help="dask scheduler address (default with --executor dask: a LocalCluster)",
     )
     p.add_argument(
+        "--s-max",
+        type=_positive_int,
+        default=None,
+        help="--model auto: largest number of sheets tried (default: 4)",
+    )
+    p.add_argument(
+        "--families",
+        default=None,
+        help="--model auto: comma-separated families tried (default: plane,paraboloid for "
+        "surfaces, line,parabola for curves)",
+    )
+    p.add_argument(
+        "--no-mixed",
+        action="store_true",
+        help="--model auto: no candidates that mix a curved and flat components",
+    )
+    p.add_argument(
         "--overwrite", action="store_true", help="replace the outputs of an earlier run in --out"
     )
     p.add_argument("--no-preview", action="store_true", help="do not render preview.png")
@@ -115,7 +132,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser("fit", help="separate the sheets of a point cloud")
     fit.add_argument("input", help="point file: .xyz .txt .pts .csv .ply .npy")
-    fit.add_argument("--model", required=True, help="built-in model name or TOML spec path")
+    fit.add_argument(
+        "--model",
+        required=True,
+        help="built-in model name, TOML spec path, or 'auto' (chosen per reference point)",
+    )
     fit.add_argument("--references", default=None, help="file of reference points")
     fit.add_argument("--out", default="mmcsa-out", help="output folder (default: mmcsa-out)")
     fit.add_argument(
@@ -163,6 +184,7 @@ def _estimator(args: argparse.Namespace, model: str):
         executor = dask_map(args.scheduler, n_workers=args.workers)
     elif args.scheduler:
         raise InputError("--scheduler: only meaningful with --executor dask")
+    selection = _selection_options(args, model)
     return MMCSA(
         model,
         radius_factor=args.radius_factor,
@@ -175,17 +197,43 @@ def _estimator(args: argparse.Namespace, model: str):
         n_jobs=args.workers if executor is None else 1,
         executor=executor,
         progress=not args.quiet,
+        selection=selection,
     )
+
+
+def _selection_options(args: argparse.Namespace, model) -> dict | None:
+    given = {
+        "--s-max": args.s_max is not None,
+        "--families": args.families is not None,
+        "--no-mixed": args.no_mixed,
+    }
+    if model != "auto":
+        for flag, used in given.items():
+            if used:
+                raise InputError(f"{flag}: only meaningful with --model auto")
+        return None
+    options: dict = {}
+    if args.s_max is not None:
+        options["s_max"] = args.s_max
+    if args.families is not None:
+        options["families"] = [f.strip() for f in args.families.split(",") if f.strip()]
+    if args.no_mixed:
+        options["mixed"] = False
+    return options or None
 
 
 def _report(est, out: Path, files: list[Path]) -> None:
     ok = int(est.success_.sum())
     print(
         f"{est.spec_.name}: {ok}/{len(est.success_)} local models solved, "
-        f"{len(est.labels_)} points labelled into {est.spec_.s} sheets "
+        f"{len(est.labels_)} points labelled into {est.targets_.shape[1]} sheets "
         f"({int((est.labels_ < 0).sum())} undecided); "
         f"local solves {est.timings_['local_solve']:.2f} s"
     )
+    if getattr(est, "models_", None) is not None:
+        counts = est.selection_.summary()["counts"]
+        chosen = ", ".join(f"{name} at {n}" for name, n in counts.items())
+        print(f"auto: {chosen} reference points; global choice {est.spec_.name}")
     print(f"wrote {', '.join(f.name for f in files)} to {out}")
 
 
@@ -194,12 +242,12 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from mmcsa_sym.outputs import write_fit
     from mmcsa_sym.spec import load_model
 
-    spec = load_model(args.model)
+    spec = None if args.model == "auto" else load_model(args.model)
     pf = load_points(args.input, drop_invalid=args.drop_invalid)
     refs = read_points(args.references) if args.references else None
     _check_dims(spec, pf.points, args.input, refs, args.references)
     _check_out(args.out, args.overwrite)
-    est = _estimator(args, spec).fit(pf.points, references=refs)
+    est = _estimator(args, spec or args.model).fit(pf.points, references=refs)
     extra = {
         "input": {
             "path": str(args.input),
@@ -226,7 +274,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 def _check_dims(spec, points, path: str, refs, refs_path: str | None) -> None:
     # The estimator only knows the arrays; name the files at fault here.
     dim = points.shape[1]
-    if dim not in spec.point_dims:
+    if spec is None:  # --model auto: curves in 2-D, surfaces in 3-D
+        if dim not in (2, 3):
+            raise InputError(f"{path}: --model auto expects 2-D or 3-D points, got {dim}-D")
+    elif dim not in spec.point_dims:
         want = " or ".join(f"{d}-D" for d in spec.point_dims)
         raise InputError(f"{path}: model '{spec.name}' expects {want} points, got {dim}-D")
     if not (points.max(axis=0) > points.min(axis=0)).any():

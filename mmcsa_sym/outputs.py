@@ -16,17 +16,22 @@ __all__ = ["targets_table", "write_fit"]
 def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of ``targets.csv``: one row per (reference, sheet).
 
+    With ``model="auto"`` a last column ``model`` names the model chosen at the
+    reference point; its sheets beyond that model's s are NaN rows.
+
     Returns
     -------
-    header : list of str   ``reference,sheet,x,y[,z],success``
+    header : list of str   ``reference,sheet,x,y[,z],success[,model]``
     rows : list of m*s rows
     """
     m, s, d = est.targets_.shape
-    header = ["reference", "sheet", *"xyz"[:d], "success"]
+    models = getattr(est, "models_", None)
+    header = ["reference", "sheet", *"xyz"[:d], "success"] + (["model"] if models else [])
     rows = []
     for i in range(m):
         for j in range(s):
-            rows.append([i, j, *est.targets_[i, j].tolist(), bool(est.success_[i])])
+            row = [i, j, *est.targets_[i, j].tolist(), bool(est.success_[i])]
+            rows.append([*row, models[i]] if models else row)
     return header, rows
 
 
@@ -71,6 +76,8 @@ def write_fit(
         d = est.targets_.shape[2]
         for j in range(est.targets_.shape[1]):
             sheet = est.targets_[est.success_, j]
+            # model="auto": a reference point with fewer sheets has none here.
+            sheet = sheet[np.isfinite(sheet).all(axis=1)]
             if d == 3:
                 write_ply(stage / f"sheet-{j}.ply", sheet)
                 names.append(f"sheet-{j}.ply")
