@@ -167,6 +167,15 @@ def _cluster_sheets(
     return rank[assign]
 
 
+def _graph_values(
+    model: SymbolicModel, comp: int, coords: np.ndarray, theta: np.ndarray, length: float
+) -> np.ndarray:
+    """(k,) values of component ``comp``'s graph at (k, nc) tangent coordinates."""
+    # CasADi evaluates a 1-by-nc input repeated horizontally for all points at once.
+    out = model._graph_functions[comp](coords.reshape(1, -1), theta, length)[0]
+    return np.asarray(out).ravel()
+
+
 def _fit_component(
     model: SymbolicModel,
     comp: int,
@@ -212,7 +221,6 @@ def _cluster_start(
 ) -> tuple[np.ndarray, float]:
     """Start with component j on cluster order[j]; returns (x0, objective at x0)."""
     d = model.dim
-    s = model.s
     anchor = model.spec.anchor
     e_d = np.eye(d)[-1]
     sw = np.sqrt(w)
@@ -232,9 +240,7 @@ def _cluster_start(
     for j, sl in enumerate(model.param_slices):
         m = members[order[j]]
         x0[sl] = _fit_component(model, j, c_new[m], h_new[m], w[m], length)
-        g = np.asarray(model._graph_functions[j](c_new.reshape(1, -1), x0[sl], length)[0]).ravel()
-        product *= (h_new - g) ** 2
-    del s
+        product *= (h_new - _graph_values(model, j, c_new, x0[sl], length)) ** 2
     return x0, float(w @ product)
 
 
@@ -275,18 +281,15 @@ def _assign_components(
     With mixed families (a line and a parabola) it matters which component
     starts on which sheet: the anchored line cannot follow a curved sheet. Each
     cluster is first detrended by its own weighted plane, since every component
-    can take any offset and tilt (the anchored one through n and xi). With one
-    family every assignment costs the same and the order is kept.
+    can take any offset and tilt (the anchored one through n and xi).
 
     Returns
     -------
     (s,) int  the cluster of each component
     """
-    s = model.s
-    if len({c.expr for c in model.spec.components}) == 1:
-        return np.arange(s)
     from scipy.optimize import linear_sum_assignment
 
+    s = model.s
     design = np.column_stack([np.ones(len(coords)), coords])
     cost = np.zeros((s, s))
     for c in range(s):
@@ -296,9 +299,7 @@ def _assign_components(
         target = heights[m] - design[m] @ sol
         for j in range(s):
             theta = _fit_component(model, j, coords[m], target, w[m], length)
-            val = np.asarray(
-                model._graph_functions[j](coords[m].reshape(1, -1), theta, length)[0]
-            ).ravel()
+            val = _graph_values(model, j, coords[m], theta, length)
             cost[j, c] = np.sum(w[m] * (target - val) ** 2)
     # Near-ties resolve towards declaration order.
     _, cols = linear_sum_assignment(cost - 1e-15 * np.eye(s))
