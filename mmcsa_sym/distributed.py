@@ -19,16 +19,21 @@ dask is an optional dependency: ``pip install 'mmcsa_sym[dask]'``. See
 from __future__ import annotations
 
 import uuid
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from mmcsa_sym.errors import InputError
 
-__all__ = ["MISSING_DASK", "dask_map"]
+__all__ = ["MISSING_DASK", "DistributedWarning", "dask_map"]
 
 #: Message of the error raised when dask.distributed is not installed.
 MISSING_DASK = "--executor dask needs the optional dependency: pip install 'mmcsa_sym[dask]'"
+
+
+class DistributedWarning(UserWarning):
+    """A dask worker's environment differs from this process's (results may differ)."""
 
 
 def dask_map(
@@ -142,30 +147,60 @@ def _open(scheduler: str | None, n_workers: int | None, threads_per_worker: int)
     return client, None
 
 
+def _environment() -> dict[str, Any]:
+    """What decides the last bits of a local solve, in this process.
+
+    A local function in :func:`_check_workers` runs the same on the workers.
+    """
+    import casadi
+    import numpy
+
+    import mmcsa_sym
+    from mmcsa_sym.compiled import compile_enabled, find_compiler
+
+    return {
+        "mmcsa_sym": str(mmcsa_sym.__version__),
+        "casadi": casadi.__version__,
+        "numpy": numpy.__version__,
+        # Compiled kernels and interpreted CasADi agree to ~1e-9, not bit for bit.
+        "compiled": compile_enabled() and find_compiler() is not None,
+    }
+
+
 def _check_workers(client) -> None:
     """Fail with one line if a worker lacks mmcsa_sym or has another version.
 
     Otherwise the first task would fail deep inside unpickling, and a worker
-    with another version could silently compute other results.
+    with another version could silently compute other results. A worker whose
+    casadi, numpy or compiled kernels differ from this process's gets a
+    warning: its results may differ from a serial run in the last bits.
     """
-    import mmcsa_sym
 
-    def probe() -> str | None:
+    def probe() -> dict[str, Any] | None:
         # A local function is pickled by value, so a worker without
         # mmcsa_sym can still run it.
         try:
-            import mmcsa_sym
+            from mmcsa_sym.distributed import _environment
         except ImportError:
             return None
-        return str(getattr(mmcsa_sym, "__version__", "unknown"))
+        return _environment()
 
-    want = str(mmcsa_sym.__version__)
-    for worker, version in sorted(client.run(probe).items()):
-        if version != want:
+    here = _environment()
+    for worker, there in sorted(client.run(probe).items()):
+        version = None if there is None else there["mmcsa_sym"]
+        if version != here["mmcsa_sym"]:
             have = "is not installed" if version is None else f"is version {version}"
             raise InputError(
                 f"dask worker {worker}: mmcsa_sym {have}; every worker needs "
-                f"mmcsa_sym {want} like this process (see docs/distributed.md)"
+                f"mmcsa_sym {here['mmcsa_sym']} like this process (see docs/distributed.md)"
+            )
+        differ = [f"{k} {there[k]} (here {here[k]})" for k in here if there[k] != here[k]]
+        if differ:
+            warnings.warn(
+                f"dask worker {worker}: {', '.join(differ)}; its results may differ "
+                "from a serial run in the last bits (see docs/distributed.md)",
+                DistributedWarning,
+                stacklevel=4,
             )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import signal
 import sys
 import threading
@@ -16,7 +17,7 @@ import pytest
 import mmcsa_sym
 from mmcsa_sym.cli import main
 from mmcsa_sym.datasets import plane_pair
-from mmcsa_sym.distributed import MISSING_DASK, dask_map
+from mmcsa_sym.distributed import MISSING_DASK, DistributedWarning, dask_map
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.estimator import MMCSA
 
@@ -208,6 +209,23 @@ def test_workers_with_another_version_are_refused(monkeypatch, scheduler):
     monkeypatch.setattr(mmcsa_sym, "__version__", real + ".other")
     with pytest.raises(InputError, match=rf"dask worker tcp://\S+: mmcsa_sym is version {real};"):
         list(dask_map(scheduler)(abs, [-1]))
+
+
+def test_workers_with_other_dependencies_are_warned_about(monkeypatch, scheduler):
+    import casadi
+
+    real = casadi.__version__
+    monkeypatch.setattr(casadi, "__version__", "0.0.test")
+    with pytest.warns(DistributedWarning) as record:
+        assert list(dask_map(scheduler)(abs, [-1, 2])) == [1, 2]
+    messages = [str(w.message) for w in record if w.category is DistributedWarning]
+    assert len(messages) == 2  # one per worker
+    for message in messages:
+        assert re.fullmatch(
+            rf"dask worker tcp://\S+: casadi {re.escape(real)} \(here 0\.0\.test\); its results "
+            r"may differ from a serial run in the last bits \(see docs/distributed\.md\)",
+            message,
+        ), message
 
 
 def test_unreachable_scheduler_is_an_input_error():
