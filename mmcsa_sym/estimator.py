@@ -261,11 +261,14 @@ class MMCSA:
         scale = float(np.sqrt(np.mean(np.sum((pts - center) ** 2, axis=1))))
         if not scale > 0:
             raise InputError("points: all points coincide")
-        # Canonical (lexicographic) point order: every stage then sees the same
-        # array whatever order the points came in, so sampling inside the stages
-        # (thickness probes, ball subsamples) cannot depend on it.
-        order = np.lexsort(pts.T[::-1])
-        pn = (pts[order] - center) / scale
+        # Canonical point order: every stage then sees the same array whatever
+        # order the points came in, so sampling inside the stages (thickness
+        # probes, ball subsamples) cannot depend on it. By distance from the
+        # centre (coordinates only for exact ties): a rotation, translation or
+        # scaling keeps that order, so the samples, and the result, follow it.
+        rel = (pts - center) / scale
+        order = np.lexsort((*rel.T[::-1], np.linalg.norm(rel, axis=1)))
+        pn = rel[order]
         dim_manifold = lead.local_dim - 1
         tree = cKDTree(pn)
 
