@@ -166,33 +166,62 @@ def newton_sphere(
         err = np.maximum(np.max(np.abs(grad_l), axis=1) / s_d, np.abs(np.sum(n * n, axis=1) - 1.0))
         hess = kernels.dense_hessian(h, objective)
         hess[:, :d, :d] -= ng[:, None, None] * eye_n  # + 2 lambda I: Hessian of the Lagrangian
-        basis = np.zeros((len(active), nv, nv - 1))
-        basis[:, :d, : d - 1] = _tangent_basis(n)
-        basis[:, d:, d - 1 :] = np.eye(nv - d)
-        reduced = np.einsum("mia,mij,mjb->mab", basis, hess, basis)
-        grad_r = np.einsum("mia,mi->ma", basis, g)
+        # Null space of grad c: Z = blockdiag(T, I) with T (d, d-1) spanning n's tangent plane.
+        tan = _tangent_basis(n)
+        tan_t = tan.transpose(0, 2, 1)
+        reduced = np.empty((len(active), nv - 1, nv - 1))
+        reduced[:, : d - 1, : d - 1] = tan_t @ hess[:, :d, :d] @ tan
+        reduced[:, : d - 1, d - 1 :] = tan_t @ hess[:, :d, d:]
+        reduced[:, d - 1 :, : d - 1] = reduced[:, : d - 1, d - 1 :].transpose(0, 2, 1)
+        reduced[:, d - 1 :, d - 1 :] = hess[:, d:, d:]
+        grad_r = np.concatenate([(tan_t @ g[:, :d, None])[:, :, 0], g[:, d:]], axis=1)
         finite = np.isfinite(f) & np.all(np.isfinite(reduced), axis=(1, 2))
         finite &= np.all(np.isfinite(grad_r), axis=1)
         reduced[~finite] = np.eye(nv - 1)
         grad_r[~finite] = 0.0
-        evals, evecs = np.linalg.eigh(reduced)
-        floor = np.maximum(_EIG_FLOOR * np.max(np.abs(evals), axis=1), 1e-300)
         kkt = finite & (err <= tol)
         error[active] = np.where(finite, err, np.inf)
+        # Newton step in the tangent space. Where the reduced Hessian is not
+        # positive definite it is shifted (IPOPT's inertia correction), which
+        # makes the step a descent direction.
+        pd = _positive_definite(reduced)
+        step_r = np.empty_like(grad_r)
+        if np.any(pd):
+            step_r[pd] = -np.linalg.solve(reduced[pd], grad_r[pd][:, :, None])[:, :, 0]
+        bad = np.flatnonzero(~pd)
+        if bad.size:
+            evals, evecs = np.linalg.eigh(reduced[bad])
+            floor = np.maximum(_EIG_FLOOR * np.max(np.abs(evals), axis=1), 1e-300)
+            pd[bad] = evals[:, 0] > floor
+            ids_bad = active[bad]
+            shift = _inertia_shift(evals[:, 0], floor, delta_last[ids_bad])
+            delta_last[ids_bad] = np.where(shift > 0, shift, delta_last[ids_bad])  # as IPOPT
+            coef = (evecs.transpose(0, 2, 1) @ grad_r[bad][:, :, None])[:, :, 0]
+            coef /= evals + shift[:, None]
+            step_r[bad] = -(evecs @ coef[:, :, None])[:, :, 0]
         # Status at the current point; revised after every accepted step.
-        converged[active] = kkt & (evals[:, 0] > floor)
-        # Newton step in the tangent space, shifted where the reduced Hessian is
-        # not positive definite (then it is a descent direction).
-        shift = _inertia_shift(evals[:, 0], floor, delta_last[active])
-        delta_last[active] = np.where(shift > 0, shift, delta_last[active])  # as IPOPT
-        coef = np.einsum("mab,ma->mb", evecs, grad_r) / (evals + shift[:, None])
-        step = -np.einsum("mia,ma->mi", basis, np.einsum("mab,mb->ma", evecs, coef))
+        converged[active] = kkt & pd
+        step = np.concatenate(
+            [(tan @ step_r[:, : d - 1, None])[:, :, 0], step_r[:, d - 1 :]], axis=1
+        )
         turn = np.linalg.norm(step[:, :d], axis=1)
         step *= np.minimum(1.0, _MAX_TURN / np.maximum(turn, 1e-300))[:, None]
-        # Past the KKT test, steps go on while they still move x: in flat
-        # directions tol alone leaves x far less accurate than the test suggests.
+        # Past the KKT test one more Newton step is taken if it still moves x: in
+        # flat directions tol alone leaves x less accurate than the test suggests.
+        # At a strict minimum it needs no line search, only a check that f did
+        # not grow, and no new derivatives.
         small = np.max(np.abs(step), axis=1) <= _STEP_TOL * (1.0 + np.max(np.abs(xa), axis=1))
-        go = finite & ~(kkt & small) & (it < max_iter)
+        last = kkt & pd & ~small
+        if np.any(last):
+            ids = active[last]
+            trial = x[ids] + step[last]
+            trial[:, :d] /= np.linalg.norm(trial[:, :d], axis=1)[:, None]
+            ft = kernels.value(lo[ids], hi[ids], trial, q, w, length[ids], objective)
+            better = np.isfinite(ft) & (ft <= f[last] + _ROUNDING * _EPS * np.abs(f[last]))
+            x[ids[better]] = trial[better]
+            fun[ids[better]] = ft[better]
+            nit[ids[better]] += 1
+        go = finite & ~(kkt & (pd | small)) & (it < max_iter)
         if not np.any(go):
             break
         slope = np.einsum("mi,mi->m", g[go], step[go])  # < 0: a descent direction
@@ -206,6 +235,29 @@ def newton_sphere(
         # A failed line search ends a model: converged if it passed the test here.
         active = ids[ok]
     return NewtonResult(x=x, fun=fun, nit=nit, converged=converged, error=error)
+
+
+def _positive_definite(a: np.ndarray) -> np.ndarray:
+    """Which of the symmetric matrices a (m, k, k) are positive definite with a margin.
+
+    A Cholesky factorisation vectorised over the matrices, in which every pivot
+    must exceed :data:`_EIG_FLOOR` times the largest diagonal entry: nearly
+    singular matrices fail too, and go the way of indefinite ones.
+    """
+    m, k, _ = a.shape
+    low = np.zeros_like(a)
+    ok = np.ones(m, dtype=bool)
+    margin = _EIG_FLOOR * np.max(np.abs(np.diagonal(a, axis1=1, axis2=2)), axis=1)
+    for j in range(k):
+        row = low[:, j, :j]
+        pivot = a[:, j, j] - np.einsum("mi,mi->m", row, row)
+        ok &= pivot > np.maximum(margin, 1e-300)
+        root = np.sqrt(np.where(ok, pivot, 1.0))
+        low[:, j, j] = root
+        if j + 1 < k:
+            below = a[:, j + 1 :, j] - (low[:, j + 1 :, :j] @ row[:, :, None])[:, :, 0]
+            low[:, j + 1 :, j] = below / root[:, None]
+    return ok
 
 
 def _inertia_shift(lowest: np.ndarray, floor: np.ndarray, last: np.ndarray) -> np.ndarray:
@@ -381,16 +433,48 @@ def _solve_prepared(local, kernels, prepared, tol, max_iter) -> list[LocalResult
         x, extra, ok = _refine(local, kernels, lo, hi, q, w, length, x, ok, tol, max_iter)
         nit += extra
     results: list[LocalResult | None] = []
+    # LocalSolver._result builds every result; only the offsets g_l(0) it
+    # needs are evaluated for all models at once (the same CasADi function).
+    offsets = _ModelWithOffsets(local.model, x, length)
+    builder = copy.copy(local)
+    builder.model = offsets
     for j, p in enumerate(prepared):
         if not ok[j]:
             results.append(None)
             continue
-        res = local._result(
+        offsets.row = j
+        res = builder._result(
             x[j], float(prod.fun[j]), int(nit[j]), 0, STATUS_MESSAGES[0], p.length,
             p.guess.rotation, p.origin, p.basis,
         )  # fmt: skip
         results.append(res if res.success else None)
     return results
+
+
+class _ModelWithOffsets:
+    """A SymbolicModel whose ``target_offsets`` were evaluated for m solutions at once.
+
+    One mapped call of the model's offsets function replaces m calls of it
+    (each costs about as much as a Newton iteration of the batch in call
+    overhead); every other attribute is the model's.
+    """
+
+    def __init__(self, model, x: np.ndarray, length: np.ndarray) -> None:
+        self._model = model
+        self.row = 0
+        self._x = x
+        self._length = length
+        fn = model._offsets.map(len(x))
+        self._table = np.asarray(fn(x.T, length[None, :])).reshape(model.s, len(x)).T
+
+    def target_offsets(self, x: np.ndarray, length: float = 1.0) -> np.ndarray:
+        j = self.row
+        if np.array_equal(x, self._x[j]) and length == self._length[j]:
+            return self._table[j].copy()
+        return self._model.target_offsets(x, length)  # not one of the batch's solutions
+
+    def __getattr__(self, name: str):
+        return getattr(self._model, name)
 
 
 def _refine(local, kernels, lo, hi, q, w, length, x, ok, tol, max_iter):

@@ -51,7 +51,13 @@ import casadi as ca
 import numpy as np
 
 from mmcsa_sym.spec import ModelSpec, load_model
-from mmcsa_sym.symbolic import SymbolicModel, build_model
+from mmcsa_sym.symbolic import (
+    LENGTH,
+    SymbolicModel,
+    build_model,
+    frame_vectors,
+    sympy_to_casadi,
+)
 
 __all__ = [
     "CACHE_ENV",
@@ -173,6 +179,8 @@ class _Objective:
 
     value: ca.Function  # (x, q, w, L) -> phi
     derivatives: ca.Function  # (x, q, w, L) -> (phi, grad, triu-Hessian nonzeros)
+    acc: ca.Function  # (x, q, w, L, frame) -> moments of one point (see below)
+    finish: ca.Function  # (x, frame, summed moments) -> (phi, grad, triu-Hessian nonzeros)
     n_weights: int  # entries of w per point
     rows: np.ndarray  # row of each Hessian nonzero (upper triangle, column-major order)
     cols: np.ndarray
@@ -183,12 +191,13 @@ class _Objective:
 class _KernelDefs:
     objectives: dict[str, _Objective]
     residuals: ca.Function  # (x, q, L) -> (s,) residuals r_l of one point
+    frame: ca.Function  # x -> the frame quantities of the chain kernels (one model)
 
     def functions(self) -> list[ca.Function]:
         out = []
         for obj in self.objectives.values():
-            out += [obj.value, obj.derivatives]
-        return [*out, self.residuals]
+            out += [obj.value, obj.derivatives, obj.acc, obj.finish]
+        return [*out, self.residuals, self.frame]
 
 
 #: The objectives with kernels: (3), and the assignment refit of
@@ -198,14 +207,152 @@ OBJECTIVES = ("product", "refit")
 _DEFS: dict[str, _KernelDefs] = {}
 
 
-def _objective(name: str, x, q, w, length, f, n_weights: int) -> _Objective:
+# The accumulated kernels. phi depends on n only through z = (h, c_1..c_{d-1})
+# with h = q.n and c_j = q.t_j(n): linear in q, with the frame t_j(n) the same
+# for every point of a model. Write psi(z, xi, theta) = phi and
+# dz_a/dn = M_a^T q with M_0 = I and M_j = dt_j/dn. By the chain rule
+#
+#   grad_n f = sum_a M_a^T G_a,                  G_a = sum_i psi_a q_i
+#   hess_nn f = sum_ab M_a^T P_ab M_b + sum_j sum_k G_jk hess_n t_jk,
+#                                                P_ab = sum_i psi_ab q_i q_i^T
+#   hess_n,r f = sum_a M_a^T R_a,                R_a = sum_i q_i psi_a,r
+#
+# (r: xi and theta, where phi and psi have the same derivatives). So every
+# point contributes small moments of psi's derivatives (``acc``), and the
+# frame and the products with M_a are done once per model (``finish``): about
+# half the arithmetic per point of differentiating phi in x directly.
+
+
+_CSE = {"cse": True}
+
+
+def _dense(*outputs) -> list:
+    """Outputs with every entry stored: the C driver reads the buffers as dense arrays."""
+    return [ca.densify(ca.SX(o)) for o in outputs]
+
+
+def _frame_quantities(n, d: int):
+    """n, the tangents t_j(n), their Jacobians and the Hessians of their entries."""
+    tangents = frame_vectors(n, module=ca)
+    parts = [n]
+    jac, hes = [], []
+    for t in tangents:
+        parts.append(t)
+        jac.append(ca.jacobian(t, n))
+        hes.append([ca.hessian(t[k], n)[0] for k in range(d)])
+    for j in jac:
+        parts.append(ca.vec(j))
+    for hs in hes:
+        parts += [ca.vec(h) for h in hs]
+    return ca.vertcat(*parts)
+
+
+def _unpack_frame(frame, d: int):
+    nt = d - 1
+    n = frame[0:d]
+    tangents = [frame[d * (1 + j) : d * (2 + j)] for j in range(nt)]
+    start = d * (1 + nt)
+    jac = []
+    for _ in range(nt):
+        jac.append(ca.reshape(frame[start : start + d * d], d, d))
+        start += d * d
+    hes = []
+    for _ in range(nt):
+        row = []
+        for _ in range(d):
+            row.append(ca.reshape(frame[start : start + d * d], d, d))
+            start += d * d
+        hes.append(row)
+    return n, tangents, jac, hes
+
+
+def _accumulated_kernels(name, model, x, q, w, length, psi_of, rows, cols):
+    """(acc, finish): per-point moments and per-model assembly (see above).
+
+    ``psi_of(y, w, L)`` builds psi from y = (h, c_1.., xi, theta), laid out like x.
+    """
+    d, nv = model.dim, model.n_variables
+    nr = nv - d
+    frame = ca.SX.sym("frame", _frame_quantities(ca.SX.sym("n", d), d).numel())
+    n, tangents, jac, hes = _unpack_frame(frame, d)
+    y = ca.SX.sym("y", nv)
+    psi = psi_of(y, w, length)
+    hess_y, grad_y = ca.hessian(psi, y)
+    y_val = ca.vertcat(ca.dot(q, n), *[ca.dot(q, t) for t in tangents], x[d:])
+    psi, grad_y, hess_y = ca.substitute([psi, grad_y, hess_y], [y], [y_val])
+    sym_kl = [(k, m) for m in range(d) for k in range(m + 1)]
+    pairs = [(a, b) for b in range(d) for a in range(b + 1)]
+    acc = [psi]
+    acc += [grad_y[a] * q[k] for a in range(d) for k in range(d)]  # G
+    acc += [grad_y[d + r] for r in range(nr)]
+    acc += [hess_y[a, b] * (q[k] * q[m]) for a, b in pairs for k, m in sym_kl]  # P
+    acc += [hess_y[a, d + r] * q[k] for a in range(d) for r in range(nr) for k in range(d)]  # R
+    acc += [hess_y[d + r1, d + r2] for r2 in range(nr) for r1 in range(r2 + 1)]
+    acc_fn = ca.Function(f"{name}_acc", [x, q, w, length, frame], _dense(ca.vertcat(*acc)), _CSE)
+    # finish(x, frame, sums of acc) -> (f, grad, triu-Hessian nonzeros)
+    total = ca.SX.sym("acc", len(acc))
+    it = iter(range(len(acc)))
+    f = total[next(it)]
+    g_mom = [ca.vertcat(*[total[next(it)] for _ in range(d)]) for _ in range(d)]
+    g_rest = ca.vertcat(*[total[next(it)] for _ in range(nr)])
+    p_mom = {}
+    for a, b in pairs:
+        mat = ca.SX(d, d)
+        for k, m in sym_kl:
+            v = total[next(it)]
+            mat[k, m] = v
+            mat[m, k] = v
+        p_mom[a, b] = mat
+        p_mom[b, a] = mat
+    r_mom = []
+    for _ in range(d):
+        mat = ca.SX(d, nr)
+        for r in range(nr):
+            for k in range(d):
+                mat[k, r] = total[next(it)]
+        r_mom.append(mat)
+    h_rest = ca.SX(nr, nr)
+    for r2 in range(nr):
+        for r1 in range(r2 + 1):
+            v = total[next(it)]
+            h_rest[r1, r2] = v
+            h_rest[r2, r1] = v
+    mats = [ca.SX.eye(d), *jac]
+    g_n = sum(ca.mtimes(mats[a].T, g_mom[a]) for a in range(d))
+    h_nn = sum(ca.mtimes([mats[a].T, p_mom[a, b], mats[b]]) for a in range(d) for b in range(d))
+    for j in range(d - 1):
+        h_nn += sum(g_mom[1 + j][k] * hes[j][k] for k in range(d))
+    h_nr = sum(ca.mtimes(mats[a].T, r_mom[a]) for a in range(d))
+    hess = ca.vertcat(ca.horzcat(h_nn, h_nr), ca.horzcat(h_nr.T, h_rest))
+    upper = ca.vertcat(*[hess[int(r), int(c)] for r, c in zip(rows, cols, strict=True)])
+    finish = ca.Function(
+        f"{name}_finish", [x, frame, total], _dense(f, ca.vertcat(g_n, g_rest), upper), _CSE
+    )
+    return acc_fn, finish
+
+
+def _graph_residuals(model: SymbolicModel, y, length) -> list:
+    """r_l = h - xi - g_l(c; theta_l) of y = (h, c_1.., xi, theta), as SymbolicModel.objective."""
+    d = model.dim
+    mapping = {c: y[1 + j] for j, c in enumerate(model.coords)}
+    mapping[LENGTH] = length
+    for sl, ps in zip(model.param_slices, model.params, strict=True):
+        for j, p in enumerate(ps):
+            mapping[p] = y[sl.start + j]
+    return [y[0] - y[d] - sympy_to_casadi(g, mapping) for g in model.graphs]
+
+
+def _objective(name, model, x, q, w, length, f, psi_of, n_weights: int) -> _Objective:
     hess, grad = ca.hessian(f, x)
     upper = ca.triu(hess)
     sp = upper.sparsity()
     rows, cols = (np.asarray(a, dtype=np.int64) for a in sp.get_triplet())
-    value = ca.Function(f"{name}_f", [x, q, w, length], [f])
-    deriv = ca.Function(f"{name}_fgh", [x, q, w, length], [f, grad, ca.vertcat(*upper.nonzeros())])
-    return _Objective(value, deriv, n_weights, rows, cols, sp)
+    value = ca.Function(f"{name}_f", [x, q, w, length], _dense(f))
+    deriv = ca.Function(
+        f"{name}_fgh", [x, q, w, length], _dense(f, grad, ca.vertcat(*upper.nonzeros()))
+    )
+    acc, finish = _accumulated_kernels(name, model, x, q, w, length, psi_of, rows, cols)
+    return _Objective(value, deriv, acc, finish, n_weights, rows, cols, sp)
 
 
 def point_kernels(model: SymbolicModel) -> _KernelDefs:
@@ -227,13 +374,24 @@ def point_kernels(model: SymbolicModel) -> _KernelDefs:
         ws = ca.SX.sym("w", s)
         f, _, res = model.objective(x, q.T, w1, length)
         refit = sum(ws[j] * r * r for j, r in enumerate(res))
+
+        def product_psi(y, w, length):
+            out = w
+            for r in _graph_residuals(model, y, length):
+                out = out * r * r
+            return out
+
+        def refit_psi(y, w, length):
+            return sum(w[j] * r * r for j, r in enumerate(_graph_residuals(model, y, length)))
+
         tag = f"mmcsa_{key[:12]}"
         objectives = {
-            "product": _objective(f"{tag}_product", x, q, w1, length, f, 1),
-            "refit": _objective(f"{tag}_refit", x, q, ws, length, refit, s),
+            "product": _objective(f"{tag}_product", model, x, q, w1, length, f, product_psi, 1),
+            "refit": _objective(f"{tag}_refit", model, x, q, ws, length, refit, refit_psi, s),
         }
-        residuals = ca.Function(f"{tag}_res", [x, q, length], [ca.vertcat(*res)])
-        _DEFS[key] = _KernelDefs(objectives, residuals)
+        residuals = ca.Function(f"{tag}_res", [x, q, length], _dense(ca.vertcat(*res)))
+        frame = ca.Function(f"{tag}_frame", [x], _dense(_frame_quantities(x[:d], d)))
+        _DEFS[key] = _KernelDefs(objectives, residuals, frame)
     return _DEFS[key]
 
 
@@ -255,6 +413,8 @@ typedef int (*kernel_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_
 #define SZ_IW {sz_iw}
 #define SZ_W {sz_w}
 #define NOUT_MAX {nout_max}
+#define NFRAME {nframe}
+#define NACC_MAX {nacc_max}
 
 /* Model j owns points lo[j] <= i < hi[j] of q (row i: D coordinates) and of w
    (row i: nw weights). out[j] (nout values) receives the sum of the kernel
@@ -291,6 +451,53 @@ static int sum_kernel(kernel_t kernel, long long nw, long long nh, int full, lon
   return 0;
 }}
 
+int {frame}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+
+/* Derivatives by moments: per model, the frame once, the moments of every
+   point summed in point order, then the per-model assembly. out[j] receives
+   1 + NV + nh values. */
+static int sum_moments(kernel_t acc, kernel_t finish, long long nw, long long nacc, long long nh,
+                       long long m, const long long* lo, const long long* hi, const double* x,
+                       const double* q, const double* w, const double* L, double* out) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  casadi_real frame[NFRAME];
+  casadi_real sums[NACC_MAX];
+  casadi_real tmp[NACC_MAX];
+  for (long long j = 0; j < m; ++j) {{
+    arg[0] = x + j * NV;
+    res[0] = frame;
+    int status = {frame}(arg, res, iw, work, 0);
+    if (status) return status;
+    memset(sums, 0, sizeof(double) * nacc);
+    arg[3] = L + j;
+    arg[4] = frame;
+    for (long long i = lo[j]; i < hi[j]; ++i) {{
+      const double* wi = w + i * nw;
+      int any = 0;
+      for (long long c = 0; c < nw; ++c) any |= (wi[c] != 0.0);
+      if (!any) continue;
+      arg[1] = q + i * D;
+      arg[2] = wi;
+      res[0] = tmp;
+      status = acc(arg, res, iw, work, 0);
+      if (status) return status;
+      for (long long c = 0; c < nacc; ++c) sums[c] += tmp[c];
+    }}
+    double* o = out + j * (1 + NV + nh);
+    arg[1] = frame;
+    arg[2] = sums;
+    res[0] = o;
+    res[1] = o + 1;
+    res[2] = o + 1 + NV;
+    status = finish(arg, res, iw, work, 0);
+    if (status) return status;
+  }}
+  return 0;
+}}
+
 int {res}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* Residuals of every point of every model, rows in model order. */
@@ -318,6 +525,8 @@ int {res}_eval(long long m, const long long* lo, const long long* hi, const doub
 _DRIVER_OBJECTIVE = r"""
 int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int {fgh}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {acc}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {finish}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 int {f}_sum(long long m, const long long* lo, const long long* hi, const double* x,
             const double* q, const double* w, const double* L, double* out) {{
@@ -326,7 +535,7 @@ int {f}_sum(long long m, const long long* lo, const long long* hi, const double*
 
 int {fgh}_sum(long long m, const long long* lo, const long long* hi, const double* x,
               const double* q, const double* w, const double* L, double* out) {{
-  return sum_kernel({fgh}, {nw}, {nh}, 1, m, lo, hi, x, q, w, L, out);
+  return sum_moments({acc}, {finish}, {nw}, {nacc}, {nh}, m, lo, hi, x, q, w, L, out);
 }}
 """
 
@@ -339,7 +548,10 @@ def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
         d=model.dim,
         s=model.s,
         res=defs.residuals.name(),
-        sz_arg=max(max(fn.sz_arg() for fn in fns), 4),
+        frame=defs.frame.name(),
+        nframe=defs.frame.numel_out(0),
+        nacc_max=max(o.acc.numel_out(0) for o in defs.objectives.values()),
+        sz_arg=max(max(fn.sz_arg() for fn in fns), 5),
         sz_res=max(max(fn.sz_res() for fn in fns), 3),
         sz_iw=max(max(fn.sz_iw() for fn in fns), 1),
         sz_w=max(max(fn.sz_w() for fn in fns), 1),
@@ -347,7 +559,13 @@ def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
     )
     for obj in defs.objectives.values():
         text += _DRIVER_OBJECTIVE.format(
-            f=obj.value.name(), fgh=obj.derivatives.name(), nw=obj.n_weights, nh=len(obj.rows)
+            f=obj.value.name(),
+            fgh=obj.derivatives.name(),
+            acc=obj.acc.name(),
+            finish=obj.finish.name(),
+            nw=obj.n_weights,
+            nh=len(obj.rows),
+            nacc=obj.acc.numel_out(0),
         )
     return text
 
@@ -607,24 +825,34 @@ class Kernels:
         return out
 
     def _sum_interpreted(self, obj, full, lo, hi, x, q, w, length, nout) -> np.ndarray:
-        out = np.zeros((len(lo), nout))
+        """The C loops of the driver, with interpreted CasADi."""
+        m = len(lo)
         idx = _ranges(lo, hi)
-        owner = np.repeat(np.arange(len(lo)), hi - lo)
+        owner = np.repeat(np.arange(m), hi - lo)
         w = w.reshape(len(w), obj.n_weights)
         keep = np.any(w[idx] != 0.0, axis=1)  # as the C loop: zero weights are padding
         idx, owner = idx[keep], owner[keep]
-        fn = obj.derivatives if full else obj.value
-        block = 4096  # bounds the temporaries (nh x block doubles)
+        if full:
+            frame = np.asarray(self._map("frame", m, self.defs.frame)(x.T)).reshape(-1, m).T
+            fn, extra = obj.acc, (frame,)
+            sums = np.zeros((m, obj.acc.numel_out(0)))
+        else:
+            fn, extra = obj.value, ()
+            sums = np.zeros((m, 1))
+        block = 4096  # bounds the temporaries (outputs x block doubles)
         for s in range(0, len(idx), block):
             i, j = idx[s : s + block], owner[s : s + block]
             n = len(i)
             mapped = self._map(fn.name(), n, fn)
-            res = mapped(x[j].T, q[i].T, w[i].T, length[j][None, :])
-            res = res if isinstance(res, tuple | list) else [res]
-            vals = np.vstack([np.asarray(r).reshape(-1, n) for r in res])
+            args = [x[j].T, q[i].T, w[i].T, length[j][None, :]] + [e[j].T for e in extra]
+            vals = np.asarray(mapped(*args)).reshape(-1, n)
             # Unbuffered, in point order: the same sequential sums as the C loop.
-            np.add.at(out, j, vals.T)
-        return out
+            np.add.at(sums, j, vals.T)
+        if not full:
+            return sums
+        finish = self._map(obj.finish.name(), m, obj.finish)
+        res = finish(x.T, frame.T, sums.T)
+        return np.vstack([np.asarray(r).reshape(-1, m) for r in res]).T.copy()
 
     def _map(self, name: str, n: int, fn: ca.Function) -> ca.Function:
         key = (name, n)

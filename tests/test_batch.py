@@ -83,6 +83,10 @@ def test_batch_agrees_with_ipopt_on_every_builtin_model(name, rng):
         assert batched[i].success and batched[i].status == 0
         assert match_targets(batched[i].targets, ipopt[i].targets) < 1e-7, i
         assert abs(abs(batched[i].normal @ ipopt[i].normal) - 1) < 1e-9
+        # The offsets evaluated for the whole batch are the model's own.
+        length = np.max(np.linalg.norm(cases[i].points - cases[i].reference, axis=1))
+        own = local.model.target_offsets(batched[i].x, length) * length
+        np.testing.assert_array_equal(batched[i].offsets, own)
 
 
 @pytest.mark.parametrize("name", ["two-planes", "two-paraboloids", "line-parabola", "two-lines"])
