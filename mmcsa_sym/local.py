@@ -235,7 +235,12 @@ def solve_chunk(
             else:
                 w = WEIGHTS[wname](nb, x_ref)
                 hint = None if chunk.normals is None else chunk.normals[i]
-                res = local.solve(x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint)
+                try:
+                    res = local.solve(
+                        x_ref, nb, w, scale=chunk.scale[i], side=side, normal_hint=hint
+                    )
+                except Exception as exc:  # one failing model must not stop the run
+                    res = local._failure(9, np.asarray(x_ref, dtype=float), None, _one_line(exc))
             # Status 5 ends the chain early (below); it must be recorded all the same.
             if res.success or res.status == 5 or j == len(steps) - 1:
                 out.normals[i] = res.normal
@@ -257,6 +262,12 @@ def solve_chunk(
         if progress is not None:
             progress(1)
     return out
+
+
+def _one_line(exc: Exception, limit: int = 300) -> str:
+    """``Type: message`` on one line (CasADi's messages span several), shortened."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _empty(m: int, s: int, dim: int, steps: list[str]) -> LocalSolutions:

@@ -39,6 +39,7 @@ STATUS_MESSAGES: dict[int, str] = {
     6: "non-finite result",
     7: "degenerate neighbourhood",
     8: "the normal turned away from the surface normal",
+    9: "the local solve raised an error",
 }
 SUCCESS_STATUSES = frozenset({0, 1})
 
