@@ -403,7 +403,12 @@ def solve_batch(
         prepared = []
         for i in items:
             capture = _Capture(local)
-            run(i, capture)
+            try:
+                run(i, capture)
+            except Exception:
+                # Left to the caller's IPOPT path, which reports it for this
+                # reference point alone.
+                continue
             if capture.seen is not None:  # else LocalSolver.solve ended early
                 prepared.append(_Prepared(index=i, **capture.seen))
         solved = _solve_prepared(local, kernels, prepared, tol, max_iter)
