@@ -89,8 +89,8 @@ def dask_map(
         futures: list[Any] = []
         try:
             _check_workers(client)
-            # One key per run and chunk: pure=True would hash every chunk's
-            # arrays, and equal chunks of two runs must not share a result.
+            # Explicit keys, unique per run: readable on the dashboard, and
+            # no hashing of every chunk's arrays as pure=True would do.
             run_id = uuid.uuid4().hex[:12]
             items = list(args)
             for i, item in enumerate(items):
