@@ -1,6 +1,6 @@
 """Time per local model: SciPy SLSQP (FD and exact gradients), IPOPT (interpreted, compiled), batch.
 
-Run:  python benchmarks/bench_local.py [--grid 10] [--k 200] [--repeats 3]
+Run:  python benchmarks/bench_local.py [--grid 16] [--k 200] [--repeats 3]
 
 One process, one core, the same neighbourhoods and the same starting points
 for every method. The data are the paper's noisy thin walls (noise 22.5 % of
@@ -27,8 +27,9 @@ Times are CPU time of the process (``time.process_time``), so that other load
 on the machine does not count. Per method: median and min-max time per local
 model (for the per-model methods: each model's best of ``repeats`` runs,
 spread over the models; for the batch: the spread over repeats), the ratio of
-the median to slsqp-fd, the err (14) of the target points and their largest
-distance to IPOPT's.
+the median to slsqp-fd, the err (14) of the target points, their largest
+distance to IPOPT's, and the ratio to slsqp-fd once the initial guess (the
+same for every method) is counted in.
 """
 
 from __future__ import annotations
@@ -287,8 +288,9 @@ def run(name: str, grid: int, k: int, repeats: int) -> None:
     )
     print(
         f"{'method':12s} {'median ms':>10s} {'min-max ms':>16s} {'vs slsqp-fd':>12s} "
-        f"{'err (14)':>12s} {'max |T - T_ipopt|':>18s} {'failed':>7s}"
+        f"{'err (14)':>12s} {'max |T - T_ipopt|':>18s} {'failed':>7s} {'incl. guess':>12s}"
     )
+    guess = np.median(t_guess)
     for label in times:
         t = times[label] * 1e3
         targets = np.array([r.targets for r in results[label]])
@@ -298,18 +300,23 @@ def run(name: str, grid: int, k: int, repeats: int) -> None:
         print(
             f"{label:12s} {np.median(t):10.3f} {t.min():7.3f}-{t.max():<8.3f} "
             f"{base / np.median(times[label]):11.1f}x {target_err(data, targets[ok]):12.4e} "
-            f"{diff:18.1e} {failed:7d}{extra}"
+            f"{diff:18.1e} {failed:7d} {(guess + base) / (guess + np.median(times[label])):11.1f}x"
+            f"{extra}"
         )
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--grid", type=int, default=10, help="grid x grid reference points")
+    ap.add_argument("--grid", type=int, default=16, help="grid x grid reference points")
     ap.add_argument("--k", type=int, default=200, help="mean neighbourhood size")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--models", nargs="+", default=list(DATASETS), choices=list(DATASETS))
-    ap.add_argument("--init", default="cluster", choices=["cluster", "paper"],
-                    help="initial guess of every method (default: the library's)")
+    ap.add_argument(
+        "--init",
+        default="cluster",
+        choices=["cluster", "paper"],
+        help="initial guess of every method (default: the library's)",
+    )
     args = ap.parse_args()
     global INIT
     INIT = args.init
