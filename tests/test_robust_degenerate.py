@@ -247,7 +247,7 @@ def test_initial_normal_pointing_down(tmp_path, monkeypatch):
     np.testing.assert_allclose(np.abs(est.normals_[:, 2]), 1.0, atol=1e-12)
 
 
-def test_initial_normal_exactly_minus_e3():
+def test_initial_normal_exactly_minus_e3(monkeypatch):
     # The same at the level of one local solve, with n0 = (0, 0, -1) exactly.
     data = plane_pair(n=1500, noise_fraction=0.0, seed=4, grid=3)
     x = np.array([0.1, -0.1, 0.02])
@@ -255,11 +255,10 @@ def test_initial_normal_exactly_minus_e3():
     local = LocalSolver("two-planes")
     seen = []
     real = solver_module.initial_guess
-    try:
-        solver_module.initial_guess = lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
-        res = local.solve(x, nb, gauss_weights(nb, x), normal_hint=np.array([0.0, 0.0, -1.0]))
-    finally:
-        solver_module.initial_guess = real
+    monkeypatch.setattr(
+        solver_module, "initial_guess", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
+    )
+    res = local.solve(x, nb, gauss_weights(nb, x), normal_hint=np.array([0.0, 0.0, -1.0]))
     np.testing.assert_array_equal(seen[0].rotation[-1], [0.0, 0.0, -1.0])
     assert res.success
     np.testing.assert_allclose(np.sort(res.targets[:, 2]), [0.02, 0.04], atol=1e-12)
