@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mmcsa_sym.reproduce.experiments import (
+    COMPARISON_DATA,
     EXPERIMENTS,
     FULL,
     QUICK,
@@ -64,7 +65,7 @@ def run(protocol: Protocol, *, verbose: bool = True) -> tuple[dict[str, Any], Ru
     by_key = {e.key: e for e in EXPERIMENTS}
     results["comparison"] = {
         key: runner.timed(f"comparison {key}", lambda key=key: runner.comparison(by_key[key]))
-        for key in ("fig18-cylinder-scan", "fig12-sphere-noisy")
+        for key in COMPARISON_DATA
     }
     results["sweeps"] = {
         axis: runner.timed(f"sweep {axis}", lambda axis=axis: runner.sweep(axis))

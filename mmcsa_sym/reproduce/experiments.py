@@ -33,6 +33,8 @@ from mmcsa_sym.datasets import DATASETS, PAPER_NOISE_FRACTION, PAPER_OFFSET, Dat
 from mmcsa_sym.metrics import label_accuracy
 
 __all__ = [
+    "COMPARISON_DATA",
+    "COMPARISON_METHODS",
     "CURVE_EXPERIMENTS",
     "EXPERIMENTS",
     "FULL",
@@ -292,6 +294,10 @@ SWEEP_METHODS = {
     "boundary approximation": ("boundary", None),
 }
 
+#: Data of the Fig. 19 comparison: the scan (as the paper), the noisy sphere, and the noisy plane
+#: (a flat wall, where each cluster's plane is the exact model).
+COMPARISON_DATA = ("fig18-cylinder-scan", "fig12-sphere-noisy", "fig10-plane-noisy")
+
 #: Fig. 19 methods, in the paper's order (a)-(c), then the practitioner's baseline (d).
 COMPARISON_METHODS = {
     "(a) MPA + surface fitting": ("mpa-surface", 3),
@@ -549,6 +555,12 @@ class Runner:
         self.n_fits += 1
         sc = score(est.targets_, est.success_, est.sheets_, ds)
         sc["seconds"] = seconds
+        sc["radius"] = float(np.median(est.radius_))
+        if auto_references:
+            # Border references have half balls; the grid's box holds the interior ones.
+            inner = over_references(ds, est.references_)
+            sc["err_interior"] = score(est.targets_[inner], est.success_[inner], [], ds)["err"]
+            sc["interior"] = int(np.count_nonzero(inner))
         if labels and est.targets_.shape[1] == ds.n_sheets:
             sc["label_accuracy"] = label_accuracy(est.labels_, ds.side)
         run = _Run(sc, est.radius_, est.targets_, est.normals_, est.sheets_)
@@ -721,7 +733,8 @@ class Runner:
 
 def _aggregate(runs: list[dict[str, Any]], seeds: tuple[int, ...]) -> dict[str, Any]:
     out: dict[str, Any] = {"seeds": list(seeds)}
-    for key in ("err", "sheet_err", "label_accuracy", "bias", "seconds"):
+    for key in ("err", "sheet_err", "label_accuracy", "bias", "radius", "err_interior",
+                "interior", "seconds"):
         vals = [r.get(key) for r in runs]
         if any(v is not None for v in vals):
             out[key] = summarise(vals)

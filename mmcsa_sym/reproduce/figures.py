@@ -32,6 +32,7 @@ from mmcsa_sym.reproduce.experiments import (
     sheet_points,
     true_offsets,
     wall_coordinates,
+    wall_offset,
     wall_position,
 )
 
@@ -78,20 +79,39 @@ def _section_row(ds: Dataset) -> tuple[float, float]:
 # --------------------------------------------------------------------------- panels
 
 
+def _true_index(ds: Dataset, targets: np.ndarray) -> np.ndarray:
+    """(s,) int: the true sheet nearest to each found sheet, so colours match the true sides.
+
+    A one-sheet method (MPA) keeps index 0.
+    """
+    s = targets.shape[1]
+    if s != ds.n_sheets:
+        return np.zeros(s, dtype=int)
+    ok = np.all(np.isfinite(targets), axis=(1, 2))
+    mean = [float(np.mean(wall_offset(ds, targets[ok, j]))) if ok.any() else 0.0
+            for j in range(s)]
+    true = true_offsets(ds)
+    return np.array([int(np.argmin(np.abs(true - m))) for m in mean])
+
+
+def _colour(j: int) -> str:
+    return "0.6" if j < 0 else SHEET_COLOURS[int(j) % len(SHEET_COLOURS)]
+
+
 def _scatter_sides(ax: Any, pts: np.ndarray, side: np.ndarray, size: float) -> None:
     for j in np.unique(side):
         m = side == j
-        colour = "0.6" if j < 0 else SHEET_COLOURS[int(j) % len(SHEET_COLOURS)]
         coords = [pts[m, i] for i in range(pts.shape[1])]
-        ax.scatter(*coords, s=size, c=colour, alpha=0.5, linewidths=0)
+        ax.scatter(*coords, s=size, c=_colour(j), alpha=0.5, linewidths=0,
+                   label="outliers" if j < 0 else f"side {j}")
 
 
-def _sheet_curves(ax: Any, sheets: list, ds: Dataset) -> None:
+def _sheet_curves(ax: Any, sheets: list, ds: Dataset, order: np.ndarray) -> None:
     """The fitted sheets over the reference points' region (surfaces as meshes)."""
     for j, sh in enumerate(sheets):
         if isinstance(sh, Exception):
             continue
-        colour = SHEET_COLOURS[j % len(SHEET_COLOURS)]
+        colour = _colour(order[j])
         if hasattr(sh, "support"):
             g = sh.support.shape[0]
             step = max(1, g // 40)
@@ -104,16 +124,15 @@ def _sheet_curves(ax: Any, sheets: list, ds: Dataset) -> None:
         else:
             q = sheet_points(sh, ds)
             ax.plot(*[q[:, i] for i in range(q.shape[1])], color=colour, lw=1.2,
-                    label=f"B-spline sheet {j}")
+                    label=f"B-spline, side {order[j]}")
 
 
-def _targets(ax: Any, targets: np.ndarray, marker: str = "x", size: float = 14) -> None:
+def _targets(ax: Any, targets: np.ndarray, order: np.ndarray, size: float = 14) -> None:
     for j in range(targets.shape[1]):
         tj = targets[:, j]
         tj = tj[np.all(np.isfinite(tj), axis=1)]
-        ax.scatter(*[tj[:, i] for i in range(tj.shape[1])], s=size, marker=marker,
-                   c=SHEET_COLOURS[j % len(SHEET_COLOURS)], linewidths=0.8,
-                   label=f"targets, sheet {j}")
+        ax.scatter(*[tj[:, i] for i in range(tj.shape[1])], s=size, marker="x",
+                   c=_colour(order[j]), linewidths=0.8, label=f"targets, side {order[j]}")
 
 
 def _section(
@@ -139,11 +158,15 @@ def _section(
         where = ""
     idx = np.flatnonzero(m)
     idx = idx[_thin(len(idx), most)]
-    lab = np.zeros(len(idx), dtype=int) - 1 if labels is None else labels[m][_thin(m.sum(), most)]
+    if labels is None:
+        lab = np.full(len(idx), -1)
+    else:
+        lab = labels[m][_thin(m.sum(), most)]
+        order = _true_index(ds, methods[0][1])
+        lab = np.where(lab >= 0, order[np.clip(lab, 0, None)], -1)
     for j in np.unique(lab):
         k = lab == j
-        colour = "0.6" if j < 0 else SHEET_COLOURS[int(j) % len(SHEET_COLOURS)]
-        ax.scatter(pos[idx[k], 0], off[idx[k]], s=2, c=colour, alpha=0.3, linewidths=0)
+        ax.scatter(pos[idx[k], 0], off[idx[k]], s=2, c=_colour(j), alpha=0.3, linewidths=0)
     for o in true_offsets(ds):
         ax.axhline(o, **TRUE_STYLE)
     for name, targets, sheets, marker in methods:
@@ -153,6 +176,7 @@ def _section(
         keep = np.abs(tp[:, 1] - v0) < max(half * 4, 1e-9) if ds.kind == "surface" else slice(None)
         ax.scatter(tp[keep, 0], to[keep], s=28, marker=marker, c="k", linewidths=0.9,
                    label=f"targets, {name}", zorder=4)
+        order = _true_index(ds, targets)
         for j, sh in enumerate(sheets):
             if isinstance(sh, Exception):
                 continue
@@ -160,9 +184,8 @@ def _section(
             qp, qo = wall_coordinates(ds, q)
             sel = np.abs(qp[:, 1] - v0) < half if ds.kind == "surface" else slice(None)
             u, o = _binned(qp[sel, 0], qo[sel])
-            ax.plot(u, o, color=SHEET_COLOURS[j % len(SHEET_COLOURS)], lw=1.4,
-                    ls="-" if marker == "x" else ":",
-                    label=f"B-spline sheet {j}, {name}")
+            ax.plot(u, o, color=_colour(order[j]), lw=1.4, ls="-" if marker == "x" else ":",
+                    label=f"B-spline, side {order[j]}, {name}")
     ax.set_ylabel("offset from the true middle sheet / d")
     ax.set_xlabel({"cylinder-scan": "arc length on the middle cylinder",
                    "double-helix": "helix parameter t = z / rise"}.get(ds.name, "x"))
@@ -210,13 +233,22 @@ def experiment_figure(
     size = 2.0 if d == 3 else 3.0
     _scatter_sides(ax_a, ds.points[sel], ds.side[sel], size)
     ref = ds.references
-    ax_a.scatter(*[ref[:, i] for i in range(d)], s=10, c="k", marker="o",
+    ax_a.scatter(*[ref[:, i] for i in range(d)], s=6, c="k", marker="o",
                  label=f"{len(ref)} reference points")
     ax_a.set_title(f"(a) {len(ds.points)} points (colour: true side), noise std "
                    f"{ds.noise:.3g} = {ds.noise / ds.offset:.3g} d", fontsize=9)
-    ax_a.legend(fontsize=7, loc="upper left")
-    _targets(ax_b, ours.targets_)
-    _sheet_curves(ax_b, ours.sheets_, ds)
+    ax_a.legend(fontsize=7, loc="upper left", markerscale=2.5)
+    order = _true_index(ds, ours.targets_)
+    _targets(ax_b, ours.targets_, order)
+    _sheet_curves(ax_b, ours.sheets_, ds, order)
+    if ds.name in ("cylinder-scan", "double-helix"):
+        # Closed-ish shapes: equal scales show the bend; graphs keep matplotlib's stretch of z,
+        # without which a wall 0.02 thick over a unit square is one flat sheet.
+        for a in (ax_a, ax_b):
+            a.set_box_aspect(np.ptp(ds.points, axis=0))
+            if ds.name == "cylinder-scan":
+                a.view_init(elev=50, azim=-120)  # from above the axis: the sector's bend shows
+                a.locator_params(nbins=4)
     n_ok = int(np.count_nonzero(ours.success_))
     ax_b.set_title(f"(b) targets of {n_ok}/{len(ours.success_)} local models (ours) and "
                    "B-spline sheets", fontsize=9)

@@ -85,8 +85,6 @@ def _worse_rows(results: dict[str, Any]) -> list[tuple[str, str, float, float]]:
 def _protocol(results: dict[str, Any]) -> list[str]:
     p = results["protocol"]
     d = p["offset"]
-    noisy = next(e for e in TABLE_EXPERIMENTS if e.noisy)
-    ds = results["experiments"][noisy.key]["dataset_params"]
     curves = ", ".join(
         f"{e.dataset} {results['experiments'][e.key]['dataset_params']['n_per_sheet']} per curve "
         f"(offset {results['experiments'][e.key]['dataset_params']['offset']:g})"
@@ -119,7 +117,6 @@ def _protocol(results: dict[str, Any]) -> list[str]:
         f"| curves | {curves}; noise 0.225 × offset; the generators' references (32, 32, 24 and "
         "64 points uniform along the true middle curve) |",
         f"| workers | n_jobs = {p['n_jobs']} |",
-        f"| dataset example | `{noisy.dataset}`: {ds.get('references', '')} |",
     ]
 
 
@@ -157,12 +154,14 @@ def _comparison(results: dict[str, Any], figure: str | None) -> list[str]:
         "- **target err** is err (14) of the method's target points; MPA has one target per "
         "reference, which stands in for both sheets (its distance to each true sheet is counted).",
         "- **sheet err** = sqrt(Σ_j mean_q dist(q, true sheet j)²) over the points q of a regular "
-        "120 × 120 parameter grid on the supported part of fitted B-spline sheet j; MPA's single "
-        "sheet is measured against both true sheets.",
+        "120 × 120 parameter grid (2000 points for curves) on fitted B-spline sheet j, those over "
+        "the box spanned by the reference points (beyond it the splines only extrapolate); MPA's "
+        "single sheet is measured against both true sheets.",
         "- (a) MPA: the estimator with the built-in `mpa-surface` model (s = 1).",
         "- (b) boundary approximation: per ball, the 1 % and 99 % quantiles of the heights along "
-        "the local PCA normal (above the ball's least-squares plane) are the two envelope "
-        "targets; a B-spline surface is fitted to each envelope.",
+        "the PCA normal of the ball of twice the radius (measured from the plane through the "
+        "ball's centroid) are the two envelope targets; a B-spline surface is fitted to each "
+        "envelope.",
         "- (c) MMSA two planes + surface fitting, with the paper's objective and with ours.",
         "- (d) per ball, 1-D 2-means of the heights along the PCA normal, a least-squares plane "
         "per cluster, target = where it meets the normal line; B-spline surface per sheet.",
@@ -186,8 +185,38 @@ def _comparison(results: dict[str, Any], figure: str | None) -> list[str]:
                 f"{_pct(m.get('label_accuracy'))} |"
             )
         lines.append("")
+    lines += _comparison_notes(results)
     if figure:
         lines += [f"![Fig. 19]({figure})", ""]
+    return lines
+
+
+def _comparison_notes(results: dict[str, Any]) -> list[str]:
+    comp = results["comparison"]
+    lines = ["What the numbers say:", ""]
+    for key, c in comp.items():
+        exp = next(e for e in EXPERIMENTS if e.key == key)
+        best = min(c["methods"], key=lambda m: c["methods"][m]["err"]["mean"])
+        lines.append(f"- {exp.figure} data: lowest target err: {best}.")
+    lines += [
+        "- MPA finds one middle sheet, about d/2 from each true sheet, and the boundary envelopes "
+        "lie about two noise std outside the sheets: neither separates the sides.",
+    ]
+    sphere = results["experiments"].get("fig12-sphere-noisy")
+    if sphere and "fig10-plane-noisy" in comp:
+        r = _stat(sphere["ours"], "radius")
+        sag = r * r / (4 * 0.9)
+        lines.append(
+            "- The cluster baseline is the best method on the flat noisy plane: there each "
+            "cluster is exactly one plane, and its unweighted fit gives every point of the ball "
+            "the same weight, where the Gauss weights (4) of MMSA concentrate on fewer points "
+            "and pull the sheets inward (see the notes under the tables). On curved walls the "
+            "same unweighted plane over the "
+            f"whole ball sags: by r²/(4R) = {sag:.2e} per sheet on the sphere (r = {r:.3g}, "
+            f"R = 0.9), i.e. err ≈ {np.sqrt(2) * sag:.2e}, which is what it scores; MMSA's "
+            "weights concentrate near the reference point and keep the sag several times smaller."
+        )
+    lines.append("")
     return lines
 
 
@@ -235,7 +264,20 @@ def _init(results: dict[str, Any]) -> list[str]:
             f"{_e(row['results'][c]['err']['mean'])} ({_solved(row['results'][c])})" for c in cols
         ]
         lines.append(f"| {row['figure']} {row['experiment']} | " + " | ".join(cells) + " |")
-    lines.append("")
+    gaps = [
+        abs(r["results"][f"init=paper, {v}"]["err"]["mean"]
+            / r["results"][f"init=cluster, {v}"]["err"]["mean"] - 1)
+        for r in rows for v in ("paper", "ours")
+    ]
+    lines += [
+        "",
+        f"The two schemes differ by at most {100 * max(gaps):.1f} % in err (14) on these cases, "
+        "and solve the same number of local models: the initial guess leaves no measurable trace "
+        "in these cases, the four curves included. The cluster default is kept because it "
+        "starts every component on its own sheet, which the paper's rule (offsets from the "
+        "uppermost point) does not promise for s > 2; these cases do not show that it matters.",
+        "",
+    ]
     return lines
 
 
@@ -252,23 +294,35 @@ def _references(results: dict[str, Any]) -> list[str]:
         "reference points (ours, refine=3), seeds "
         f"{results['protocol']['sweep_seeds']}:",
         "",
-        "| Example | paper | ours, grid references | ours, references from the data | solved |",
-        "|---|---|---|---|---|",
+        "| Example | paper | ours, grid references | ours, references from the data | same, "
+        "interior references only | references (interior) |",
+        "|---|---|---|---|---|---|",
     ]
     for row in rows:
         grid = results["experiments"][row["experiment"]]["ours"]["err"]
         lines.append(
             f"| {row['row']} | {row['paper_value']:.4e} | {_ms(grid)} | "
-            f"{_ms(row['auto']['err'])} | {_solved(row['auto'])} |"
+            f"{_ms(row['auto']['err'])} | {_ms(row['auto'].get('err_interior'))} | "
+            f"{_solved(row['auto'])} ({sum(row['auto']['interior']['values']):.0f}) |"
         )
-    lines.append("")
+    lines += [
+        "",
+        "Interior references are those over the box of the grid references; the others have "
+        "half balls at the border of the cloud, where a local fit sees one side only of its "
+        "reference point. The data-driven references are slightly off the true middle surface, "
+        "which does not matter: target points are where the sheets meet the normal line.",
+        "",
+    ]
     return lines
+
+
+def _stat(res: dict[str, Any], key: str) -> float:
+    return float(res[key]["mean"])
 
 
 def _explain(results: dict[str, Any]) -> list[str]:
     f = results["protocol"]["noise_fraction"]
     d = results["protocol"]["offset"]
-    bias = np.sqrt(0.25 + f * f) - 0.5
     worse = _worse_rows(results)
     lines = ["### Rows above the paper's value", ""]
     if not worse:
@@ -278,17 +332,32 @@ def _explain(results: dict[str, Any]) -> list[str]:
             name = "paper objective (refine=0)" if variant == "paper" else "ours (refine=3)"
             lines.append(f"- {row}, {name}: {m:.3e} against the paper's {p:.4e}.")
         lines.append("")
+    plane = results["experiments"]["fig10-plane-noisy"]
+    b_paper, b_ours = _stat(plane["paper"], "bias"), _stat(plane["ours"], "bias")
+    rho = _stat(plane["ours"], "radius") / 3  # half the mean distance to X in a uniform disc
+    product = np.sqrt(0.25 + f * f) - 0.5
+    pull = f * f * d * d / rho**2
     lines += [
-        "Why the paper objective loses precision under noise: for a symmetric wall with Gaussian "
-        "noise of std σ, the product objective E[(h − c₁)²(h − c₂)²] over heights h is minimised "
-        f"by sheets at ±√(d²/4 + σ²), i.e. each sheet is pushed outward by (√(1/4 + {f:g}²) − "
-        f"1/2) d = {bias:.4f} d = {bias * d:.2e} at this noise. With Gauss weights and the "
-        "anchored first sheet the measured mean outward error of the targets is in the column "
-        "\"mean target error along the normal\" of each experiment below. The assignment refit "
-        "(ours) removes most of this bias; what remains of err (14) is then mostly the sampling "
-        "error of a weighted plane fit to the ~10² points of one sheet in B_x. The paper does not "
-        "say whether \"22.5 % noise\" is the std or the amplitude of its noise; with a smaller "
-        "effective std the bias, and its plane-noisy value, would be smaller.",
+        "Why the paper's objective loses precision under noise, and what is left in ours:",
+        "",
+        "- For a symmetric wall with Gaussian noise of std σ = f d, the product objective "
+        "E[(h − c₁)²(h − c₂)²] over the heights h is minimised by sheets at ±√(d²/4 + σ²): each "
+        f"sheet is pushed outward by (√(1/4 + f²) − 1/2) d = {product:.3f} d at f = {f:g}.",
+        "- The Gauss weights (4) are centred on the reference point, in the middle of the wall, so "
+        "within each noisy sheet they favour the points on its inner side: a weighted mean of "
+        f"heights moves inward by about 2σ²(d/2)/ρ² = {pull:.3f} d (ρ ≈ r/3 = {rho:.3g}, r the "
+        "radius of B_x). This acts on both objectives.",
+        "- Measured mean target offset along the normal on the noisy plane (outward positive): "
+        f"paper objective {b_paper:+.4f} d, ours {b_ours:+.4f} d. A bias b on both sheets alone "
+        f"gives err (14) = √2·|b|·d: {np.sqrt(2) * abs(b_paper) * d:.2e} for the paper objective "
+        f"(already above the paper's 8.91e-4 before any sampling error) and "
+        f"{np.sqrt(2) * abs(b_ours) * d:.2e} for ours; the rest of ours is the sampling error of "
+        "the local fits.",
+        "- The paper does not say whether \"22.5 % noise\" is a std or an amplitude. Uniform noise "
+        f"of amplitude {f:g} d has std {f / np.sqrt(3):.3f} d and a product-objective bias of "
+        f"{np.sqrt(0.25 + f * f / 3) - 0.5:.3f} d, so the paper's noisy rows may well have been "
+        "measured at less noise than ours. We keep the std reading for every row rather than "
+        "choose a reading per row.",
         "",
     ]
     return lines
@@ -352,7 +421,8 @@ def render_readme(
         "target points and the fitted B-spline sheets (ours); (c) a section across the wall: "
         "offsets from the true middle sheet in units of d, of the points in a thin slab (coloured "
         "by our labels), of the targets (× ours, + paper objective) and of the fitted sheets "
-        "(lines); (d) the histogram of target errors along the normal. Scores are mean ± std "
+        "(lines); colours are the true sides, our sheets coloured by the true side they "
+        "match; (d) the histogram of target errors along the normal. Scores are mean ± std "
         "over the seeds; sheet err is defined in the Fig. 19 section.",
         "",
     ]
@@ -367,6 +437,7 @@ def render_readme(
         "| section | seconds |",
         "|---|---|",
         *[f"| {k} | {v:.1f} |" for k, v in results["runtime"]["sections"].items()],
+        f"| figures | {results['runtime'].get('figures_seconds', 0.0):.1f} |",
         "",
     ]
     return "\n".join(lines)
