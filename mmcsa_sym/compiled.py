@@ -194,9 +194,12 @@ class _KernelDefs:
     frame: ca.Function  # x -> the frame quantities of the chain kernels (one model)
 
     def functions(self) -> list[ca.Function]:
+        """The functions of the compiled library."""
         out = []
-        for obj in self.objectives.values():
-            out += [obj.value, obj.derivatives, obj.acc, obj.finish]
+        for name, obj in self.objectives.items():
+            out += [obj.value, obj.acc, obj.finish]
+            if name == "product":  # IPOPT's kernels (compiled_nlpsol)
+                out.append(obj.derivatives)
         return [*out, self.residuals, self.frame]
 
 
@@ -524,7 +527,6 @@ int {res}_eval(long long m, const long long* lo, const long long* hi, const doub
 
 _DRIVER_OBJECTIVE = r"""
 int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
-int {fgh}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int {acc}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 int {finish}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
