@@ -15,12 +15,13 @@ all models by one C call; the small dense linear algebra is batched numpy.
 
 Globalisation: where the reduced Hessian is not positive definite it is
 shifted by delta I, with delta chosen from IPOPT's own trial sequence for its
-inertia correction (so that both methods take the same steps), which makes
-every step a descent direction; an Armijo backtracking line search on f along
-the retraction accepts it. Convergence is IPOPT's test at ``tol`` 1e-12: the scaled dual
-infeasibility max|grad f + lambda grad c| / s_d and the constraint violation
-|c| are both below tol. A converged point must also be a strict local minimum
-(positive definite reduced Hessian).
+inertia correction (so that both methods tend to take the same steps), which
+makes every step a descent direction; an Armijo backtracking line search on f
+along the retraction accepts it. Convergence is IPOPT's test at ``tol``
+1e-12: the scaled dual infeasibility max|grad f + lambda grad c| / s_d and
+the constraint violation |c| are both below tol; one more Newton step then
+sharpens x in flat directions. A converged point must also be a strict local
+minimum (positive definite reduced Hessian).
 
 Anything the batch cannot vouch for (no convergence in ``max_iter``
 iterations, a failed line search, a saddle, a failed check of

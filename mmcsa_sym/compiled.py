@@ -12,17 +12,22 @@ kernels over the points:
   supplied to IPOPT;
 * :class:`Kernels` sums the kernels over the points of many models at once
   (a C loop called through ctypes), for the batched solver of
-  :mod:`mmcsa_sym.batch`.
+  :mod:`mmcsa_sym.batch`. Its derivatives go through small per-point
+  moments and a per-model assembly (see "The accumulated kernels" below),
+  which halves the arithmetic per point. The assignment refit of
+  :meth:`mmcsa_sym.solver.LocalSolver._refine` has kernels of its own.
 
 Why kernels and not ``nlpsol(...).generate_dependencies()``: the generated
 code of a whole NLP unrolls every point, so its size grows with K, and gcc
 takes 90-120 s to compile two-planes or two-paraboloids at K = 256. The
-kernels do not depend on K; one library of a few hundred lines serves every
-neighbourhood size and compiles in about a second.
+kernels do not depend on K; one library serves every neighbourhood size and
+compiles in about a second.
 
 The cache key is the SHA-256 of the serialized kernels, the driver source,
 the casadi version, the compiler and its flags. The cache folder is
-``platformdirs.user_cache_dir("mmcsa_sym")``, or ``$MMCSA_SYM_CACHE``. Set
+``platformdirs.user_cache_dir("mmcsa_sym")``, or ``$MMCSA_SYM_CACHE``. A
+library is compiled in a temporary folder and renamed into place; a lock
+file makes concurrent processes compile it once. Set
 ``MMCSA_SYM_NO_COMPILE=1`` to never compile. Without a working C compiler
 everything falls back to interpreted CasADi evaluation, with one warning per
 process.
