@@ -10,7 +10,7 @@ from conftest import exact_neighbourhood, match_targets
 from scipy.spatial import cKDTree
 
 from mmcsa_sym import batch
-from mmcsa_sym.compiled import model_kernels
+from mmcsa_sym.compiled import Kernels, model_kernels
 from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.initial import initial_guess
 from mmcsa_sym.local import make_chunks, solve_chunk, solve_local_models
@@ -87,6 +87,20 @@ def test_batch_agrees_with_ipopt_on_every_builtin_model(name, rng):
         length = np.max(np.linalg.norm(cases[i].points - cases[i].reference, axis=1))
         own = local.model.target_offsets(batched[i].x, length) * length
         np.testing.assert_array_equal(batched[i].offsets, own)
+
+
+def test_space_curves_and_interpreted_kernels(rng):
+    # Space curves are projected as in LocalSolver.solve; without a compiler the
+    # same kernels run interpreted and give the same solutions.
+    cases = _cases(rng, FAMILIES["two-parabolas"], 4, 1e-5, dim=3)
+    local = LocalSolver("two-parabolas")
+    fast = _batch(local, cases)
+    slow = _batch(local, cases, kernels=Kernels(local.model, None))
+    for nb, a, b in zip(cases, fast, slow, strict=True):
+        r = local.solve(nb.reference, nb.points, nb.weights)
+        assert a is not None and b is not None and a.targets.shape == (2, 3)
+        assert match_targets(a.targets, r.targets) < 1e-7
+        assert np.max(np.abs(a.targets - b.targets)) < 1e-12
 
 
 @pytest.mark.parametrize("name", ["two-planes", "two-paraboloids", "line-parabola", "two-lines"])
