@@ -311,11 +311,25 @@ def test_fuzz_reaches_valid_models(tmp_path):
     strict=True,
     reason="symbolic.build_model runs sympy.simplify, exponential in the nesting of functions: "
     "12 nested sin() (within the parser's limits) take minutes",
-    raises=TimeoutError,
+    raises=AssertionError,
 )
 def test_nested_functions_cannot_hang_the_model_builder(tmp_path):
     path = tmp_path / "nested.toml"
     path.write_text(_custom("a*" + "sin(" * 12 + "u" + ")" * 12))
     spec = load_model(path)  # the parser accepts it: depth 13 < 40, 28 nodes < 400
-    with _time_limit(2):
+
+    def expire(signum, frame):
+        raise TimeoutError
+
+    # SymPy may catch the first TimeoutError and carry on: the timer fires every 0.5 s after 2 s.
+    previous = signal.signal(signal.SIGALRM, expire)
+    start = time.perf_counter()
+    signal.setitimer(signal.ITIMER_REAL, 2.0, 0.5)
+    try:
         build_model(spec)
+    except Exception:  # whatever the interrupted SymPy call turned the timeout into
+        pass
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+    assert time.perf_counter() - start < 2.0
