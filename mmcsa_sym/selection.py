@@ -106,6 +106,7 @@ __all__ = [
     "check_selection",
     "choose",
     "label_by_level",
+    "level_scores",
     "mixture_bic",
     "n_free_parameters",
     "order_by_level",
@@ -120,6 +121,9 @@ AUTO = "auto"
 FLAT = {"curve": "line", "surface": "plane"}
 CURVED = {"curve": "parabola", "surface": "paraboloid"}
 
+#: Density of the uniform background component: heights over the ball span [-1, 1] in units
+#: of its radius.
+BACKGROUND = 0.5
 #: sigma floor, in units of the neighbourhood radius (about the precision of a solve).
 SIGMA_FLOOR = 1e-5
 #: Components closer than this many sigma (weighted RMS gap) coincide.
@@ -203,10 +207,14 @@ def candidate_models(
 
 
 def n_free_parameters(spec: ModelSpec) -> int:
-    """Free parameters p of a candidate in the BIC: (variables - 1) + (s - 1) + 1."""
+    """Free parameters p of a candidate in the BIC: (variables - 1) + s + 1.
+
+    The unit normal removes one decision variable; s + 1 mixing weights (the sheets and the
+    background) summing to 1 are s free ones; and sigma.
+    """
     from mmcsa_sym.symbolic import build_model
 
-    return build_model(spec).n_variables - 1 + spec.s
+    return build_model(spec).n_variables - 1 + spec.s + 1
 
 
 # ----------------------------------------------------------------------------- criterion
@@ -222,7 +230,9 @@ class MixtureFit:
     sigma : float
         Common noise std (normalised units).
     pi : (s,) float
-        Mixing weights.
+        Mixing weights of the sheets.
+    background : float
+        Mixing weight of the uniform background.
     n_eff : float
     n_params : int
     degenerate : str
@@ -233,6 +243,7 @@ class MixtureFit:
     loglik: float
     sigma: float
     pi: np.ndarray
+    background: float
     n_eff: float
     n_params: int
     degenerate: str = ""
@@ -243,23 +254,27 @@ def mixture_bic(
     weights: np.ndarray,
     n_params: int,
     *,
-    n_iter: int = 100,
-    tol: float = 1e-9,
+    n_iter: int = 200,
+    tol: float = 1e-10,
     sigma_floor: float = SIGMA_FLOOR,
     min_separation: float = MIN_SEPARATION,
     min_points: float = MIN_POINTS,
 ) -> MixtureFit:
     """BIC of a Gaussian mixture across the sheets, the geometry held fixed (module docstring).
 
+    The mixture has one more component, a uniform background of density ``BACKGROUND`` over
+    the heights of the ball, so that a few points that no sheet explains (the staggered ends
+    of sheets, strays) do not inflate the common sigma of the sheets.
+
     Parameters
     ----------
     residuals : (k, s) float
-        Residual of every point to every component along the normal.
+        Residual of every point to every component along the normal (normalised units).
     weights : (k,) float
         Non-negative point weights (normalised here).
     n_params : int
         Free parameters (see :func:`n_free_parameters`).
-    n_iter, tol : EM iterations and tolerance on the relative change of log L.
+    n_iter, tol : EM iterations and tolerance on the change of the mean log-likelihood.
     sigma_floor : float
         Smallest sigma.
     min_separation, min_points : float
@@ -278,42 +293,57 @@ def mixture_bic(
     s = r.shape[1]
     n_eff = 1.0 / float(np.sum(w * w))
     r2 = r * r
-    pi = np.full(s, 1.0 / s)
-    var = max(float(w @ r2.min(axis=1)), sigma_floor**2)
+    log_u = np.log(BACKGROUND)
+    # Robust start (median absolute residual to the nearest sheet): a mean square would let
+    # far points blow sigma up past the sheet spacing, and EM would merge the sheets.
+    nearest = np.sqrt(r2.min(axis=1))
+    order = np.argsort(nearest)
+    mad = nearest[order][np.searchsorted(np.cumsum(w[order]), 0.5)]
+    var = max((1.4826 * mad) ** 2, sigma_floor**2)
+    pi = np.full(s + 1, 0.99 / s)
+    pi[-1] = 0.01  # the background
     previous = -np.inf
+
+    def log_terms(pi: np.ndarray, var: float) -> np.ndarray:
+        gauss = -0.5 * r2 / var - 0.5 * np.log(2 * np.pi * var)
+        comps = np.column_stack([gauss, np.full(len(r), log_u)])
+        return np.log(np.maximum(pi, 1e-300)) + comps
+
     for _ in range(n_iter):
-        # log of pi_l N(r_il; 0, var), normalised per point with log-sum-exp.
-        logp = np.log(np.maximum(pi, 1e-300)) - 0.5 * r2 / var - 0.5 * np.log(2 * np.pi * var)
+        logp = log_terms(pi, var)
         top = logp.max(axis=1, keepdims=True)
         dens = np.exp(logp - top)
         total = dens.sum(axis=1, keepdims=True)
         loglik = float(w @ (top[:, 0] + np.log(total[:, 0])))
         resp = dens / total
         pi = w @ resp
-        var = max(float(w @ np.sum(resp * r2, axis=1)), sigma_floor**2)
-        if abs(loglik - previous) <= tol * max(1.0, abs(loglik)):
+        sheet_share = float(pi[:s].sum())
+        if sheet_share > 0:
+            var = max(float(w @ np.sum(resp[:, :s] * r2, axis=1)) / sheet_share, sigma_floor**2)
+        if abs(loglik - previous) <= tol:
             break
         previous = loglik
-    logp = np.log(np.maximum(pi, 1e-300)) - 0.5 * r2 / var - 0.5 * np.log(2 * np.pi * var)
+    logp = log_terms(pi, var)
     top = logp.max(axis=1)
     loglik = n_eff * float(w @ (top + np.log(np.exp(logp - top[:, None]).sum(axis=1))))
     sigma = float(np.sqrt(var))
+    sheets = pi[:s]
     degenerate = ""
-    if s > 1:
-        if np.min(pi) * n_eff < min_points:
-            degenerate = f"component {int(np.argmin(pi))} holds {np.min(pi) * n_eff:.2g} points"
-        else:
-            for a, b in itertools.combinations(range(s), 2):
-                gap = float(np.sqrt(w @ (r[:, a] - r[:, b]) ** 2))
-                if gap < min_separation * sigma:
-                    degenerate = f"components {a} and {b} coincide ({gap / sigma:.2g} sigma apart)"
-                    break
+    if np.min(sheets) * n_eff < min_points:
+        degenerate = f"component {int(np.argmin(sheets))} holds {np.min(sheets) * n_eff:.2g} points"
+    else:
+        for a, b in itertools.combinations(range(s), 2):
+            gap = float(np.sqrt(w @ (r[:, a] - r[:, b]) ** 2))
+            if gap < min_separation * sigma:
+                degenerate = f"components {a} and {b} coincide ({gap / sigma:.2g} sigma apart)"
+                break
     bic = -2.0 * loglik + n_params * np.log(n_eff)
     return MixtureFit(
         bic=float(bic),
         loglik=loglik,
         sigma=sigma,
-        pi=pi,
+        pi=sheets,
+        background=float(pi[-1]),
         n_eff=n_eff,
         n_params=int(n_params),
         degenerate=degenerate,
@@ -560,6 +590,8 @@ class Selection:
         Names of the fallback steps.
     options : dict
         The selection options used (JSON-able).
+    pooled_levels : (m, L) float or None
+        Pooled best score of every number of sheets (columns in increasing s).
     """
 
     candidates: list[ModelSpec]
@@ -568,6 +600,7 @@ class Selection:
     choice: np.ndarray
     steps: list[str] = field(default_factory=list)
     options: dict = field(default_factory=dict)
+    pooled_levels: np.ndarray | None = None
 
     @property
     def names(self) -> list[str]:
@@ -647,22 +680,73 @@ class Selection:
         }
 
 
-def choose(pooled: np.ndarray, degenerate: np.ndarray) -> np.ndarray:
-    """Least pooled score among the candidates not degenerate at the point (first on ties).
+def level_scores(scores: np.ndarray, levels: np.ndarray) -> np.ndarray:
+    """Best score of each number of sheets: (m, L) from (m, C), L = the distinct ``levels``.
+
+    Parameters
+    ----------
+    scores : (m, C) float
+        Inf where a candidate was not solved.
+    levels : (C,) int
+        s of every candidate.
+    """
+    values = np.unique(levels)
+    return np.column_stack(
+        [np.min(np.where(levels == v, scores, np.inf), axis=1) for v in values]
+    )
+
+
+def choose(
+    pooled: np.ndarray,
+    eligible: np.ndarray,
+    levels: np.ndarray | None = None,
+    pooled_levels: np.ndarray | None = None,
+) -> np.ndarray:
+    """The candidate of every point: first the number of sheets, then the family.
+
+    1. s_i: the level (number of sheets) of least pooled level score among the levels with an
+       eligible candidate at the point;
+    2. among the candidates with s_i sheets that are eligible at the point, the one of least
+       pooled score.
+
+    Ties go to the first (the simpler, in the order of :func:`candidate_models`). A point with
+    no eligible candidate at all, or none at its level, takes the least pooled score regardless
+    (its solve failed there: a failure, as for a fixed model).
 
     Parameters
     ----------
     pooled : (m, C) float
-    degenerate : (m, C) bool
+        Pooled candidate scores.
+    eligible : (m, C) bool
+        Solved and not degenerate at the point.
+    levels : (C,) int, optional
+        s of every candidate; default one level (step 2 only).
+    pooled_levels : (m, L) float, optional
+        Pooled :func:`level_scores`, columns in increasing s.
 
     Returns
     -------
     (m,) int
     """
-    score = np.where(degenerate, np.inf, pooled)
-    # A point where every candidate is degenerate or unsolved falls back to the pooled scores.
+    m, n_cand = pooled.shape
+    if levels is None:
+        levels = np.zeros(n_cand, dtype=np.int64)
+        pooled_levels = np.zeros((m, 1))
+    levels = np.asarray(levels)
+    values = np.unique(levels)
+    level_ok = np.column_stack([(eligible & (levels == v)).any(axis=1) for v in values])
+    score = np.where(level_ok, pooled_levels, np.inf)
     none = ~np.isfinite(score).any(axis=1)
-    score[none] = pooled[none]
+    score[none] = pooled_levels[none]
+    level = values[np.argmin(score, axis=1)]
+    in_level = levels[None, :] == level[:, None]
+    score = np.where(in_level & eligible, pooled, np.inf)
+    none = ~np.isfinite(score).any(axis=1)
+    score[none] = np.where(in_level[none], pooled[none], np.inf)
+    # Nothing finite at all: the first candidate of the level.
+    score[~np.isfinite(score).any(axis=1)] = np.where(in_level, 0.0, np.inf)[
+        ~np.isfinite(score).any(axis=1)
+    ]
     return np.argmin(score, axis=1)
 
 
@@ -756,8 +840,15 @@ def select_models(
         finally:
             if bar:
                 bar.close()
+    levels = np.array([c.s for c in candidates], dtype=np.int64)
     pooled = pool_scores(references, sol.bic, n_pool=n_pool, bandwidth=bandwidth)
-    choice = choose(pooled, sol.degenerate) if m else np.zeros(0, dtype=np.int64)
+    pooled_levels = pool_scores(
+        references, level_scores(sol.bic, levels), n_pool=n_pool, bandwidth=bandwidth
+    )
+    eligible = sol.success & ~sol.degenerate
+    choice = (
+        choose(pooled, eligible, levels, pooled_levels) if m else np.zeros(0, dtype=np.int64)
+    )
     options = {
         "candidates": [c.name for c in candidates],
         "score_weights": score_weights,
@@ -765,7 +856,7 @@ def select_models(
         "bandwidth": float(bandwidth),
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
-    return Selection(candidates, sol, pooled, choice, steps, options)
+    return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
 
 
 def _process_map(n_jobs: int) -> Callable[[Callable, Iterable], Iterable]:

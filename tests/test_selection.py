@@ -1,0 +1,389 @@
+"""Automatic model selection (``MMCSA("auto")``, :mod:`mmcsa_sym.selection`) on known truth.
+
+The end-to-end cases are the ones of issue 7 on small seeded clouds with explicit reference
+points; each must be chosen correctly at >= 95 % of its reference points. Their accuracy on
+larger clouds and several seeds is in ``reports/selection/README.md``.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import SEED
+from scipy.optimize import brentq
+
+from mmcsa_sym import MMCSA, datasets
+from mmcsa_sym.errors import InputError
+from mmcsa_sym.metrics import sheet_distances
+from mmcsa_sym.selection import (
+    auto_candidates,
+    candidate_models,
+    check_selection,
+    choose,
+    level_scores,
+    mixture_bic,
+    n_free_parameters,
+    order_by_level,
+    pool_scores,
+)
+
+REQUIRED = 0.95  # issue 7: each case right at >= 95 % of its reference points
+
+
+# ----------------------------------------------------------------------------- candidates
+def test_default_surface_candidates():
+    names = [c.name for c in candidate_models("surface")]
+    assert names == [
+        "1-plane",
+        "1-paraboloid",
+        "2-planes",
+        "1-paraboloid+1-plane",
+        "2-paraboloids",
+        "3-planes",
+        "1-paraboloid+2-planes",
+        "3-paraboloids",
+        "4-planes",
+        "1-paraboloid+3-planes",
+        "4-paraboloids",
+    ]
+    mixed = candidate_models("surface")[3]
+    assert [c.family for c in mixed.components] == ["paraboloid", "plane"]
+    assert mixed.components[0].anchored and not mixed.components[1].anchored
+
+
+def test_curve_candidates_options():
+    specs = candidate_models("curve", s_max=3, mixed=False)
+    assert [c.name for c in specs] == [
+        "1-line", "1-parabola", "2-lines", "2-parabolas", "3-lines", "3-parabolas",
+    ]
+    assert all(c.kind == "curve" for c in specs)
+    only = candidate_models("curve", s_max=2, families=["parabola"])
+    assert [c.name for c in only] == ["1-parabola", "2-parabolas"]  # mixed needs both families
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "words"),
+    [
+        ({"kind": "volume"}, "kind"),
+        ({"kind": "surface", "s_max": 0}, "s_max"),
+        ({"kind": "surface", "families": ["line"]}, "'line' is not a surface family"),
+        ({"kind": "curve", "families": []}, "at least one family"),
+    ],
+)
+def test_candidate_models_bad_input(kwargs, words):
+    with pytest.raises(InputError, match=words):
+        candidate_models(**kwargs)
+
+
+def test_free_parameters():
+    # (decision variables - 1 for n.n = 1) + s free mixing weights (s sheets and the
+    # background sum to 1) + sigma
+    by_name = {c.name: n_free_parameters(c) for c in candidate_models("surface")}
+    assert by_name["1-plane"] == 3 + 1 - 1 + 1 + 1  # n, xi
+    assert by_name["1-paraboloid"] == 3 + 1 + 3 - 1 + 1 + 1  # anchored: curvatures only
+    assert by_name["2-planes"] == 3 + 1 + 3 - 1 + 2 + 1
+    assert by_name["2-paraboloids"] == 3 + 1 + 3 + 6 - 1 + 2 + 1
+    curves = {c.name: n_free_parameters(c) for c in candidate_models("curve")}
+    assert curves["1-line"] == 2 + 1 - 1 + 1 + 1
+    assert curves["4-parabolas"] == 2 + 1 + 1 + 3 * 3 - 1 + 4 + 1
+
+
+def test_auto_candidates_follow_the_dimension():
+    assert {c.kind for c in auto_candidates(2)} == {"curve"}
+    assert {c.kind for c in auto_candidates(3)} == {"surface"}
+    assert {c.kind for c in auto_candidates(3, {"kind": "curve"})} == {"curve"}  # space curves
+    with pytest.raises(InputError, match="3-D points"):
+        auto_candidates(2, {"kind": "surface"})
+
+
+@pytest.mark.parametrize(
+    ("options", "key"),
+    [
+        ({"smax": 3}, "unknown key 'smax'"),
+        ({"s_max": 1.5}, "s_max"),
+        ({"families": "plane"}, "families"),
+        ({"mixed": 1}, "mixed"),
+        ({"score_weights": "gauss"}, "score_weights"),
+        ({"n_pool": 0}, "n_pool"),
+        ({"bandwidth": -1.0}, "bandwidth"),
+    ],
+)
+def test_check_selection_names_the_key(options, key):
+    with pytest.raises(InputError, match=key):
+        check_selection(options)
+
+
+def test_estimator_validates_selection(rng):
+    pts = rng.normal(size=(50, 3))
+    with pytest.raises(InputError, match="selection"):
+        MMCSA("two-planes", selection={"s_max": 2}).fit(pts)
+    with pytest.raises(InputError, match="unknown key"):
+        MMCSA("auto", selection={"sheets": 2}).fit(pts)
+    with pytest.raises(InputError, match="surface family"):
+        MMCSA("auto", selection={"families": ["line"]}).fit(pts)
+
+
+# ----------------------------------------------------------------------------- criterion
+# Residuals are in units of the neighbourhood radius: noise of a few per cent of it.
+NOISE = 0.02
+
+
+def test_mixture_rejects_a_split_noise_band_that_nearest_sheet_residuals_accept(rng):
+    # One Gaussian band, and the two "sheets" a hard-assignment fit puts at its half means.
+    x = NOISE * rng.normal(size=2000)
+    half_mean = NOISE * np.sqrt(2 / np.pi)
+    one = mixture_bic(x[:, None], np.ones_like(x), n_params=5)
+    two_r = np.column_stack([x - half_mean, x + half_mean])
+    two = mixture_bic(two_r, np.ones_like(x), n_params=9)
+    # Distance to the nearest sheet: the split looks much better (variance 1 - 2/pi) ...
+    assert np.mean(np.min(two_r**2, axis=1)) < 0.45 * np.mean(x**2)
+    # ... the mixture likelihood does not, and the penalty settles it.
+    assert one.bic < two.bic
+    assert one.sigma == pytest.approx(NOISE, rel=0.05)
+    assert one.background < 0.01
+
+
+def test_mixture_accepts_two_separated_sheets(rng):
+    # Two sheets 4.4 sigma apart (the paper's offset at 22.5 % noise), equal shares.
+    side = rng.integers(0, 2, size=600)
+    x = NOISE * (rng.normal(size=600) + np.where(side == 1, 2.2, -2.2))
+    one = mixture_bic((x - x.mean())[:, None], np.ones_like(x), n_params=5)
+    two = mixture_bic(
+        np.column_stack([x + 2.2 * NOISE, x - 2.2 * NOISE]), np.ones_like(x), n_params=9
+    )
+    assert two.bic < one.bic - 100
+    assert two.pi == pytest.approx([0.5, 0.5], abs=0.05)
+    assert two.sigma == pytest.approx(NOISE, rel=0.1)
+    assert not two.degenerate
+
+
+def test_mixture_background_takes_stray_points(rng):
+    # 5 % of the points far from the sheet (the cut ends of other sheets, strays): they go to
+    # the background instead of inflating sigma past the sheet spacing.
+    x = NOISE * rng.normal(size=1000)
+    x[:50] = rng.uniform(-0.8, 0.8, size=50)
+    fit = mixture_bic(x[:, None], np.ones_like(x), n_params=5)
+    assert fit.sigma == pytest.approx(NOISE, rel=0.1)
+    assert fit.background == pytest.approx(0.05, abs=0.02)
+
+
+def test_mixture_effective_sample_size(rng):
+    r = NOISE * rng.normal(size=(400, 1))
+    assert mixture_bic(r, np.ones(400), 5).n_eff == pytest.approx(400)
+    w = np.r_[np.ones(200), np.zeros(200)]
+    assert mixture_bic(r, w, 5).n_eff == pytest.approx(200)
+    w = rng.uniform(0.1, 1.0, 400)
+    assert mixture_bic(r, w, 5).n_eff == pytest.approx(w.sum() ** 2 / np.sum(w**2))
+
+
+def test_mixture_flags_degenerate_fits(rng):
+    x = NOISE * rng.normal(size=500)
+    coincide = mixture_bic(np.column_stack([x, x - 0.3 * NOISE]), np.ones(500), 9)
+    assert "coincide" in coincide.degenerate
+    far = mixture_bic(np.column_stack([x, x - 40 * NOISE]), np.ones(500), 9)  # holds no point
+    assert "holds" in far.degenerate
+    assert not mixture_bic(x[:, None], np.ones(500), 5).degenerate
+
+
+def test_mixture_clean_data_compare_by_parameter_count():
+    # Exact fits (residual 0): sigma is floored, so the smaller model wins on its penalty.
+    r = np.zeros((300, 1))
+    a = mixture_bic(r, np.ones(300), 5)
+    b = mixture_bic(r, np.ones(300), 8)
+    assert np.isfinite(a.bic) and a.bic < b.bic
+    assert b.bic - a.bic == pytest.approx(3 * np.log(300))
+
+
+# ----------------------------------------------------------------------------- pooling
+def test_pooling_removes_an_isolated_flip_but_keeps_a_region():
+    refs = np.column_stack([np.arange(30.0), np.zeros(30)])
+    scores = np.zeros((30, 2))
+    scores[:, 1] = 5.0  # candidate 0 is better by 5 everywhere ...
+    scores[7, 1] = -2.0  # ... except a weak flip at one point
+    scores[20:, 1] = -30.0  # and a region where candidate 1 is clearly better
+    everywhere = np.ones((30, 2), dtype=bool)
+    raw = choose(pool_scores(refs, scores, n_pool=1), everywhere)
+    assert raw[7] == 1
+    chosen = choose(pool_scores(refs, scores), everywhere)
+    assert chosen[7] == 0
+    assert np.all(chosen[:19] == 0) and np.all(chosen[21:] == 1)
+
+
+def test_pooling_ignores_unsolved_candidates():
+    refs = np.column_stack([np.arange(5.0), np.zeros(5)])
+    scores = np.array([[0.0, 1.0], [0.0, np.inf], [0.0, 1.0], [np.inf, np.inf], [0.0, 1.0]])
+    pooled = pool_scores(refs, scores, n_pool=3)
+    assert np.all(np.isfinite(pooled))  # every candidate solved at some pooled neighbour
+    assert np.all(pooled[:, 1] > pooled[:, 0])
+    alone = pool_scores(refs, scores, n_pool=1)
+    assert np.isinf(alone[1, 1]) and np.isinf(alone[3]).all()
+
+
+def test_choose_skips_ineligible_candidates():
+    pooled = np.array([[3.0, 0.0, 1.0], [0.0, 0.0, 1.0]])
+    eligible = np.array([[True, False, True], [True, True, True]])
+    assert choose(pooled, eligible).tolist() == [2, 0]  # tie -> the simpler candidate
+
+
+def test_choose_decides_the_number_of_sheets_first():
+    # Candidates: s = 1, then three with s = 2. The pooled family scores are split, and the
+    # best family (2) is not eligible here; the level decides s = 2, then the best eligible.
+    levels = np.array([1, 2, 2, 2])
+    bic = np.array([[10.0, 12.0, 0.0, 11.0]])
+    pooled_levels = pool_scores(np.zeros((1, 3)), level_scores(bic, levels), n_pool=1)
+    assert pooled_levels.tolist() == [[10.0, 0.0]]
+    pooled = np.array([[10.0, 12.0, 0.0, 11.0]])
+    eligible = np.array([[True, True, False, True]])
+    assert choose(pooled, eligible, levels, pooled_levels).tolist() == [3]
+    nothing = np.zeros((1, 4), dtype=bool)  # a failure: the best pooled candidate anyway
+    assert choose(pooled, nothing, levels, pooled_levels).tolist() == [2]
+
+
+def test_order_by_level_sorts_each_level_and_keeps_nan_slots():
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    targets = np.full((3, 3, 3), np.nan)
+    targets[0] = [[0, 0, 2.0], [0, 0, 1.0], [0, 0, 3.0]]
+    targets[1, :2] = [[0, 0, 5.0], [0, 0, -1.0]]
+    targets[2, :1] = [[0, 0, 7.0]]
+    out = order_by_level(targets, normals, np.array([3, 2, 1]))
+    assert out[0, :, 2].tolist() == [1.0, 2.0, 3.0]
+    assert out[1, :2, 2].tolist() == [-1.0, 5.0] and np.isnan(out[1, 2]).all()
+    assert out[2, 0, 2] == 7.0 and np.isnan(out[2, 1:]).all()
+
+
+# ----------------------------------------------------------------------------- end to end
+def _fit(ds, refs, **kwargs) -> MMCSA:
+    return MMCSA("auto", **kwargs).fit(ds.points, refs)
+
+
+def _share(mask) -> float:
+    return float(np.mean(mask))
+
+
+def test_single_noisy_sheet_is_one_sheet():
+    ds = datasets.single_sheet(n=2000, grid=5, seed=SEED)  # noise 0.0045, curved sheet
+    est = _fit(ds, ds.references)
+    assert _share(est.n_sheets_ == 1) >= REQUIRED
+    one = est.success_ & (est.n_sheets_ == 1)
+    assert np.max(ds.distance(est.targets_[one, 0], 0)) < 2 * ds.noise
+
+
+def test_noisy_plane_pair_is_two_planes():
+    ds = datasets.plane_pair(n=2000, noise_fraction=0.225, grid=5, seed=SEED + 1)
+    est = _fit(ds, ds.references)
+    assert _share(np.array(est.models_) == "2-planes") >= REQUIRED
+    assert est.spec_.name == "2-planes"
+    summary = est.summary()
+    assert summary["selection"]["global"] == "2-planes"
+    assert summary["model"]["auto"] is True
+    names = {c.name for c in est.selection_.candidates}
+    assert {r["model"] for r in summary["references"]} <= names
+
+
+def test_sphere_pair_is_two_paraboloids():
+    # Concentric spheres of radius 0.3 and 0.32, 22.5 % noise: over a neighbourhood of radius
+    # ~0.085 a plane leaves a bias of ~0.8 noise std, which 150+ points resolve. (The paper's
+    # cap of radius 0.9 bends 9 times less: a plane model is right there, see the report.)
+    ds = datasets.sphere_shell(
+        n=4000, radius=0.3, noise_fraction=0.225, n_references=25, seed=SEED + 2
+    )
+    est = _fit(ds, ds.references)
+    assert _share(np.array(est.models_) == "2-paraboloids") >= REQUIRED
+
+
+def test_three_stacked_layers_are_three_sheets():
+    ds = datasets.three_layers(n=2000, grid=5, seed=SEED + 3)
+    est = _fit(ds, ds.references)
+    assert _share(est.n_sheets_ == 3) >= REQUIRED
+    ok = est.success_ & (est.n_sheets_ == 3)
+    # Each sheet on one true layer (sheets are matched to layers as sets: the orientation of a
+    # bowl's normals is the estimator's choice).
+    dist = sheet_distances(est.targets_[ok][:, :3], ds)
+    assert np.all(np.median(dist, axis=0) < ds.noise)
+
+
+def test_four_parabolas_are_four_curves():
+    ds = datasets.four_curves(n=400, n_references=24, seed=SEED + 4)
+    est = _fit(ds, ds.references)
+    assert _share(est.n_sheets_ == 4) >= REQUIRED
+    assert est.spec_.kind == "curve"
+
+
+def _first_crossing(f, level: float, lo: float, hi: float) -> float:
+    return brentq(lambda x: f(x) - level, lo, hi)
+
+
+def test_merging_wall_switches_from_two_sheets_to_one():
+    # Low noise (10 % of the gap at the open end) so that the wall is resolved over a long
+    # stretch; the gap closes tangentially (quintic smoothstep) and is zero from x = 0.2 on.
+    ds = datasets.merging_wall(n=2000, noise_fraction=0.1, seed=SEED + 5)
+    xs = np.linspace(-0.45, 0.45, 19)
+    rows = (-0.2, 0.2)
+    xy = np.array([(x, y) for y in rows for x in xs])
+    refs = np.column_stack([xy, ds.geometry.middle.f(xy[:, 0], xy[:, 1])])
+    est = _fit(ds, refs)
+
+    sigma = ds.noise
+    gap = lambda x: 2.0 * float(ds.geometry.middle.f(np.array([x]), np.array([0.0]))[0])  # noqa: E731
+    # Two sheets are visible where the gap clearly exceeds 2 sigma (below it a two-Gaussian
+    # mixture is unimodal); between 2 and 3 sigma either answer is right.
+    x3 = _first_crossing(gap, 3 * sigma, -0.5, 0.2)
+    x2 = _first_crossing(gap, 2 * sigma, -0.5, 0.2)
+    gaps = np.array([gap(x) for x in xy[:, 0]])
+    decided = (gaps > 3 * sigma) | (gaps < 2 * sigma)
+    expected = np.where(gaps > 3 * sigma, 2, 1)
+    assert _share(est.n_sheets_[decided] == expected[decided]) >= REQUIRED
+
+    spacing = xs[1] - xs[0]
+    for r in range(len(rows)):
+        s = est.n_sheets_[r * len(xs):(r + 1) * len(xs)]
+        # s = 2, then s = 1: one switch, no flicker.
+        assert s[0] == 2 and s[-1] == 1 and np.all(np.diff(s) <= 0)
+        last_two = np.flatnonzero(s == 2).max()
+        switch = 0.5 * (xs[last_two] + xs[last_two + 1])
+        assert x3 - spacing <= switch <= x2 + spacing
+        assert switch < ds.params["x_merge"]
+
+    # Where s = 1 the merged sheet is sheet 0 and sheet 1 is absent.
+    one = (est.n_sheets_ == 1) & est.success_
+    assert np.isnan(est.targets_[one, 1]).all()
+    assert np.max(ds.distance(est.targets_[one, 0], 0)) < 3 * sigma
+    two = (est.n_sheets_ == 2) & est.success_
+    assert np.isfinite(est.targets_[two]).all()
+
+
+def test_auto_gives_the_fixed_models_targets():
+    # With the same neighbourhoods (the largest candidate is two planes, as for the fixed
+    # model), the chosen candidate's solution is the fixed-model solution, bit for bit.
+    ds = datasets.plane_pair(n=1500, noise_fraction=0.225, grid=4, seed=SEED + 6)
+    auto = _fit(ds, ds.references, selection={"s_max": 2, "families": ["plane"]})
+    fixed = MMCSA("two-planes").fit(ds.points, ds.references)
+    assert auto.models_ == ["2-planes"] * len(ds.references)
+    np.testing.assert_array_equal(auto.targets_, fixed.targets_)
+    np.testing.assert_array_equal(auto.labels_, fixed.labels_)
+
+
+def test_cli_auto_writes_model_column_and_choices(tmp_path):
+    from mmcsa_sym.cli import main
+
+    ds = datasets.merging_wall(n=1200, noise_fraction=0.1, grid=4, seed=SEED + 7)
+    inp, refs = tmp_path / "wall.xyz", tmp_path / "refs.xyz"
+    np.savetxt(inp, ds.points)
+    np.savetxt(refs, ds.references)
+    out = tmp_path / "out"
+    argv = ["fit", str(inp), "--model", "auto", "--s-max", "2", "--families", "plane",
+            "--references", str(refs), "--out", str(out), "--quiet", "--no-preview"]
+    assert main(argv) == 0
+    lines = (out / "targets.csv").read_text().splitlines()
+    assert lines[0] == "reference,sheet,x,y,z,success,model"
+    models = [line.rsplit(",", 1)[1] for line in lines[1:]]
+    assert set(models) <= {"1-plane", "2-planes"} and len(models) == 2 * len(ds.references)
+    summary = json.loads((out / "summary.json").read_text())
+    per_ref = [r["model"] for r in summary["references"]]
+    assert models[::2] == per_ref
+    counts = summary["selection"]["counts"]
+    assert summary["selection"]["global"] == max(counts, key=counts.get)
+    assert main(["fit", str(inp), "--model", "two-planes", "--s-max", "2",
+                 "--out", str(tmp_path / "x")]) == 2
