@@ -380,7 +380,10 @@ def build_model(spec: ModelSpec | str) -> SymbolicModel:
         scaled = {c: LENGTH * c for c in coords}
         scaled.update({p: LENGTH ** exps[p] * p for p in left})
         gn = g.xreplace(scaled) / LENGTH
-        gn = sympy.expand(gn) if gn.is_polynomial(*normal_coords) else sympy.simplify(gn)
+        # Polynomials expand exactly (and L cancels). Anything else is left as
+        # written: sympy.simplify is exponential in the nesting of functions.
+        if gn.is_polynomial(*normal_coords):
+            gn = sympy.expand(gn)
         offset = gn.subs({c: 0 for c in normal_coords})
         if comp.anchored and offset != 0:
             raise SpecError(

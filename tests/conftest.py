@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
+
+# Generated solvers compile into a cache folder of this test session, not the user's.
+os.environ.setdefault("MMCSA_SYM_CACHE", tempfile.mkdtemp(prefix="mmcsa-sym-test-cache-"))
 
 SEED = 20140719  # the paper's publication date; every test derives its RNG from it
 

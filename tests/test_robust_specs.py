@@ -307,12 +307,6 @@ def test_fuzz_reaches_valid_models(tmp_path):
         assert load_model(tmp_path / "fuzz.toml").components[1].expr == expr
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="symbolic.build_model runs sympy.simplify, exponential in the nesting of functions: "
-    "12 nested sin() (within the parser's limits) take minutes",
-    raises=AssertionError,
-)
 def test_nested_functions_cannot_hang_the_model_builder(tmp_path):
     path = tmp_path / "nested.toml"
     path.write_text(_custom("a*" + "sin(" * 12 + "u" + ")" * 12))
