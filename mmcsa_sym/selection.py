@@ -25,30 +25,34 @@ A candidate is solved exactly as a fixed model would be (:class:`~mmcsa_sym.solv
 with the same weights, refinement, normal hint and fallback chain), so where it is chosen its
 targets are those of the fixed-model fit. Its solved geometry gives the residual r_il of
 neighbour i to component l along the normal (normalised by the neighbourhood radius L). The
-points are modelled as a Gaussian mixture across the sheets::
+heights of the points are modelled as a mixture of one Gaussian per sheet and a uniform
+background::
 
-    p(r_i) = sum_l pi_l N(r_il; 0, sigma^2)
+    p(r_i) = pi_0 u + sum_l pi_l N(r_il; 0, sigma^2),    u = BACKGROUND = 1/2
 
-with mixing weights pi_l and one common noise sigma, estimated by EM with the geometry held
-fixed and the points weighted by w_i (normalised, sum 1). With the effective sample size
-n_eff = (sum w)^2 / sum w^2::
+with mixing weights pi, one common noise sigma, and u the density of heights spread evenly over
+the ball (they span [-1, 1] in units of L). pi and sigma are estimated by EM with the geometry
+held fixed and the points weighted by w_i (normalised, sum 1); sigma starts from the median
+residual. With the effective sample size n_eff = (sum w)^2 / sum w^2::
 
     log L = n_eff sum_i w_i log p(r_i)
-    BIC   = -2 log L + p log n_eff,   p = (decision variables - 1) + (s - 1) + 1
+    BIC   = -2 log L + p log n_eff,   p = (decision variables - 1) + s + 1
 
-(the unit-normal constraint removes one variable; s - 1 free mixing weights; sigma). sigma is
-floored at ``SIGMA_FLOOR`` L, about the precision of a solve, so that on clean data (sigma -> 0)
-candidates that fit exactly still compare by their parameter counts.
+(the unit-normal constraint removes one variable; s free mixing weights, as s + 1 sum to 1;
+sigma). sigma is floored at ``SIGMA_FLOOR`` L, about the precision of a solve, so that on clean
+data (sigma -> 0) candidates that fit exactly still compare by their parameter counts.
+
+The background matters where a ball holds points that no sheet of the candidate explains: the
+cut ends of staggered sheets at the end of a curve, a few strays. Without it they inflate the
+common sigma beyond the sheet spacing and EM merges the sheets, so that a good four-sheet fit
+scores like a bad two-sheet one (measured on the ends of the four parabolas).
 
 The weights of the likelihood (``score_weights``) are by default those of the *ball*: every
 point of B_x counts alike (n_eff = k), because B_x is the region the local model claims to
 describe. The Gauss weights (4) are a fitting device: with rho half the mean distance they put
 almost all the weight within half the radius, where a second sheet or a curvature is least
 visible, and leave n_eff ~ 0.2-0.4 k. ``score_weights="fit"`` scores with the solver's
-(requested) weights instead. Measured on the cases of ``reports/selection`` (n = 3000 points per
-sheet), "fit" halves or quarters the BIC margins: it still separates the plane pair, but it
-cannot see the curvature of the sphere pair of radius 0.3 (2-planes everywhere) and calls most of
-the merging wall's two-sheet end a single sheet, where "ball" is right at every point.
+(requested) weights instead; ``reports/selection/README.md`` compares the two.
 
 Why a mixture and not the distance to the nearest sheet: the nearest-sheet residual of a single
 noisy sheet falls steadily with every extra sheet (s sheets at the noise quantiles cut the band
@@ -58,21 +62,31 @@ unchanged, and the penalty decides.
 
 Degenerate fits (:func:`mixture_bic`, ``degenerate``): a candidate whose components coincide
 (weighted RMS gap between two components below ``MIN_SEPARATION`` sigma) or whose component
-holds fewer than ``MIN_POINTS`` effective points is a smaller model in disguise. It keeps its
-score (an honest likelihood, penalised for its extra parameters) but is not eligible at that
-reference point.
+holds fewer than ``MIN_POINTS`` effective points is a smaller model in disguise, or a failed
+fit. It keeps its score (an honest likelihood, penalised for its extra parameters) but is not
+eligible at that reference point.
 
-Smoothing (:func:`pool_scores`)
--------------------------------
+Smoothing and choice (:func:`pool_scores`, :func:`choose`)
+----------------------------------------------------------
 Scores are made relative to the best candidate at each reference point (Delta_ic = BIC_ic -
 min_c BIC_ic, which removes the per-point constants such as the number of points) and averaged
 over the ``n_pool`` nearest reference points (itself included) with Gaussian distance weights of
 bandwidth ``bandwidth`` x the median spacing of the reference points. Averaging, not summing:
 neighbouring neighbourhoods overlap and are not independent evidence; the average only removes
-the flicker of a noisy score, it does not lower the bar a model has to clear. A reference point
-takes the candidate of least pooled score among those that are not degenerate there; ties go to
-the simpler candidate (the order of :func:`candidate_models`). If the chosen candidate's solve
-failed at that point, the point is a failure (``success=False``), as for a fixed model.
+the flicker of a noisy score, it does not lower the bar a model has to clear.
+
+The choice has two steps. First the number of sheets: the score of a level s at a point is the
+best BIC among the candidates with s sheets (:func:`level_scores`); these are pooled the same way
+and s_i is the level of least pooled score among those with an eligible (solved, not degenerate)
+candidate at the point. Then the family: the eligible candidate with s_i sheets of least pooled
+score. Pooling the levels separately keeps the number of sheets stable where the best family
+flips from point to point (where a curved fit fails at the end of a curve, the flat one of the
+same s is next best). Ties go to the simpler candidate (the order of :func:`candidate_models`).
+A point with no eligible candidate takes the best pooled one anyway and is a failure
+(``success=False``), as for a fixed model.
+
+Cost: every candidate is solved at every reference point, so a fit with the 11 default
+candidates costs about 11 fixed-model fits (less for the simpler ones).
 
 Sheet indices where s changes (:func:`order_by_level`)
 ------------------------------------------------------
