@@ -45,7 +45,12 @@ def _positive_float(text: str) -> float:
 
 
 def _add_fit_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--solver", default="ipopt", help="local solver backend (default: ipopt)")
+    p.add_argument(
+        "--solver",
+        default="batch",
+        choices=["batch", "ipopt"],
+        help="local solver: batched Newton with IPOPT fallback (default), or IPOPT per model",
+    )
     p.add_argument(
         "--workers",
         type=_positive_int,

@@ -44,8 +44,11 @@ class MMCSA:
         Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
     weight : {"gauss", "inverse-square"}, default "gauss"
         Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
-    solver : {"ipopt"}, default "ipopt"
-        Local solver backend.
+    solver : {"batch", "ipopt"}, default "batch"
+        Local solver backend. "ipopt" runs one reused IPOPT solve per reference
+        point; "batch" solves the same NLPs (same KKT conditions, same tolerance)
+        by a vectorised Newton method over all reference points of a chunk and
+        hands every model it cannot vouch for to IPOPT (:mod:`mmcsa_sym.batch`).
     init : {"cluster", "paper"}, default "cluster"
         Initial guess scheme (see :mod:`mmcsa_sym.initial`).
     refine : int, default 3
@@ -118,7 +121,7 @@ class MMCSA:
         *,
         radius_factor: float = 2.5,
         weight: str = "gauss",
-        solver: str = "ipopt",
+        solver: str = "batch",
         init: str = "cluster",
         refine: int = 3,
         max_neighbours: int | None = 1024,

@@ -78,8 +78,11 @@ def _run_cli(tmp_path, data, capsys, *extra):
     refs = tmp_path / "refs.xyz"
     np.savetxt(refs, data.references)
     out = tmp_path / "out"
+    # The IPOPT path: the batch solver runs the first step for all reference points
+    # at once and then hands its failures to this same chain.
     code = main(["fit", str(src), "--model", "two-planes", "--out", str(out), "--quiet",
-                 "--no-preview", "--references", str(refs), *extra])  # fmt: skip
+                 "--no-preview", "--references", str(refs),
+                 "--solver", "ipopt", *extra])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     return out, json.loads((out / "summary.json").read_text())
 
@@ -133,7 +136,7 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
 def test_fallback_can_be_switched_off(data, monkeypatch):
     forced = ForcedSolve({0: 1})
     forced.install(monkeypatch)
-    est = MMCSA("two-planes", fallback=False, fit_sheets=False).fit(
+    est = MMCSA("two-planes", solver="ipopt", fallback=False, fit_sheets=False).fit(
         data.points, references=data.references
     )
     assert est.fallback_steps_ == ["gauss"]
@@ -145,7 +148,7 @@ def test_fallback_can_be_switched_off(data, monkeypatch):
 def test_inverse_square_first_skips_that_step(data, monkeypatch):
     forced = ForcedSolve({0: 3})
     forced.install(monkeypatch)
-    est = MMCSA("two-planes", weight="inverse-square", fit_sheets=False).fit(
+    est = MMCSA("two-planes", solver="ipopt", weight="inverse-square", fit_sheets=False).fit(
         data.points, references=data.references
     )
     assert est.fallback_steps_ == ["inverse-square", "inverse-square, other side"]
@@ -160,7 +163,7 @@ def test_inverse_square_first_skips_that_step(data, monkeypatch):
 
 def test_every_solve_stopped_by_max_iter(tmp_path, data):
     # A real failure: one IPOPT iteration cannot reach tol 1e-12 on noisy data.
-    est = MMCSA("two-planes", nlpsol_opts={"ipopt.max_iter": 1}).fit(
+    est = MMCSA("two-planes", solver="ipopt", nlpsol_opts={"ipopt.max_iter": 1}).fit(
         data.points, references=data.references
     )
     m = len(data.references)
