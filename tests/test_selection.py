@@ -387,3 +387,13 @@ def test_cli_auto_writes_model_column_and_choices(tmp_path):
     assert summary["selection"]["global"] == max(counts, key=counts.get)
     assert main(["fit", str(inp), "--model", "two-planes", "--s-max", "2",
                  "--out", str(tmp_path / "x")]) == 2
+
+
+def test_auto_does_not_depend_on_the_number_of_workers():
+    ds = datasets.merging_wall(n=1200, noise_fraction=0.1, grid=4, seed=SEED + 8)
+    opts = {"s_max": 2, "families": ["plane"]}
+    one = _fit(ds, ds.references, selection=opts)
+    two = _fit(ds, ds.references, selection=opts, n_jobs=2)
+    assert one.models_ == two.models_
+    np.testing.assert_array_equal(one.targets_, two.targets_)
+    np.testing.assert_array_equal(one.selection_.pooled, two.selection_.pooled)
