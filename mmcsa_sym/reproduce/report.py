@@ -54,7 +54,7 @@ def _verdict(mean: float | None, paper: float | None) -> str:
 def _table(results: dict[str, Any], table: str) -> list[str]:
     lines = [
         "| Example | paper | paper objective (refine=0) | vs paper | ours (refine=3) | vs paper "
-        "| label accuracy (ours) | solved (ours) |",
+        "| label accuracy (ours) | solved (ours, all seeds) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for exp in TABLE_EXPERIMENTS:
@@ -295,7 +295,7 @@ def _references(results: dict[str, Any]) -> list[str]:
         f"{results['protocol']['sweep_seeds']}:",
         "",
         "| Example | paper | ours, grid references | ours, references from the data | same, "
-        "interior references only | references (interior) |",
+        "interior references only | solved, all seeds (interior) |",
         "|---|---|---|---|---|---|",
     ]
     for row in rows:
@@ -305,7 +305,15 @@ def _references(results: dict[str, Any]) -> list[str]:
             f"{_ms(row['auto']['err'])} | {_ms(row['auto'].get('err_interior'))} | "
             f"{_solved(row['auto'])} ({sum(row['auto']['interior']['values']):.0f}) |"
         )
+    above = [
+        row["row"]
+        for row in rows
+        if (row["auto"]["err"]["mean"] or 0.0) > row["paper_value"]
+    ]
     lines += [
+        "",
+        "Above the paper's value with references from the data: "
+        + (", ".join(above) if above else "none") + ".",
         "",
         "Interior references are those over the box of the grid references; the others have "
         "half balls at the border of the cloud, where a local fit sees one side only of its "
