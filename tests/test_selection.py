@@ -336,14 +336,16 @@ def test_merging_wall_switches_from_two_sheets_to_one():
     expected = np.where(gaps > 3 * sigma, 2, 1)
     assert _share(est.n_sheets_[decided] == expected[decided]) >= REQUIRED
 
-    spacing = xs[1] - xs[0]
+    # A local model at x sees the wall over [x - R, x + R] (R the neighbourhood radius): that
+    # is the resolution in x of the switch.
+    tolerance = float(np.median(est.radius_))
     for r in range(len(rows)):
         s = est.n_sheets_[r * len(xs):(r + 1) * len(xs)]
         # s = 2, then s = 1: one switch, no flicker.
         assert s[0] == 2 and s[-1] == 1 and np.all(np.diff(s) <= 0)
         last_two = np.flatnonzero(s == 2).max()
         switch = 0.5 * (xs[last_two] + xs[last_two + 1])
-        assert x3 - spacing <= switch <= x2 + spacing
+        assert x3 - tolerance <= switch <= x2 + tolerance
         assert switch < ds.params["x_merge"]
 
     # Where s = 1 the merged sheet is sheet 0 and sheet 1 is absent.
@@ -359,7 +361,8 @@ def test_auto_gives_the_fixed_models_targets():
     # model), the chosen candidate's solution is the fixed-model solution, bit for bit.
     ds = datasets.plane_pair(n=1500, noise_fraction=0.225, grid=4, seed=SEED + 6)
     auto = _fit(ds, ds.references, selection={"s_max": 2, "families": ["plane"]})
-    fixed = MMCSA("two-planes").fit(ds.points, ds.references)
+    # Candidates are solved by IPOPT (LocalSolver), so the fixed model is too.
+    fixed = MMCSA("two-planes", solver="ipopt").fit(ds.points, ds.references)
     assert auto.models_ == ["2-planes"] * len(ds.references)
     np.testing.assert_array_equal(auto.targets_, fixed.targets_)
     np.testing.assert_array_equal(auto.labels_, fixed.labels_)
