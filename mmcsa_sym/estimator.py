@@ -80,6 +80,7 @@ class MMCSA:
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
+        The candidates are solved by the IPOPT local solver whatever ``solver``.
 
     Attributes
     ----------
