@@ -170,9 +170,12 @@ def run(case: Case, size: str, seed: int, **kwargs) -> dict:
                     "monotone": bool(np.all(np.diff(s) <= 0)),
                 }
             )
+        tol = float(np.median(est.radius_))
+        for row in switches:
+            row["within"] = bool(x3 - tol <= row["switch_x"] <= x2 + tol)
         out["merge"] = {
             "x_gap_3sigma": x3, "x_gap_2sigma": x2, "x_merge": ds.params["x_merge"],
-            "spacing": float(xs[1] - xs[0]), "rows": switches,
+            "spacing": float(xs[1] - xs[0]), "radius": tol, "rows": switches,
         }
     return out, (ds, refs, est)
 
@@ -321,9 +324,10 @@ def readme(rows: list[dict], extras: list[dict], args, total: float) -> str:
         "- sphere pair: `sphere_shell(radius=0.3)`, spheres of radius 0.3 and 0.32, noise 22.5 %,",
         "  Fibonacci references on the middle sphere. Radius 0.3 is where the curvature is",
         "  detectable: over a neighbourhood of radius ~0.085 a plane leaves a bias of ~0.8",
-        "  noise std. A closed shell has no border, where half balls weaken the evidence "
-        "  (on a cap of radius 0.3, x, y in [-0.15, 0.15], the corner references failed at 1-3 "
-        "  of 25 per seed). Right = 2-paraboloids.",
+        "  noise std. A closed shell has no border, where half balls weaken the evidence: "
+        "on a cap of radius 0.3 (x, y in [-0.15, 0.15], 500 points per sheet, 5 x 5 grid) "
+        "0, 1 and 3 corner references of 25 chose otherwise for three seeds. "
+        "Right = 2-paraboloids.",
         "- three stacked curved layers: `three_layers`, z = 0.3 (x^2 + y^2) and offsets 0.02, "
         "0.04, noise 22.5 %; right = three sheets (any family).",
         "- four parabolas: `four_curves` (paper Fig. 7), y = -0.5 x^2 and offsets 0.05, 0.1, "
@@ -338,9 +342,9 @@ def readme(rows: list[dict], extras: list[dict], args, total: float) -> str:
         "",
     ]
     lines += [
-        "| size | seed | x (gap 3σ) | x (gap 2σ) | x_merge | switch x per row "
-        "| one switch per row |",
-        "|---|---|---|---|---|---|---|",
+        "| size | seed | x (gap 3σ) | x (gap 2σ) | x_merge | radius R | switch x per row "
+        "| one switch per row | in [x(3σ) - R, x(2σ) + R] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r["case"] != "merge":
@@ -348,15 +352,18 @@ def readme(rows: list[dict], extras: list[dict], args, total: float) -> str:
         mg = r["merge"]
         sw = ", ".join(f"{row['switch_x']:+.3f}" for row in mg["rows"])
         mono = all(row["monotone"] for row in mg["rows"])
+        within = all(row["within"] for row in mg["rows"])
         lines.append(
             f"| {r['size']} | {r['seed'] - SEED} | {mg['x_gap_3sigma']:+.3f} | "
-            f"{mg['x_gap_2sigma']:+.3f} | {mg['x_merge']:+.3f} | {sw} | {'yes' if mono else 'no'} |"
+            f"{mg['x_gap_2sigma']:+.3f} | {mg['x_merge']:+.3f} | {mg['radius']:.3f} | {sw} | "
+            f"{'yes' if mono else 'no'} | {'yes' if within else 'no'} |"
         )
     lines += [
         "",
         "The switch is placed midway between the last s = 2 and the first s = 1 reference point "
         "of a row (reference spacing 0.05 test, 0.025 large). The test asserts it lies within "
-        "one reference spacing of [x(gap 3σ), x(gap 2σ)]. It cannot be at x_merge itself: the "
+        "one neighbourhood radius R of [x(gap 3σ), x(gap 2σ)]: a local model at x sees the "
+        "wall over [x - R, x + R]. It cannot be at x_merge itself: the "
         "smoothstep closes the gap tangentially, it is below one noise std from x ≈ 0.03 on, "
         "so no local method can see two sheets there. Where s = 1 the single target is sheet 0 "
         "and sheet 1 is NaN (see the module docstring, 'Sheet indices where s changes').",
@@ -383,8 +390,9 @@ def readme(rows: list[dict], extras: list[dict], args, total: float) -> str:
             "- *paper's sphere pair*: `sphere_pair` (cap of radius 0.9, offset 0.02, noise "
             "22.5 %), scored on the number of sheets only. Over a neighbourhood of radius "
             "~0.09 the sphere departs from a plane by a bias of ~0.2 noise std, which these "
-            "point counts cannot resolve: the criterion picks 2-planes, which is what the "
-            "data support (a plane model's bias is below its noise there).",
+            "point counts barely resolve: the criterion picks 2-planes at most points (all at "
+            "test size, 56 of 64 at large size), which is what the data support (a plane "
+            "model's bias is below its noise there).",
             "- *score_weights=\"fit\"*: the likelihood weighted with the solver's Gauss "
             "weights (4) and n_eff = (Σw)²/Σw² instead of every point of the ball alike. "
             "Those weights concentrate on the inner half of the ball, where a second sheet "
