@@ -49,6 +49,7 @@ def main() -> None:
     ap.add_argument("--grid", type=int, default=20, help="grid x grid reference points")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--solver", default="batch", choices=["batch", "ipopt"])
     args = ap.parse_args()
 
     data = plane_pair(n=args.n, noise_fraction=0.225, grid=args.grid, seed=0)
@@ -59,7 +60,9 @@ def main() -> None:
         f"median of {args.repeats}"
     )
     rows = []
-    base_fit, base_local, base = _time(lambda: MMCSA("two-planes"), pts, refs, args.repeats)
+    base_fit, base_local, base = _time(
+        lambda: MMCSA("two-planes", solver=args.solver), pts, refs, args.repeats
+    )
     rows.append(("serial", base_fit, base_local))
 
     def check(est):
@@ -68,7 +71,10 @@ def main() -> None:
 
     for w in args.workers:
         fit, local, est = _time(
-            lambda w=w: MMCSA("two-planes", executor="dask", n_jobs=w), pts, refs, args.repeats
+            lambda w=w: MMCSA("two-planes", solver=args.solver, executor="dask", n_jobs=w),
+            pts,
+            refs,
+            args.repeats,
         )
         check(est)
         rows.append((f"dask, new cluster, {w} worker{'s' * (w > 1)}", fit, local))
@@ -78,7 +84,10 @@ def main() -> None:
         ) as cluster:
             hook = dask_map(cluster.scheduler_address)
             fit, local, est = _time(
-                lambda hook=hook: MMCSA("two-planes", executor=hook), pts, refs, args.repeats
+                lambda hook=hook: MMCSA("two-planes", solver=args.solver, executor=hook),
+                pts,
+                refs,
+                args.repeats,
             )
         check(est)
         rows.append((f"dask, running cluster, {w} worker{'s' * (w > 1)}", fit, local))
