@@ -122,7 +122,12 @@ def sympy_to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, object]):
         memo[e] = out
         return out
 
-    return conv(sympy.sympify(expr))
+    if isinstance(expr, int | float):
+        return float(expr)
+    if not isinstance(expr, sympy.Basic):
+        # Never sympify here: text must have gone through the whitelist parser.
+        raise TypeError(f"sympy_to_casadi: expected a SymPy expression, got {type(expr).__name__}")
+    return conv(expr)
 
 
 # ---------------------------------------------------------------------------
@@ -390,7 +395,7 @@ def build_model(spec: ModelSpec | str) -> SymbolicModel:
                 f"{spec.source}: component[{index}]: anchoring failed (offset {offset} at 0)"
             )
         graphs.append(gn)
-        offsets.append(sympy.sympify(offset))
+        offsets.append(offset)
         params.append(tuple(left))
         exponents.update(exps)
     model = SymbolicModel(
