@@ -64,6 +64,20 @@ def _graph(family: str, coeffs: np.ndarray):
     raise KeyError(family)
 
 
+#: The families of the true sheets of every built-in model, for exact_neighbourhood.
+FAMILIES = {
+    "two-lines": ["line", "line"],
+    "two-parabolas": ["parabola", "parabola"],
+    "line-parabola": ["line", "parabola"],
+    "four-parabolas": ["parabola"] * 4,
+    "two-planes": ["plane", "plane"],
+    "two-paraboloids": ["paraboloid", "paraboloid"],
+    "plane-paraboloid": ["plane", "paraboloid"],
+    "mpa-curve": ["parabola"],
+    "mpa-surface": ["paraboloid"],
+    "two-cubics": ["cubic", "cubic"],
+}
+
 _N_COEFFS = {"line": 2, "parabola": 3, "cubic": 4, "plane": 3, "paraboloid": 6}
 _OFFSET_INDEX = {"line": 1, "parabola": 2, "cubic": 2, "plane": 2, "paraboloid": 5}
 _LINEAR_INDEX = {"line": [0], "parabola": [1], "cubic": [1], "plane": [0, 1], "paraboloid": [3, 4]}

@@ -6,7 +6,7 @@ import itertools
 
 import numpy as np
 import pytest
-from conftest import exact_neighbourhood, match_targets
+from conftest import FAMILIES, exact_neighbourhood, match_targets
 from scipy.spatial import cKDTree
 
 from mmcsa_sym import batch
@@ -16,19 +16,6 @@ from mmcsa_sym.initial import initial_guess
 from mmcsa_sym.local import make_chunks, solve_chunk, solve_local_models
 from mmcsa_sym.solver import LocalSolver
 from mmcsa_sym.spec import builtin_model_names
-
-FAMILIES = {
-    "two-lines": ["line", "line"],
-    "two-parabolas": ["parabola", "parabola"],
-    "line-parabola": ["line", "parabola"],
-    "four-parabolas": ["parabola"] * 4,
-    "two-planes": ["plane", "plane"],
-    "two-paraboloids": ["paraboloid", "paraboloid"],
-    "plane-paraboloid": ["plane", "paraboloid"],
-    "mpa-curve": ["parabola"],
-    "mpa-surface": ["paraboloid"],
-    "two-cubics": ["cubic", "cubic"],
-}
 
 
 def _cases(rng, families, n, noise, **kwargs):

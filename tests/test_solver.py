@@ -4,23 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import exact_neighbourhood, match_targets, random_rotation
+from conftest import FAMILIES, exact_neighbourhood, match_targets, random_rotation
 
 from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver, padded_size
 from mmcsa_sym.spec import builtin_model_names, load_model
-
-FAMILIES = {
-    "two-lines": ["line", "line"],
-    "two-parabolas": ["parabola", "parabola"],
-    "line-parabola": ["line", "parabola"],
-    "four-parabolas": ["parabola"] * 4,
-    "two-planes": ["plane", "plane"],
-    "two-paraboloids": ["paraboloid", "paraboloid"],
-    "plane-paraboloid": ["plane", "paraboloid"],
-    "mpa-curve": ["parabola"],
-    "mpa-surface": ["paraboloid"],
-    "two-cubics": ["cubic", "cubic"],
-}
 
 
 def test_every_builtin_model_has_a_recovery_case():
