@@ -135,6 +135,8 @@ class MMCSA:
         fit_sheets: bool = True,
         progress: bool = False,
         selection: dict | None = None,
+        mesh_spacing: float | None = None,
+        min_thickness: float | None = None,
     ) -> None:
         self.model = model
         self.radius_factor = radius_factor
@@ -152,6 +154,8 @@ class MMCSA:
         self.fit_sheets = fit_sheets
         self.progress = progress
         self.selection = selection
+        self.mesh_spacing = mesh_spacing
+        self.min_thickness = min_thickness
 
     # -- parameters ------------------------------------------------------------
 
@@ -176,6 +180,8 @@ class MMCSA:
                 "fit_sheets",
                 "progress",
                 "selection",
+                "mesh_spacing",
+                "min_thickness",
             )
         }
 
@@ -210,6 +216,12 @@ class MMCSA:
             isinstance(self.max_neighbours, int) and self.max_neighbours >= 16
         ):
             raise _bad("max_neighbours", self.max_neighbours, "an integer >= 16 or None")
+        for name in ("mesh_spacing", "min_thickness"):
+            value = getattr(self, name)
+            if value is not None and not (
+                isinstance(value, int | float) and not isinstance(value, bool) and value > 0
+            ):
+                raise _bad(name, value, "a positive number or None")
         if not (isinstance(self.n_jobs, int) and self.n_jobs >= 1):
             raise _bad("n_jobs", self.n_jobs, "a positive integer")
         if (
@@ -405,22 +417,58 @@ class MMCSA:
         self.step_ = sol.step
         self.labels_ = np.empty_like(labels)
         self.labels_[order] = labels
-        self.thickness_ = nb.thickness * scale
+        self.slab_width_ = nb.thickness * scale
         self.radius_ = nb.radius * scale
         self.n_neighbours_ = nb.count
 
         t0 = time.perf_counter()
-        self.sheets_ = self._fit_sheets(spec)
+        from mmcsa_sym.neighbourhoods import neighbourhood_weights
+        from mmcsa_sym.surfaces import family_degree, sheet_surfaces
+
+        # The meshes, thickness and errors are built in the normalised frame; a stage that
+        # fails here must not lose the local results, so it reports and leaves empty meshes.
+        stage = sheet_surfaces(
+            pn,
+            labels,
+            refs,
+            normals,
+            targets,
+            nb.index,
+            neighbourhood_weights(pn, refs, nb, self.weight),
+            nb.thickness,
+            kind=spec.kind,
+            degree=family_degree(None if selection is not None else spec),
+            spacing=None if self.mesh_spacing is None else self.mesh_spacing / scale,
+            center=center,
+            scale=scale,
+            tree=tree,
+            mesh=bool(self.fit_sheets),
+        )
+        self.target_std_ = stage.target_std * scale
+        self.thickness_ = stage.thickness * scale
+        self.thickness_std_ = stage.thickness_std * scale
+        self.mesh_spacing_ = stage.spacing * scale
+        self.sheets_ = stage.sheets
+        timings["meshes"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        self._fit_bsplines(spec)
         timings["fitting"] = time.perf_counter() - t0
         self.timings_ = timings
         return self
 
-    def _fit_sheets(self, spec: ModelSpec) -> list:
+    def _fit_bsplines(self, spec: ModelSpec) -> None:
+        """One B-spline patch per sheet where the sheet is a height field (or a curve)."""
         if not self.fit_sheets:
-            return []
+            return
         from mmcsa_sym.fitting import fit_sheets
 
-        return fit_sheets(self.targets_, kind=spec.kind)
+        for sheet, fitted in zip(self.sheets_, fit_sheets(self.targets_, kind=spec.kind),
+                                 strict=True):
+            if isinstance(fitted, Exception):
+                sheet.fit_error = str(fitted)
+            else:
+                sheet.patches = [fitted]
 
     def _map_chunks(self) -> Callable | None:
         if self.executor is None or self.executor == "processes":

@@ -1,0 +1,1 @@
+"""The test bench: generated clouds with exact geometry, metrics, the paper reproduction."""

@@ -1,0 +1,363 @@
+"""Local height models of every sheet, with their covariance, blended between reference points.
+
+After the local solves every reference point X_i has an oriented normal n_i and every input
+point a sheet label. In the ball B_i of X_i, the points labelled j are heights over the
+tangent plane of n_i, and a weighted least-squares *jet* (a polynomial in the tangent
+coordinates t: constant, linear and, with enough points, quadratic terms) fitted to them is the
+local model of sheet j at X_i:
+
+    h = (P − X_i)·n_i ≈ a_ij(t) = φ(t)·β_ij,   t = B_i (P − X_i).
+
+Its constant term is the height of sheet j on the normal line of X_i, and its covariance comes
+from the fit itself (a sandwich estimator for weighted least squares under homoscedastic noise):
+
+    Cov β = σ̂² (AᵀWA)⁻¹ (AᵀW²A) (AᵀWA)⁻¹,   σ̂² = Σ w r² / (Σ w − Σ w_i H_ii),
+
+with H = A (AᵀWA)⁻¹ AᵀW the hat matrix, so that σ̂² is unbiased for any weights. The normal's
+own uncertainty moves a height on the normal line only at second order (the sheets are nearly
+perpendicular to n_i there), so it is left out.
+
+Between the reference points the jets are blended as in moving least squares: a query point Q
+takes the k nearest references with Wendland weights whose support ends at the (k + 1)-th
+(so the blend is continuous as Q moves), and each jet moves Q along its n_i onto its sheet. This
+is what turns ~100 reference points into a dense mesh without one more NLP solve
+(:mod:`mmcsa_sym.meshing`), gives every input point its signed distance to its sheet, and
+gives the thickness between adjacent sheets anywhere on the wall.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.sheets import tangent_basis
+
+__all__ = ["SheetJets", "fit_jets", "jet_features", "wls_intercepts"]
+
+# Points per coefficient below which a jet drops its quadratic terms (then its linear ones).
+_POINTS_PER_COEFFICIENT = 3
+
+
+def jet_features(t: np.ndarray, degree: int = 2) -> np.ndarray:
+    """Monomials of a jet: (..., q) tangent coordinates -> (..., p) features.
+
+    q = 1 (curves): 1, t, t²/2. q = 2 (surfaces): 1, u, v, u²/2, uv, v²/2. ``degree`` 0, 1 or 2
+    keeps the leading 1, 1 + q or all of them.
+    """
+    one = np.ones(t.shape[:-1])
+    cols = [one]
+    if degree >= 1:
+        cols += [t[..., i] for i in range(t.shape[-1])]
+    if degree >= 2:
+        if t.shape[-1] == 1:
+            cols.append(t[..., 0] ** 2 / 2)
+        else:
+            u, v = t[..., 0], t[..., 1]
+            cols += [u * u / 2, u * v, v * v / 2]
+    return np.stack(cols, axis=-1)
+
+
+def _n_features(q: int, degree: int) -> int:
+    return {0: 1, 1: 1 + q, 2: 1 + q + (1 if q == 1 else 3)}[degree]
+
+
+def wls_intercepts(
+    A: np.ndarray, h: np.ndarray, w: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Batched weighted least squares with the sandwich covariance of the coefficients.
+
+    Parameters
+    ----------
+    A : (b, k, p) float
+        Design matrices; padded rows have weight 0.
+    h : (b, k) float
+        Observations.
+    w : (b, k) float
+        Non-negative weights (0 on padding).
+
+    Returns
+    -------
+    beta : (b, p) float
+    cov : (b, p, p) float
+        Covariance of beta; NaN where the fit is not determined (fewer effective points than p).
+    sigma : (b,) float
+        Estimated noise standard deviation of the observations.
+    """
+    b, k, p = A.shape
+    Aw = A * w[..., None]
+    M = np.einsum("bkp,bkq->bpq", Aw, A)
+    rhs = np.einsum("bkp,bk->bp", Aw, h)
+    # Relative ridge: keeps singular rows finite; they are flagged NaN below.
+    scale = np.maximum(np.einsum("bpp->b", M) / p, np.finfo(float).tiny)
+    Minv = np.linalg.inv(M + 1e-12 * scale[:, None, None] * np.eye(p))
+    beta = np.einsum("bpq,bq->bp", Minv, rhs)
+    r = h - np.einsum("bkp,bp->bk", A, beta)
+    lev = np.einsum("bkp,bpq,bkq->bk", A, Minv, A) * w  # H_ii
+    dof = w.sum(axis=1) - (w * lev).sum(axis=1)  # tr W(I − H)
+    n_eff = np.count_nonzero(w > 0, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        var = np.where((n_eff > p) & (dof > 0), (w * r * r).sum(axis=1) / dof, np.nan)
+    meat = np.einsum("bkp,bkq->bpq", Aw * w[..., None], A)
+    cov = var[:, None, None] * (Minv @ meat @ Minv)
+    return beta, cov, np.sqrt(var)
+
+
+@dataclass
+class SheetJets:
+    """The local model of every sheet at every reference point, and their blend.
+
+    Attributes
+    ----------
+    references : (m, d) float
+    normals : (m, d) float
+        Oriented unit normals; NaN rows are invalid.
+    basis : (m, d - 1, d) float
+        Tangent bases of the normals.
+    coef : (m, s, p) float
+        Jet coefficients (see :func:`jet_features`) in the tangent coordinates of X_i; NaN where
+        sheet j has too few points at X_i.
+    cov : (m, s, p, p) float
+        Covariance of ``coef``.
+    sigma : (m, s) float
+        Residual standard deviation of each fit.
+    count : (m, s) int
+        Points of sheet j in the ball of X_i.
+    k : int
+        References blended per query point.
+    """
+
+    references: np.ndarray
+    normals: np.ndarray
+    basis: np.ndarray
+    coef: np.ndarray
+    cov: np.ndarray
+    sigma: np.ndarray
+    count: np.ndarray
+    k: int = 8
+
+    @property
+    def s(self) -> int:
+        return self.coef.shape[1]
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(m, s) bool: the jet of sheet j at X_i exists."""
+        return np.isfinite(self.coef).all(axis=2) & np.isfinite(self.normals).all(axis=1)[:, None]
+
+    @property
+    def heights(self) -> np.ndarray:
+        """(m, s) height of sheet j on the normal line of X_i, along n_i."""
+        return self.coef[:, :, 0]
+
+    @property
+    def height_std(self) -> np.ndarray:
+        """(m, s) standard error of :attr:`heights`."""
+        return np.sqrt(self.cov[:, :, 0, 0])
+
+    def _tree(self) -> tuple[cKDTree, np.ndarray]:
+        ok = np.flatnonzero(self.valid.any(axis=1))
+        return cKDTree(self.references[ok]), ok
+
+    def blend(self, query: np.ndarray, *, full: bool = True,
+              chunk: int = 1 << 15) -> dict[str, np.ndarray]:
+        """Evaluate every sheet at the points ``query`` by blending the nearby jets.
+
+        Parameters
+        ----------
+        query : (q, d) float
+        full : bool
+            Also compute ``sheet_normal`` and ``std`` (else they stay NaN).
+
+        Returns
+        -------
+        dict with
+            ``offset`` (q, s): signed distance from Q to sheet j along ``normal``, so that
+            Q + offset[:, j, None] * normal is on sheet j (NaN where no jet of sheet j is near);
+            ``normal`` (q, d): blended unit normal of the references;
+            ``sheet_normal`` (q, s, d): unit normal of sheet j at that point (from the jets'
+            gradients);
+            ``std`` (q, s): standard error of the offset (the weighted mean of the jets' errors,
+            an upper bound for correlated jets);
+            ``weight`` (q, s): share of the blend weight that came from jets of sheet j.
+        """
+        query = np.asarray(query, dtype=float)
+        q, d = query.shape
+        s = self.s
+        out = {
+            "offset": np.full((q, s), np.nan),
+            "normal": np.full((q, d), np.nan),
+            "sheet_normal": np.full((q, s, d), np.nan),
+            "std": np.full((q, s), np.nan),
+            "weight": np.zeros((q, s)),
+        }
+        tree, ok = self._tree()
+        if len(ok) == 0 or q == 0:
+            return out
+        X, N, B = self.references[ok], self.normals[ok], self.basis[ok]
+        coef, cov, valid = self.coef[ok], self.cov[ok], self.valid[ok]
+        k = min(self.k, len(ok))
+        kq = min(k + 1, len(ok))
+        p = coef.shape[2]
+        qdim = d - 1
+        degree = {1: 0, 1 + qdim: 1}.get(p, 2)
+        for start in range(0, q, chunk):
+            Q = query[start:start + chunk]
+            dist, nb = tree.query(Q, k=kq)
+            if kq == 1:
+                dist, nb = dist[:, None], nb[:, None]
+            # Wendland C2 weights with support up to the (k+1)-th reference: continuous in Q.
+            support = dist[:, -1:] * (1.0 + 1e-9) if kq > k else dist[:, -1:] * 2.0 + 1e-300
+            dist, nb = dist[:, :k], nb[:, :k]
+            r = np.clip(dist / support, 0.0, 1.0)
+            w = (1 - r) ** 4 * (4 * r + 1)
+            w = np.where(w.sum(axis=1, keepdims=True) > 0, w, 1.0)  # all on the support edge
+            rel = Q[:, None, :] - X[nb]  # (c, k, d)
+            t = np.einsum("ckqd,ckd->ckq", B[nb], rel)
+            phi = jet_features(t, degree)  # (c, k, p)
+            h = np.einsum("ckd,ckd->ck", rel, N[nb])
+            a = np.einsum("ckp,cksp->cks", phi, np.nan_to_num(coef[nb]))
+            ws = w[:, :, None] * valid[nb]  # (c, k, s)
+            wsum = ws.sum(axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                # Offsets along each n_i, blended; their direction is blended the same way.
+                normal = np.einsum("ck,ckd->cd", w, N[nb])
+                normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+                # A step δ along the blended normal rises δ·cos along n_i.
+                cosine = np.maximum(np.einsum("ckd,cd->ck", N[nb], normal), 0.5)
+                off = np.einsum("cks,cks->cs", ws, (a - h[:, :, None]) / cosine[:, :, None])
+                off /= wsum
+            have = wsum > 0
+            sl = slice(start, start + len(Q))
+            out["offset"][sl] = np.where(have, off, np.nan)
+            out["normal"][sl] = normal
+            out["weight"][sl] = wsum / w.sum(axis=1, keepdims=True)
+            if not full:
+                continue
+            with np.errstate(invalid="ignore", divide="ignore"):
+                var = np.einsum("ckp,ckspq,ckq->cks", phi, np.nan_to_num(cov[nb]), phi)
+                std = np.einsum("cks,cks->cs", ws, np.sqrt(np.maximum(var, 0))) / wsum
+                grad = _jet_gradient(t, np.nan_to_num(coef[nb]), degree)  # (c, k, s, q)
+                sn = N[nb][:, :, None, :] - np.einsum("cksq,ckqd->cksd", grad, B[nb])
+                sn /= np.linalg.norm(sn, axis=3, keepdims=True)
+                sn = np.einsum("cks,cksd->csd", ws, sn)
+                sn /= np.linalg.norm(sn, axis=2, keepdims=True)
+            out["std"][sl] = np.where(have, std, np.nan)
+            out["sheet_normal"][sl] = np.where(have[:, :, None], sn, np.nan)
+        return out
+
+
+def _jet_gradient(t: np.ndarray, coef: np.ndarray, degree: int) -> np.ndarray:
+    """∂a/∂t of every jet: t (c, k, q), coef (c, k, s, p) -> (c, k, s, q)."""
+    c, k, q = t.shape
+    s = coef.shape[2]
+    if degree == 0:
+        return np.zeros((c, k, s, q))
+    lin = coef[..., 1:1 + q]
+    if degree == 1:
+        return lin
+    if q == 1:
+        return lin + coef[..., 2:3] * t[:, :, None, :]
+    u, v = t[:, :, None, 0], t[:, :, None, 1]
+    cuu, cuv, cvv = coef[..., 3], coef[..., 4], coef[..., 5]
+    return lin + np.stack([cuu * u + cuv * v, cuv * u + cvv * v], axis=-1)
+
+
+def fit_jets(
+    points: np.ndarray,
+    labels: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    index: np.ndarray,
+    weights: np.ndarray,
+    s: int,
+    *,
+    degree: int = 2,
+    k: int = 8,
+    chunk: int = 256,
+) -> SheetJets:
+    """Fit the jet of every sheet at every reference point to the points labelled with it.
+
+    Parameters
+    ----------
+    points : (n, d) float
+    labels : (n,) int
+        Sheet of every point, −1 where undecided (not used).
+    references : (m, d) float
+    normals : (m, d) float
+        Oriented unit normals; NaN rows give NaN jets.
+    index : (m, kmax) int
+        Neighbours of every reference, −1 padded (:class:`~mmcsa_sym.neighbourhoods.Neighbourhoods`).
+    weights : (m, kmax) float
+        Weights of those neighbours (0 on padding), as in the local solves.
+    s : int
+        Number of sheets.
+    degree : {0, 1, 2}
+        Highest degree of the jets; a sheet with fewer than 3 points per coefficient at a
+        reference point falls back to a lower degree there, and to NaN below 3 points per
+        coefficient of a constant.
+    k : int
+        References blended per query point (:meth:`SheetJets.blend`).
+
+    Returns
+    -------
+    SheetJets
+    """
+    points = np.asarray(points, dtype=float)
+    references = np.asarray(references, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    m, d = references.shape
+    q = d - 1
+    p = _n_features(q, degree)
+    coef = np.full((m, s, p), np.nan)
+    cov = np.full((m, s, p, p), np.nan)
+    sigma = np.full((m, s), np.nan)
+    count = np.zeros((m, s), dtype=np.int64)
+    ok = np.isfinite(normals).all(axis=1)
+    basis = np.full((m, q, d), np.nan)
+    if ok.any():
+        basis[ok] = tangent_basis(normals[ok])
+    safe_labels = np.append(np.asarray(labels), -1)  # index −1 (padding) reads the appended −1
+    for start in range(0, m, chunk):
+        rows = np.arange(start, min(start + chunk, m))
+        rows = rows[ok[rows]]
+        if rows.size == 0:
+            continue
+        idx = index[rows]
+        lab = safe_labels[idx]
+        rel = points[np.maximum(idx, 0)] - references[rows, None, :]
+        h = np.einsum("rkd,rd->rk", rel, normals[rows])
+        t = np.einsum("rqd,rkd->rkq", basis[rows], rel)
+        # Tangent coordinates in units of the ball, so the normal equations are well scaled.
+        L = np.sqrt(np.max(np.einsum("rkq,rkq->rk", t, t) * (idx >= 0), axis=1))
+        L = np.where(L > 0, L, 1.0)
+        for j in range(s):
+            wj = np.where(lab == j, weights[rows], 0.0)
+            nj = np.count_nonzero(wj > 0, axis=1)
+            count[rows, j] = nj
+            for deg in range(degree, -1, -1):
+                pd = _n_features(q, deg)
+                pick = nj >= _POINTS_PER_COEFFICIENT * pd
+                if deg < degree:
+                    pick &= ~np.isfinite(coef[rows, j, 0])
+                if not pick.any():
+                    continue
+                r_ = rows[pick]
+                A = jet_features(t[pick] / L[pick, None, None], deg)
+                beta, cv, sg = wls_intercepts(A, h[pick], wj[pick])
+                # Back to world tangent units: column c of degree e scales by L^-e.
+                e = np.array([0] + [1] * q + [2] * (pd - 1 - q))[:pd]
+                f = L[pick, None] ** (-e[None, :].astype(float))
+                beta = beta * f
+                cv = cv * f[:, :, None] * f[:, None, :]
+                good = np.isfinite(cv).all(axis=(1, 2))
+                full_b = np.zeros((len(r_), p))
+                full_c = np.zeros((len(r_), p, p))
+                full_b[:, :pd] = beta
+                full_c[:, :pd, :pd] = cv
+                coef[r_[good], j] = full_b[good]
+                cov[r_[good], j] = full_c[good]
+                sigma[r_[good], j] = sg[good]
+    return SheetJets(references=references, normals=normals, basis=basis, coef=coef,
+                     cov=cov, sigma=sigma, count=count, k=k)

@@ -1,0 +1,262 @@
+"""The sheet object: one side of the wall as a surface (or curve) a user can take away.
+
+Every sheet always has a mesh (a triangle mesh in 3-D, ordered polylines in 2-D) and the
+blended local models it was built from, so it can be evaluated anywhere near the wall:
+:meth:`Sheet.project`, :meth:`Sheet.distance` and :meth:`Sheet.sample` work for open patches,
+closed shells and folded walls alike. Its B-spline ``patches`` are filled where they exist.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mmcsa_sym.jets import SheetJets
+from mmcsa_sym.meshing import MiddleMesh
+
+__all__ = ["Sheet", "SheetMesh", "build_sheets"]
+
+# A mesh vertex belongs to sheet j where at least this share of the blend weight comes from
+# reference points that have sheet j (model="auto" can have fewer sheets in some regions).
+_MIN_WEIGHT_SHARE = 0.5
+
+
+@dataclass(frozen=True)
+class SheetMesh:
+    """The mesh of one sheet, in world units.
+
+    Attributes
+    ----------
+    vertices : (p, d) float
+    faces : (f, 3) int triangles (3-D) or (e, 2) int segments (2-D)
+    normals : (p, d) float
+        Unit normals, oriented from sheet j towards sheet j + 1 (away from the inner side).
+    thickness : (p,) float
+        Distance to the next sheet along the normal; NaN on the last sheet.
+    std : (p,) float
+        Standard error of the vertex along its normal.
+    thickness_std : (p,) float
+        Standard error of ``thickness``.
+    pieces : tuple of (start, stop)
+        2-D: vertex ranges of the ordered polylines (``closed`` tells which close).
+    closed : tuple of bool
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    thickness: np.ndarray
+    std: np.ndarray
+    thickness_std: np.ndarray
+    pieces: tuple = ()
+    closed: tuple = ()
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertices)
+
+    def polylines(self) -> list[tuple[np.ndarray, bool]]:
+        """2-D: the ordered pieces as (vertex indices, closed)."""
+        return [(np.arange(a, b), c) for (a, b), c in zip(self.pieces, self.closed, strict=True)]
+
+
+@dataclass
+class Sheet:
+    """One side of the wall.
+
+    Attributes
+    ----------
+    index : int
+        Sheet number: 0 is the inner (concave) side of a curved or closed wall, or the lower
+        side of a flat one (see :mod:`mmcsa_sym.sheets`).
+    kind : {"surface", "curve"}
+    mesh : SheetMesh
+    targets : (m_j, d) float
+        The finite target points of this sheet.
+    patches : list
+        B-spline patches (empty where none could be fitted).
+    fit_error : str or None
+        Why no B-spline patch could be fitted, if so.
+    """
+
+    index: int
+    kind: str
+    mesh: SheetMesh
+    targets: np.ndarray
+    patches: list = field(default_factory=list)
+    fit_error: str | None = None
+    _jets: SheetJets | None = field(default=None, repr=False)
+    _center: np.ndarray | None = field(default=None, repr=False)
+    _scale: float = field(default=1.0, repr=False)
+
+    def _blend(self, points: np.ndarray) -> dict[str, np.ndarray]:
+        pts = np.asarray(points, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != self.mesh.vertices.shape[1]:
+            raise ValueError(f"points must be (q, {self.mesh.vertices.shape[1]}), got {pts.shape}")
+        if self._jets is None:
+            raise ValueError("this sheet carries no local models to evaluate")
+        return self._jets.blend((pts - self._center) / self._scale)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Closest points on the sheet, along the local normal.
+
+        Parameters
+        ----------
+        points : (q, d) float
+            Points near the wall (within about a neighbourhood radius).
+
+        Returns
+        -------
+        (q, d) float
+            NaN where no local model of this sheet is near.
+        """
+        b = self._blend(points)
+        off = b["offset"][:, self.index] * self._scale
+        return np.asarray(points, dtype=float) + off[:, None] * b["normal"]
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance of every point to the sheet, positive along the sheet's normal.
+
+        Parameters
+        ----------
+        points : (q, d) float
+
+        Returns
+        -------
+        (q,) float
+        """
+        return -self._blend(points)["offset"][:, self.index] * self._scale
+
+    def normals_at(self, points: np.ndarray) -> np.ndarray:
+        """(q, d) unit normal of the sheet near every point (NaN where none is near)."""
+        return self._blend(points)["sheet_normal"][:, self.index]
+
+    def sample(self, spacing: float | None = None) -> np.ndarray:
+        """An even sample of the sheet: its mesh vertices, thinned to ``spacing`` if given.
+
+        Returns
+        -------
+        (q, d) float
+        """
+        v = self.mesh.vertices
+        if spacing is None or len(v) == 0:
+            return v.copy()
+        from mmcsa_sym.references import poisson_disk
+
+        return poisson_disk(v, float(spacing))
+
+    def evaluate(self, *args: Any) -> np.ndarray:
+        """Evaluate the sheet's single B-spline patch (``patches[0](*args)``)."""
+        if len(self.patches) != 1:
+            raise ValueError(
+                f"sheet {self.index} has {len(self.patches)} B-spline patches; "
+                "use project() or patches[i]"
+            )
+        return self.patches[0](*args)
+
+    # Older code called a sheet like its one B-spline.
+    def __call__(self, *args: Any) -> np.ndarray:
+        return self.evaluate(*args)
+
+
+def build_sheets(
+    jets: SheetJets,
+    middle: MiddleMesh,
+    kind: str,
+    targets: np.ndarray,
+    *,
+    center: np.ndarray,
+    scale: float,
+) -> list[Sheet]:
+    """Move the middle mesh onto every sheet.
+
+    Parameters
+    ----------
+    jets : SheetJets
+        In the estimator's normalised coordinates.
+    middle : MiddleMesh
+        In the same coordinates.
+    kind : {"surface", "curve"}
+    targets : (m, s, d) float
+        Ordered target points in world units.
+    center : (d,) float
+    scale : float
+        World = normalised · scale + center.
+
+    Returns
+    -------
+    list of Sheet
+        One per sheet, in order.
+    """
+    s = jets.s
+    V = middle.vertices
+    d = targets.shape[2]
+    b = jets.blend(V) if len(V) else None
+    sheets = []
+    for j in range(s):
+        if b is None:
+            mesh = _empty_mesh(d, 3 if d == 3 else 2)
+        else:
+            off = b["offset"][:, j]
+            ok = np.isfinite(off) & (b["weight"][:, j] >= _MIN_WEIGHT_SHARE)
+            verts = (V + off[:, None] * b["normal"]) * scale + center
+            if j + 1 < s:
+                thick = (b["offset"][:, j + 1] - off) * scale
+                tstd = np.hypot(b["std"][:, j], b["std"][:, j + 1]) * scale
+            else:
+                thick = np.full(len(V), np.nan)
+                tstd = np.full(len(V), np.nan)
+            mesh = _submesh(middle, ok, verts, b["sheet_normal"][:, j], thick,
+                            b["std"][:, j] * scale, tstd)
+        tj = targets[:, j]
+        sheets.append(Sheet(index=j, kind=kind, mesh=mesh,
+                            targets=tj[np.isfinite(tj).all(axis=1)],
+                            _jets=jets, _center=np.asarray(center, float), _scale=float(scale)))
+    return sheets
+
+
+def _empty_mesh(d: int, width: int) -> SheetMesh:
+    z = np.zeros(0)
+    return SheetMesh(np.zeros((0, d)), np.zeros((0, width), dtype=np.int64), np.zeros((0, d)),
+                     z, z, z)
+
+
+def _submesh(middle: MiddleMesh, ok: np.ndarray, verts, normals, thick, std, tstd) -> SheetMesh:
+    F = middle.faces
+    d = middle.vertices.shape[1]
+    keep_f = ok[F].all(axis=1) if len(F) else np.zeros(0, dtype=bool)
+    F = F[keep_f]
+    used = np.zeros(len(verts), dtype=bool)
+    used[F.ravel()] = True
+    remap = np.cumsum(used) - 1
+    pieces, closed = (), ()
+    if d == 2:
+        # The segments of each polyline piece stay in order; a piece cut by missing vertices
+        # splits into open runs.
+        pieces_l, closed_l = [], []
+        new_index = remap
+        for (a, b_), c in zip(middle.pieces, middle.closed, strict=True):
+            idx = np.arange(a, b_)
+            good = used[idx]
+            if good.all() and c:
+                pieces_l.append((int(new_index[a]), int(new_index[b_ - 1]) + 1))
+                closed_l.append(True)
+                continue
+            runs = np.flatnonzero(np.diff(np.concatenate([[0], good.astype(int), [0]])))
+            for r0, r1 in zip(runs[::2], runs[1::2], strict=True):
+                if r1 - r0 >= 2:
+                    pieces_l.append((int(new_index[idx[r0]]), int(new_index[idx[r1 - 1]]) + 1))
+                    closed_l.append(False)
+        pieces, closed = tuple(pieces_l), tuple(closed_l)
+    return SheetMesh(
+        vertices=verts[used],
+        faces=remap[F].astype(np.int64),
+        normals=normals[used],
+        thickness=thick[used],
+        std=std[used],
+        thickness_std=tstd[used],
+        pieces=pieces,
+        closed=closed,
+    )

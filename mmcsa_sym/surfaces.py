@@ -1,0 +1,159 @@
+"""The surface stage: from labelled points and ordered targets to sheets, thickness and errors.
+
+points, labels, oriented normals, ordered targets
+    ─► jets of every sheet at every reference point (:mod:`mmcsa_sym.jets`)
+    ─► standard error of every target, wall thickness at every reference point and its error
+    ─► middle mesh (:mod:`mmcsa_sym.meshing`) ─► one mesh per sheet (:mod:`mmcsa_sym.sheet`)
+    ─► B-spline patches where a sheet is a height field (:mod:`mmcsa_sym.fitting`)
+
+Standard errors
+---------------
+The target of sheet j at X_i is the height of sheet j on the normal line of X_i. After the
+assignment refit the local solve is, for each component, a weighted least-squares fit of its
+family to the points nearest to it; so the covariance of that height is the one of the intercept
+of the same fit, with the family's polynomial degree (1 for lines and planes, 2 for parabolas,
+paraboloids and custom families, for which a quadratic is the local second-order model), the
+solve's weights and the points labelled j in the ball (:func:`~mmcsa_sym.jets.wls_intercepts`).
+The thickness |T_{j+1} − T_j| is a difference of two such heights on disjoint point sets, so its
+variance is the sum of theirs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.jets import SheetJets, fit_jets
+from mmcsa_sym.meshing import mesh_middle
+from mmcsa_sym.sheet import Sheet, build_sheets
+from mmcsa_sym.spec import ModelSpec
+
+__all__ = ["SurfaceStage", "default_spacing", "family_degree", "sheet_surfaces"]
+
+_DEGREE = {"line": 1, "plane": 1, "parabola": 2, "paraboloid": 2}
+
+
+def family_degree(spec: ModelSpec | None) -> int:
+    """Polynomial degree of the model's families (2 for custom families or ``model="auto"``)."""
+    if spec is None:
+        return 2
+    return max(_DEGREE.get(c.family, 2) for c in spec.components)
+
+
+@dataclass
+class SurfaceStage:
+    """What the surface stage computed, in the estimator's normalised coordinates.
+
+    Attributes
+    ----------
+    jets : SheetJets
+    target_std : (m, s) float
+        Standard error of every target along its normal.
+    thickness : (m, s - 1) float
+        Distance between adjacent sheets on the normal line of every reference point.
+    thickness_std : (m, s - 1) float
+    spacing : float
+        Vertex spacing of the meshes.
+    sheets : list of Sheet
+        In world units.
+    """
+
+    jets: SheetJets
+    target_std: np.ndarray
+    thickness: np.ndarray
+    thickness_std: np.ndarray
+    spacing: float
+    sheets: list[Sheet]
+
+
+def default_spacing(thickness: np.ndarray, slab: np.ndarray) -> float:
+    """Half the median wall thickness; half the median slab width where there is no wall."""
+    t = thickness[np.isfinite(thickness) & (thickness > 0)]
+    if t.size:
+        return 0.5 * float(np.median(t))
+    return 0.5 * float(np.median(slab))
+
+
+def sheet_surfaces(
+    points: np.ndarray,
+    labels: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    index: np.ndarray,
+    weights: np.ndarray,
+    slab: np.ndarray,
+    *,
+    kind: str,
+    degree: int,
+    spacing: float | None,
+    center: np.ndarray,
+    scale: float,
+    tree: cKDTree | None = None,
+    mesh: bool = True,
+) -> SurfaceStage:
+    """Run the surface stage.
+
+    Parameters
+    ----------
+    points : (n, d) float
+        Normalised input points.
+    labels : (n,) int
+    references : (m, d) float
+    normals : (m, d) float
+        Oriented unit normals.
+    targets : (m, s, d) float
+        Ordered targets (normalised).
+    index, weights : (m, kmax)
+        Neighbourhoods and the solve's weights.
+    slab : (m,) float
+        Width of the noisy slab at each reference point (for the default spacing without a wall).
+    kind : {"surface", "curve"}
+    degree : int
+        The model families' degree (:func:`family_degree`).
+    spacing : float, optional
+        Vertex spacing (normalised); default :func:`default_spacing`.
+    center, scale :
+        World = normalised · scale + center.
+    tree : cKDTree, optional
+        Tree of ``points``.
+    mesh : bool
+        Build the meshes (else the sheets carry empty meshes).
+
+    Returns
+    -------
+    SurfaceStage
+    """
+    m, s, d = targets.shape
+    jets = fit_jets(points, labels, references, normals, index, weights, s)
+    tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
+                                             weights, s, degree=degree)
+    ok_t = np.isfinite(targets).all(axis=2)
+    target_std = np.where(ok_t, tjets.height_std, np.nan)
+    level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
+    level[~ok_t] = np.nan
+    thickness = np.diff(level, axis=1)
+    thickness_std = np.hypot(target_std[:, 1:], target_std[:, :-1])
+    h = default_spacing(thickness, slab) if spacing is None else float(spacing)
+    sheets: list[Sheet]
+    space_curve = kind == "curve" and d == 3
+    if mesh and not space_curve:
+        tree = cKDTree(points) if tree is None else tree
+        sample = points[:: max(1, len(points) // 20000)]
+        gap = float(np.median(tree.query(sample, k=2)[0][:, 1])) if len(points) > 1 else 0.0
+        wall = np.nanmedian(thickness) if np.isfinite(thickness).any() else 0.0
+        # A grid cube is kept when an input point is this near: from the middle surface the
+        # nearest point is about half a wall away, plus a cube diagonal and the point gaps.
+        tau = 0.5 * wall + 2.0 * h + 2.0 * gap
+        middle = mesh_middle(jets, points, h, tau=tau, tree=tree)
+    else:
+        from mmcsa_sym.meshing import MiddleMesh
+
+        width = 2 if (kind == "curve") else 3
+        middle = MiddleMesh(np.zeros((0, d)), np.zeros((0, width), dtype=np.int64))
+    sheets = build_sheets(jets, middle, kind, targets * scale + center, center=center,
+                          scale=scale)
+    return SurfaceStage(jets=jets, target_std=target_std, thickness=thickness,
+                        thickness_std=thickness_std, spacing=h, sheets=sheets)
