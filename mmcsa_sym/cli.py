@@ -12,6 +12,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from mmcsa_sym.errors import InputError
 
 __all__ = ["main"]
@@ -93,6 +95,18 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
         help="wall thickness: a number, 'global' (default) or 'local' (estimated)",
     )
     p.add_argument(
+        "--mesh-spacing",
+        type=_positive_float,
+        default=None,
+        help="vertex spacing of the sheet meshes (default: half the median wall thickness)",
+    )
+    p.add_argument(
+        "--min-thickness",
+        type=_positive_float,
+        default=None,
+        help="flag the reference points where the wall is thinner than this (summary, figure)",
+    )
+    p.add_argument(
         "--executor",
         default=None,
         choices=["processes", "dask"],
@@ -123,7 +137,9 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--overwrite", action="store_true", help="replace the outputs of an earlier run in --out"
     )
-    p.add_argument("--no-preview", action="store_true", help="do not render preview.png")
+    p.add_argument(
+        "--no-preview", action="store_true", help="do not render preview.png and thickness.png"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar and no report")
 
 
@@ -203,6 +219,8 @@ def _estimator(args: argparse.Namespace, model: str):
         executor=executor,
         progress=not args.quiet,
         selection=selection,
+        mesh_spacing=args.mesh_spacing,
+        min_thickness=args.min_thickness,
     )
 
 
@@ -235,6 +253,14 @@ def _report(est, out: Path, files: list[Path]) -> None:
         f"({int((est.labels_ < 0).sum())} undecided); "
         f"local solves {est.timings_['local_solve']:.2f} s"
     )
+    t = est.thickness_[np.isfinite(est.thickness_)]
+    if t.size:
+        std = float(np.nanmedian(est.thickness_std_))
+        line = (f"wall thickness: median {np.median(t):.4g} (± {std:.2g}), "
+                f"min {t.min():.4g}, max {t.max():.4g}")
+        if est.min_thickness is not None:
+            line += f"; {len(est.thin_references())} reference points below {est.min_thickness:g}"
+        print(line)
     if getattr(est, "models_", None) is not None:
         counts = est.selection_.summary()["counts"]
         chosen = ", ".join(f"{name} at {n}" for name, n in counts.items())

@@ -77,6 +77,12 @@ class MMCSA:
         Fit a B-spline to every sheet.
     progress : bool, default False
         Show a progress bar over the local solves.
+    mesh_spacing : float, optional
+        Vertex spacing of the sheet meshes (world units). Default: half the median wall
+        thickness.
+    min_thickness : float, optional
+        Reference points where the wall is thinner are flagged in :meth:`summary` and the
+        thickness figure.
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
@@ -106,14 +112,27 @@ class MMCSA:
         Per reference point: the fallback step that succeeded, or why all failed.
     labels_ : (n,) int
         Sheet index of every input point, -1 where undecided.
-    sheets_ : list
-        One fitted B-spline curve/surface per sheet, or the
-        :class:`~mmcsa_sym.fitting.SheetFitError` that explains why it could not be fitted.
-    thickness_ : (m,) float
+    sheets_ : list of :class:`~mmcsa_sym.sheet.Sheet`
+        One per sheet, always (never an exception): its mesh (triangles in 3-D, ordered
+        polylines in 2-D) with oriented normals, thickness and standard errors per vertex,
+        ``project``/``distance``/``sample``, and its B-spline ``patches`` where they could be
+        fitted (``fit_error`` says why not otherwise).
+    target_std_ : (m, s) float
+        Standard error of every target point along its normal (:mod:`mmcsa_sym.surfaces`).
+    thickness_ : (m, s - 1) float
+        Wall thickness at every reference point: the distance from sheet j to sheet j + 1
+        along the normal line, |T_{j+1} − T_j|.
+    thickness_std_ : (m, s - 1) float
+        Standard error of ``thickness_``.
+    slab_width_ : (m,) float
+        Width of the noisy slab of points (wall + about 3.3 noise σ) that set the radius.
+    mesh_spacing_ : float
+        Vertex spacing of the sheet meshes (``mesh_spacing``, or half the median thickness).
     radius_ : (m,) float
     n_neighbours_ : (m,) int
     timings_ : dict
-        Seconds per stage: "references", "neighbourhoods", "local_solve", "sheets", "fitting".
+        Seconds per stage: "references", "neighbourhoods", "local_solve", "sheets" (orient,
+        order, label), "meshes" (jets, thickness, meshes), "fitting" (B-splines).
     """
 
     def __init__(
@@ -387,7 +406,7 @@ class MMCSA:
         timings["local_solve"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        normals = orient_normals(refs, sol.normals, valid=sol.success)
+        normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn)
         # Curves: the two references that bracket a point decide; the quadratic
         # correction of the tangent-line heights needs references on both sides
         # in every tangent direction, which a curve (one direction) lacks.
@@ -444,6 +463,7 @@ class MMCSA:
             tree=tree,
             mesh=bool(self.fit_sheets),
         )
+        self.labels_[order] = stage.labels
         self.target_std_ = stage.target_std * scale
         self.thickness_ = stage.thickness * scale
         self.thickness_std_ = stage.thickness_std * scale
@@ -487,6 +507,27 @@ class MMCSA:
     def n_failed_(self) -> int:
         """Number of reference points whose local model failed."""
         return int(np.count_nonzero(~self.success_))
+
+    def thin_references(self) -> np.ndarray:
+        """(k,) int: reference points where some wall is thinner than ``min_thickness``."""
+        if self.min_thickness is None or self.thickness_.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        with np.errstate(invalid="ignore"):
+            thin = (self.thickness_ < self.min_thickness).any(axis=1)
+        return np.flatnonzero(thin)
+
+    def _thickness_summary(self) -> dict[str, Any]:
+        t = self.thickness_[np.isfinite(self.thickness_)]
+        out: dict[str, Any] = {"count": int(t.size)}
+        if t.size:
+            out.update(_stats(t))
+            out["std_median"] = float(np.nanmedian(self.thickness_std_))
+        if self.min_thickness is not None:
+            thin = self.thin_references()
+            out["min_thickness"] = float(self.min_thickness)
+            out["thin_references"] = [int(i) for i in thin]
+            out["thin_count"] = int(thin.size)
+        return out
 
     def summary(self) -> dict[str, Any]:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""
@@ -546,18 +587,24 @@ class MMCSA:
                 }
                 for i in range(len(self.success_))
             ],
-            "thickness": {
-                "median": float(np.median(self.thickness_)),
-                "min": float(np.min(self.thickness_)),
-                "max": float(np.max(self.thickness_)),
-            },
             "neighbours": {
                 "median": float(np.median(self.n_neighbours_)),
                 "min": int(np.min(self.n_neighbours_)),
                 "max": int(np.max(self.n_neighbours_)),
             },
+            "slab_width": _stats(self.slab_width_),
+            "thickness": self._thickness_summary(),
+            "mesh": {
+                "spacing": float(self.mesh_spacing_),
+                "sheets": [_mesh_summary(sh) for sh in self.sheets_],
+            },
             "sheets": [
-                type(sh).__name__ if not isinstance(sh, Exception) else f"error: {sh}"
+                {
+                    "index": sh.index,
+                    "targets": len(sh.targets),
+                    "patches": len(sh.patches),
+                    "fit_error": sh.fit_error,
+                }
                 for sh in self.sheets_
             ],
             "options": params,
@@ -570,3 +617,25 @@ class MMCSA:
                 row["model"] = name
                 row["s"] = int(s)
         return out
+
+
+def _stats(values: np.ndarray) -> dict[str, float]:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"median": None, "min": None, "max": None}
+    return {"median": float(np.median(v)), "min": float(np.min(v)), "max": float(np.max(v))}
+
+
+def _mesh_summary(sheet: Any) -> dict[str, Any]:
+    from mmcsa_sym.meshing import boundary_loops, euler_characteristic
+
+    m = sheet.mesh
+    out: dict[str, Any] = {"vertices": m.n_vertices, "elements": len(m.faces)}
+    if m.faces.shape[1] == 3 and len(m.faces):
+        out["euler_characteristic"] = euler_characteristic(m.vertices, m.faces)
+        out["boundary_loops"] = boundary_loops(m.faces)
+    elif m.pieces:
+        out["pieces"] = len(m.pieces)
+        out["closed"] = [bool(c) for c in m.closed]
+    return out

@@ -1,4 +1,4 @@
-"""The files of a fit (DESIGN.md, "Command line"), written as one transaction."""
+"""The files of a fit (docs/architecture.md, "Outputs"), written as one transaction."""
 
 from __future__ import annotations
 
@@ -10,29 +10,86 @@ import numpy as np
 from mmcsa_sym.estimator import MMCSA
 from mmcsa_sym.io import staged_output, write_csv, write_json, write_ply
 
-__all__ = ["targets_table", "write_fit"]
+__all__ = ["targets_table", "write_fit", "write_sheet", "write_side_points"]
 
 
 def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
     """Header and rows of ``targets.csv``: one row per (reference, sheet).
 
-    With ``model="auto"`` a last column ``model`` names the model chosen at the
-    reference point; its sheets beyond that model's s are NaN rows.
+    ``success`` is 1 only where that target point exists (a NaN target is never a success);
+    ``thickness`` is the distance to the next sheet along the normal (NaN on the last) and
+    ``std`` the standard error of the target along the normal. With ``model="auto"`` a last
+    column ``model`` names the model chosen at the reference point.
 
     Returns
     -------
-    header : list of str   ``reference,sheet,x,y[,z],success[,model]``
+    header : list of str   ``reference,sheet,x,y[,z],success,thickness,std[,model]``
     rows : list of m*s rows
     """
     m, s, d = est.targets_.shape
     models = getattr(est, "models_", None)
-    header = ["reference", "sheet", *"xyz"[:d], "success"] + (["model"] if models else [])
+    header = ["reference", "sheet", *"xyz"[:d], "success", "thickness", "std"]
+    header += ["model"] if models else []
+    thick = np.full((m, s), np.nan)
+    thick[:, : s - 1] = est.thickness_
+    ok = est.success_[:, None] & np.isfinite(est.targets_).all(axis=2)
     rows = []
     for i in range(m):
         for j in range(s):
-            row = [i, j, *est.targets_[i, j].tolist(), bool(est.success_[i])]
+            row = [i, j, *est.targets_[i, j].tolist(), bool(ok[i, j]),
+                   float(thick[i, j]), float(est.target_std_[i, j])]
             rows.append([*row, models[i]] if models else row)
     return header, rows
+
+
+
+def write_sheet(path: Path, sheet: Any, neighbour_thickness: np.ndarray | None = None) -> None:
+    """Write one sheet: a PLY mesh (3-D) or an ordered polyline CSV (2-D).
+
+    3-D: vertex properties ``x, y, z, nx, ny, nz, thickness, std, thickness_std, quality``
+    (``quality`` is the wall thickness at the vertex, to the next sheet or, on the last sheet,
+    to the previous one: MeshLab colours by it) and ``face`` ``vertex_indices``; a space curve
+    has an ``edge`` element instead of faces. 2-D: ``x,y,thickness,std``, the pieces in order,
+    each closed piece repeating its first vertex at its end, pieces separated by a row of NaN.
+    """
+    mesh = sheet.mesh
+    d = mesh.vertices.shape[1]
+    if d == 3:
+        quality = mesh.thickness if neighbour_thickness is None else neighbour_thickness
+        props = {
+            "nx": mesh.normals[:, 0], "ny": mesh.normals[:, 1], "nz": mesh.normals[:, 2],
+            "thickness": mesh.thickness, "std": mesh.std, "thickness_std": mesh.thickness_std,
+            "quality": quality,
+        }
+        if mesh.faces.shape[1] == 3:
+            write_ply(path, mesh.vertices, properties=props, faces=mesh.faces)
+        else:
+            write_ply(path, mesh.vertices, properties=props, edges=mesh.faces)
+        return
+    cols = np.column_stack([mesh.vertices, mesh.thickness, mesh.std])
+    blocks = []
+    for idx, closed in mesh.polylines():
+        piece = cols[idx]
+        blocks.append(np.vstack([piece, piece[:1]]) if closed else piece)
+        blocks.append(np.full((1, 4), np.nan))
+    rows = np.vstack(blocks[:-1]) if blocks else np.zeros((0, 4))
+    write_csv(path, ["x", "y", "thickness", "std"], rows)
+
+
+def write_side_points(path: Path, sheet: Any, points: np.ndarray) -> None:
+    """The input points labelled with ``sheet``: normals and signed distance to the sheet."""
+    if len(points):
+        nrm = sheet.normals_at(points)
+        dist = sheet.distance(points)
+    else:
+        nrm = np.zeros((0, points.shape[1]))
+        dist = np.zeros(0)
+    if points.shape[1] == 3:
+        write_ply(path, points, properties={"nx": nrm[:, 0], "ny": nrm[:, 1], "nz": nrm[:, 2],
+                                            "distance": dist})
+    else:
+        write_csv(path, ["x", "y", "nx", "ny", "distance"],
+                  np.column_stack([points, nrm, dist]))
 
 
 def write_fit(
@@ -54,9 +111,9 @@ def write_fit(
     overwrite : bool
         Replace the files of an earlier run (otherwise a non-empty folder is an error).
     preview : bool
-        Also render ``preview.png`` (needs ``points``).
+        Also render ``preview.png`` and ``thickness.png`` (needs ``points``).
     points : (n, d) float, optional
-        The input cloud, for the preview.
+        The input cloud, for ``points-<j>`` and the figures.
     extra : dict, optional
         Merged into ``summary.json`` (e.g. the input file and what was dropped from it).
 
@@ -74,24 +131,30 @@ def write_fit(
         write_csv(stage / "labels.csv", ["index", "sheet"], labels)
         names.append("labels.csv")
         d = est.targets_.shape[2]
-        for j in range(est.targets_.shape[1]):
-            sheet = est.targets_[est.success_, j]
-            # model="auto": a reference point with fewer sheets has none here.
-            sheet = sheet[np.isfinite(sheet).all(axis=1)]
-            if d == 3:
-                write_ply(stage / f"sheet-{j}.ply", sheet)
-                names.append(f"sheet-{j}.ply")
-            else:
-                write_csv(stage / f"sheet-{j}.csv", ["x", "y"], sheet)
-                names.append(f"sheet-{j}.csv")
+        ext = "ply" if d == 3 else "csv"
+        sheets = est.sheets_
+        for j, sheet in enumerate(sheets):
+            wall = None
+            if j == len(sheets) - 1 and j > 0 and d == 3:
+                # The last sheet has no next one; its wall thickness is the previous pair's,
+                # seen from this side.
+                wall = -sheets[j - 1].distance(sheet.mesh.vertices) if sheet.mesh.n_vertices \
+                    else np.zeros(0)
+            write_sheet(stage / f"sheet-{j}.{ext}", sheet, wall)
+            names.append(f"sheet-{j}.{ext}")
+            if points is not None:
+                write_side_points(stage / f"points-{j}.{ext}", sheet, points[est.labels_ == j])
+                names.append(f"points-{j}.{ext}")
         summary = est.summary()
         if extra:
             summary.update(extra)
         write_json(stage / "summary.json", summary)
         names.append("summary.json")
         if preview and points is not None:
-            from mmcsa_sym.plotting import plot_fit
+            from mmcsa_sym.plotting import plot_fit, plot_thickness
 
             plot_fit(est, points, stage / "preview.png")
             names.append("preview.png")
+            plot_thickness(est, stage / "thickness.png")
+            names.append("thickness.png")
     return [Path(out_dir) / n for n in names]

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SHEET_COLOURS", "plot_fit", "scatter_sheets"]
+__all__ = ["SHEET_COLOURS", "plot_fit", "plot_thickness", "scatter_sheets"]
 
 SHEET_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
 
@@ -53,17 +53,167 @@ def scatter_sheets(
         ax.scatter(pts[m, 0], pts[m, 1], s=size, c=colour, alpha=alpha, linewidths=0)
 
 
+def _section_frame(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A plane across the wall: (centre, tangent t, normal n) at the reference nearest the
+    centre of the references, so the section cuts the wall at right angles."""
+    ok = np.isfinite(est.normals_).all(axis=1)
+    refs, nrm = est.references_[ok], est.normals_[ok]
+    i = int(np.argmin(np.linalg.norm(refs - np.median(refs, axis=0), axis=1)))
+    n = nrm[i]
+    # The tangent of largest extent of the cloud, so the section is as long as possible.
+    rel = refs - refs[i]
+    rel_t = rel - np.outer(rel @ n, n)
+    _, _, vt = np.linalg.svd(rel_t, full_matrices=False)
+    t = vt[0] - (vt[0] @ n) * n
+    return refs[i], t / np.linalg.norm(t), n
+
+
+def _units(label: str, units: str | None) -> str:
+    return f"{label} [{units}]" if units else label
+
+
+def _mesh_faces(mesh: Any, max_faces: int) -> np.ndarray:
+    step = max(1, len(mesh.faces) // max_faces)
+    return mesh.faces[::step]
+
+
+def _draw_meshes_3d(ax: Any, est: Any, max_faces: int, units: str | None) -> None:
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    lo, hi = [], []
+    for sheet in est.sheets_:
+        m = sheet.mesh
+        if not len(m.faces) or m.faces.shape[1] != 3:
+            continue
+        tri = m.vertices[_mesh_faces(m, max_faces)]
+        colour = SHEET_COLOURS[sheet.index % len(SHEET_COLOURS)]
+        ax.add_collection3d(Poly3DCollection(tri, facecolor=colour, edgecolor="none",
+                                             alpha=0.45, label=f"sheet {sheet.index}"))
+        lo.append(m.vertices.min(axis=0))
+        hi.append(m.vertices.max(axis=0))
+    if lo:
+        lo, hi = np.min(lo, axis=0), np.max(hi, axis=0)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(np.maximum(hi - lo, 1e-9 * np.max(hi - lo)))
+    for name, setter in zip("xyz", (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel), strict=True):
+        setter(_units(name, units), fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(loc="upper left", fontsize=7)
+
+
+def _middle_and_thickness(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Vertices of the middle surface (from sheet 0 half a wall along its normal), faces and the
+    thickness at every vertex."""
+    m = est.sheets_[0].mesh
+    t = m.thickness
+    mid = m.vertices + 0.5 * np.nan_to_num(t)[:, None] * m.normals
+    return mid, m.faces, t
+
+
+def _draw_thickness_3d(fig: Any, ax: Any, est: Any, max_faces: int, units: str | None,
+                       norm: Any, cmap: Any) -> None:
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    V, F, t = _middle_and_thickness(est)
+    if len(F) and F.shape[1] == 3:
+        F = F[::max(1, len(F) // max_faces)]
+        ft = np.nanmean(t[F], axis=1)
+        keep = np.isfinite(ft)
+        poly = Poly3DCollection(V[F[keep]], facecolor=cmap(norm(ft[keep])), edgecolor="none")
+        ax.add_collection3d(poly)
+        lo, hi = V.min(axis=0), V.max(axis=0)
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_zlim(lo[2], hi[2])
+        ax.set_box_aspect(np.maximum(hi - lo, 1e-9 * np.max(hi - lo)))
+    thin = est.thin_references()
+    if thin.size:
+        r = est.references_[thin]
+        ax.scatter(r[:, 0], r[:, 1], r[:, 2], marker="o", s=30, facecolors="none",
+                   edgecolors="k", label=f"thinner than {est.min_thickness:g}")
+        ax.legend(loc="upper left", fontsize=7)
+    for name, setter in zip("xyz", (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel), strict=True):
+        setter(_units(name, units), fontsize=8)
+    ax.tick_params(labelsize=7)
+
+
+def _thickness_norm(est: Any) -> tuple[Any, Any]:
+    import matplotlib as mpl
+
+    t = est.thickness_[np.isfinite(est.thickness_)]
+    mesh_t = np.concatenate([sh.mesh.thickness for sh in est.sheets_]) if est.sheets_ else t
+    mesh_t = mesh_t[np.isfinite(mesh_t)]
+    allt = np.concatenate([t, mesh_t])
+    if allt.size == 0:
+        return mpl.colors.Normalize(0, 1), mpl.colormaps["viridis"]
+    lo, hi = np.percentile(allt, [1, 99])
+    if not hi > lo:
+        lo, hi = lo - 0.5 * abs(lo) - 1e-12, hi + 0.5 * abs(hi) + 1e-12
+    return mpl.colors.Normalize(lo, hi), mpl.colormaps["viridis"]
+
+
+def plot_thickness(est: Any, path: str | Path, *, units: str | None = "input units",
+                   max_faces: int = 30000) -> None:
+    """The wall thickness over the middle surface (or along the middle curve), with a colour bar.
+
+    Reference points thinner than ``est.min_thickness`` are circled.
+    """
+    plt = _pyplot()
+    norm, cmap = _thickness_norm(est)
+    d = est.targets_.shape[2]
+    if d == 3:
+        fig = plt.figure(figsize=(8, 6.5))
+        ax = fig.add_subplot(projection="3d")
+        _draw_thickness_3d(fig, ax, est, max_faces, units, norm, cmap)
+    else:
+        fig, ax = plt.subplots(figsize=(8, 5))
+        V, F, t = _middle_and_thickness(est)
+        if len(F):
+            from matplotlib.collections import LineCollection
+
+            seg_t = np.nanmean(t[F], axis=1)
+            keep = np.isfinite(seg_t)
+            ax.add_collection(LineCollection(V[F[keep]], colors=cmap(norm(seg_t[keep])), lw=3))
+            ax.autoscale()
+        thin = est.thin_references()
+        if thin.size:
+            r = est.references_[thin]
+            ax.scatter(r[:, 0], r[:, 1], marker="o", s=40, facecolors="none", edgecolors="k",
+                       label=f"thinner than {est.min_thickness:g}")
+            ax.legend(fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(_units("x", units))
+        ax.set_ylabel(_units("y", units))
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    fig.colorbar(sm, ax=ax, shrink=0.7, label=_units("wall thickness", units))
+    t = est.thickness_[np.isfinite(est.thickness_)]
+    stats = (f"median {np.median(t):.4g}, min {np.min(t):.4g}, max {np.max(t):.4g}"
+             if t.size else "no wall: one sheet")
+    ax.set_title(f"wall thickness (sheet 0 to sheet 1) over the middle surface\n{stats}",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def plot_fit(
     est: Any,
     points: np.ndarray,
     path: str | Path,
     *,
     max_points: int = 20000,
+    max_faces: int = 20000,
     title: str | None = None,
+    units: str | None = "input units",
 ) -> None:
-    """Preview of a fit: the labelled cloud and the target points of every sheet.
+    """Preview of a fit: the sheets, a section across the wall and the thickness map.
 
-    2-D clouds get one panel; 3-D clouds a plan view and a section across the wall.
+    3-D clouds: the sheet meshes in 3-D, the thickness over the middle surface, and a section
+    across the wall at the reference point nearest the middle of the cloud (its tangent across,
+    its oriented normal up, so sheet 0 is below). 2-D clouds: the labelled points with the
+    sheets' polylines and targets, and the thickness along the middle curve.
 
     Parameters
     ----------
@@ -73,6 +223,10 @@ def plot_fit(
     path : where to save the PNG
     max_points : int
         The cloud is thinned (deterministically) to at most this many points.
+    max_faces : int
+        At most this many faces of each mesh are drawn.
+    units : str, optional
+        Axis unit label.
     """
     plt = _pyplot()
     points = np.asarray(points, dtype=float)
@@ -81,55 +235,74 @@ def plot_fit(
     targets = est.targets_
     s = targets.shape[1]
     d = points.shape[1]
-    if d == 2:
-        fig, axs = plt.subplots(1, 1, figsize=(8, 5))
-        axs = [axs]
-        views = [(None, None, (0, 1))]
-    else:
-        fig, axs = plt.subplots(1, 2, figsize=(12, 5))
-        c = points.mean(axis=0)
-        _, _, vt = np.linalg.svd(points[:: max(1, len(points) // 5000)] - c, full_matrices=False)
-        views = [(vt, c, (0, 1)), (vt, c, (0, 2))]
-    for panel, (ax, (basis, centre, axes)) in enumerate(zip(axs, views, strict=True)):
-        keep_pts = np.ones(len(pts), dtype=bool)
-        keep_t = np.ones(len(targets), dtype=bool)
-        if panel == 1:
-            # A section: only what lies in a slab across the middle of the wall.
-            v_pts = (pts - centre) @ basis[1]
-            v_ref = (np.nanmean(targets, axis=1) - centre) @ basis[1]
-            half = 0.04 * np.ptp(v_pts)
-            spacing = np.nanmedian(np.abs(np.diff(np.sort(v_ref)))) if len(v_ref) > 1 else 0
-            keep_pts = np.abs(v_pts) < half
-            keep_t = np.abs(v_ref) < max(half, 2 * spacing)
-        scatter_sheets(
-            ax,
-            pts[keep_pts],
-            labels[keep_pts],
-            basis=basis,
-            centre=centre,
-            axes=axes,
-            size=2.0 if panel else 1.0,
-        )
-        for j in range(s):
-            tj = targets[keep_t, j]
-            tj = tj[np.all(np.isfinite(tj), axis=1)]
-            if basis is not None:
-                tj = (tj - centre) @ basis.T
-            tj = tj[:, list(axes)]
-            ax.scatter(
-                tj[:, 0],
-                tj[:, 1],
-                s=14,
-                marker="x",
-                c=SHEET_COLOURS[j % len(SHEET_COLOURS)],
-                label=f"sheet {j} targets",
-            )
-        ax.set_aspect("equal", adjustable="datalim")
-        ax.legend(loc="best", fontsize=8, markerscale=1.5)
+    norm, cmap = _thickness_norm(est)
     if d == 3:
-        axs[0].set_title("plan (two main directions)")
-        axs[1].set_title("section: a slab across the middle (normal axis stretched)")
-        axs[1].set_aspect("auto")
+        fig = plt.figure(figsize=(16, 5.2))
+        ax_mesh = fig.add_subplot(1, 3, 1, projection="3d")
+        _draw_meshes_3d(ax_mesh, est, max_faces, units)
+        ax_mesh.set_title("sheet meshes", fontsize=9)
+        ax_t = fig.add_subplot(1, 3, 2, projection="3d")
+        _draw_thickness_3d(fig, ax_t, est, max_faces, units, norm, cmap)
+        fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax_t, shrink=0.6,
+                     label=_units("wall thickness", units))
+        ax_t.set_title("thickness over the middle surface", fontsize=9)
+        ax = fig.add_subplot(1, 3, 3)
+        c, t, n = _section_frame(est)
+        b = np.cross(n, t)
+        width = 1.0 * float(np.nanmedian(est.radius_))
+        rel = pts - c
+        keep = np.abs(rel @ b) < 0.25 * width
+        scatter_sheets(ax, rel[keep] @ np.stack([t, n]).T, labels[keep], size=3.0, alpha=0.5)
+        for sheet in est.sheets_:
+            v = sheet.mesh.vertices - c
+            near = np.abs(v @ b) < 0.5 * est.mesh_spacing_
+            q = v[near] @ np.stack([t, n]).T
+            q = q[np.argsort(q[:, 0])]
+            colour = SHEET_COLOURS[sheet.index % len(SHEET_COLOURS)]
+            ax.plot(q[:, 0], q[:, 1], ".", ms=2.5, c=colour, label=f"sheet {sheet.index} mesh")
+        tr = targets - c
+        tk = np.abs(np.nanmean(tr, axis=1) @ b) < 0.5 * float(np.nanmedian(est.radius_))
+        for j in range(s):
+            q = tr[tk, j]
+            q = q[np.isfinite(q).all(axis=1)] @ np.stack([t, n]).T
+            ax.scatter(q[:, 0], q[:, 1], s=30, marker="x",
+                       c=SHEET_COLOURS[j % len(SHEET_COLOURS)], label=f"sheet {j} targets")
+        ax.set_xlabel(_units("across the section (tangent)", units))
+        ax.set_ylabel(_units("along the normal (sheet 0 below)", units))
+        ax.set_title(f"section across the wall, slab of width {0.5 * width:.3g}", fontsize=9)
+        ax.legend(loc="best", fontsize=7, markerscale=2)
+    else:
+        fig, (ax, ax_t) = plt.subplots(1, 2, figsize=(14, 5))
+        scatter_sheets(ax, pts, labels, size=2.0)
+        for sheet in est.sheets_:
+            colour = SHEET_COLOURS[sheet.index % len(SHEET_COLOURS)]
+            for idx, closed in sheet.mesh.polylines():
+                v = sheet.mesh.vertices[np.append(idx, idx[0]) if closed else idx]
+                ax.plot(v[:, 0], v[:, 1], "-", c=colour, lw=1.2)
+        for j in range(s):
+            tj = targets[:, j]
+            tj = tj[np.all(np.isfinite(tj), axis=1)]
+            ax.scatter(tj[:, 0], tj[:, 1], s=14, marker="x",
+                       c=SHEET_COLOURS[j % len(SHEET_COLOURS)], label=f"sheet {j}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel(_units("x", units))
+        ax.set_ylabel(_units("y", units))
+        ax.legend(loc="best", fontsize=8)
+        ax.set_title("labelled points, sheets (lines) and targets (x)", fontsize=9)
+        V, F, tv = _middle_and_thickness(est)
+        if len(F):
+            from matplotlib.collections import LineCollection
+
+            seg_t = np.nanmean(tv[F], axis=1)
+            keep = np.isfinite(seg_t)
+            ax_t.add_collection(LineCollection(V[F[keep]], colors=cmap(norm(seg_t[keep])), lw=3))
+            ax_t.autoscale()
+        ax_t.set_aspect("equal", adjustable="datalim")
+        ax_t.set_xlabel(_units("x", units))
+        ax_t.set_ylabel(_units("y", units))
+        fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax_t,
+                     label=_units("wall thickness", units))
+        ax_t.set_title("thickness along the middle curve", fontsize=9)
     n_fail = int(np.count_nonzero(~est.success_))
     fig.suptitle(
         title

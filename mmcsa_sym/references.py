@@ -17,10 +17,12 @@ reached in two steps:
    sphere), the quadratic is not. Only the normal component moves, so the even spacing stays.
    Both sheets of a wall enter the cylinder in equal measure, so the fit is their middle.
 
-Default spacing: the neighbourhood radius (2.5 × thickness, never less than the radius holding
-``min_k`` points); half of it for curves. Spacing = radius makes consecutive neighbourhoods overlap
-by half and puts every input point inside at least one B_x, so every point can be labelled; on the
-paper's plane test (d = 0.02 over [−0.5, 0.5]², 22.5 % noise) it gives about 100 reference points.
+Default spacing: 0.7 × the neighbourhood radius (2.5 × thickness, never less than the radius
+holding ``min_k`` points) for surfaces, half of it for curves. Spacing = radius would make
+consecutive neighbourhoods overlap by half and put every input point inside at least one B_x;
+the sheet meshes blend the local models of several references at every vertex, which needs
+more overlap (see ``SURFACE_SPACING_FACTOR``). On the paper's plane test (d = 0.02 over
+[−0.5, 0.5]², 22.5 % noise) it gives about 200 reference points.
 A wall very thin for its size would get very many; the default spacing is then grown to keep at
 most ``max_references`` (5000) of them.
 """
@@ -53,6 +55,13 @@ PULL_RADIUS_CAP = 4.0  # ... unless that takes more than 4 neighbourhood radii (
 # helix of radius 1 seen over 4 radii bends by a third of a turn), so its ball stays smaller.
 PULL_RADIUS_CAP_CURVE = 1.5
 CURVE_SPACING_FACTOR = 0.5  # default spacing of curve references, in neighbourhood radii
+# Default spacing of surface references, in neighbourhood radii. The sheet meshes blend the
+# local models of the references around every vertex (mmcsa_sym.jets); at one radius apart the
+# balls barely overlap and a vertex halfway between two references is at the edge of both. On
+# a sheet bent at 5 wall thicknesses (3x uneven density, noise 0.15 d) the sparse side's mesh
+# came within 0.28 sigma (median) of the truth at 1.0, 0.16 sigma at 0.7, for 2.3x the
+# references, and the labels from 99.8 % to 99.96 %.
+SURFACE_SPACING_FACTOR = 0.7
 VOXELS_PER_SPACING = 4  # candidate voxel edge = spacing / 4
 DEFAULT_MAX_REFERENCES = 5000
 
@@ -193,6 +202,8 @@ def auto_references(
             # and labels between references follow the bending sheets better at half the
             # spacing: on the paper's sine and B-spline pairs, 98 % instead of 93 %.
             spacing *= CURVE_SPACING_FACTOR
+        else:
+            spacing *= SURFACE_SPACING_FACTOR
         if spacing <= 0:
             raise InputError("points: all points coincide, no spacing can be derived")
         chosen = poisson_disk(pts, spacing, seed=seed)

@@ -169,8 +169,16 @@ def build_sheets(
     *,
     center: np.ndarray,
     scale: float,
+    points: np.ndarray | None = None,
+    labels: np.ndarray | None = None,
+    spacing: float = 0.0,
 ) -> list[Sheet]:
-    """Move the middle mesh onto every sheet.
+    """Move the middle mesh onto every sheet, and trim each to its own points.
+
+    A vertex of sheet j is kept where a point labelled j lies within
+    h + 2 g_j + 2 σ_j (h the vertex spacing, g_j the median gap between the points of sheet j,
+    σ_j the median residual of its jets): so every sheet ends where its own scan ends, and a hole
+    in one side is a hole in that sheet only.
 
     Parameters
     ----------
@@ -181,6 +189,11 @@ def build_sheets(
     kind : {"surface", "curve"}
     targets : (m, s, d) float
         Ordered target points in world units.
+    points : (n, d) float, optional
+        Normalised input points; with ``labels``, each sheet is trimmed to them.
+    labels : (n,) int, optional
+    spacing : float
+        Vertex spacing (normalised).
     center : (d,) float
     scale : float
         World = normalised · scale + center.
@@ -201,7 +214,11 @@ def build_sheets(
         else:
             off = b["offset"][:, j]
             ok = np.isfinite(off) & (b["weight"][:, j] >= _MIN_WEIGHT_SHARE)
-            verts = (V + off[:, None] * b["normal"]) * scale + center
+            local = V + np.nan_to_num(off)[:, None] * b["normal"]
+            if points is not None and labels is not None:
+                ok &= _near_own_points(local, points[labels == j], spacing,
+                                       float(np.nanmedian(jets.sigma[:, j])))
+            verts = local * scale + center
             if j + 1 < s:
                 thick = (b["offset"][:, j + 1] - off) * scale
                 tstd = np.hypot(b["std"][:, j], b["std"][:, j + 1]) * scale
@@ -215,6 +232,20 @@ def build_sheets(
                             targets=tj[np.isfinite(tj).all(axis=1)],
                             _jets=jets, _center=np.asarray(center, float), _scale=float(scale)))
     return sheets
+
+
+def _near_own_points(vertices: np.ndarray, own: np.ndarray, spacing: float,
+                     sigma: float) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    if len(own) < 2:
+        return np.zeros(len(vertices), dtype=bool)
+    tree = cKDTree(own)
+    sample = own[:: max(1, len(own) // 20000)]
+    gap = float(np.median(tree.query(sample, k=2)[0][:, 1]))
+    reach = spacing + 2.0 * gap + 2.0 * (sigma if np.isfinite(sigma) else 0.0)
+    dist, _ = tree.query(vertices, distance_upper_bound=reach)
+    return np.isfinite(dist)
 
 
 def _empty_mesh(d: int, width: int) -> SheetMesh:

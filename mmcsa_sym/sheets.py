@@ -6,18 +6,26 @@ so before the target points can be joined into sheets the normals must agree ove
 (:func:`orient_normals`) and the targets must be sorted along them (:func:`order_sheets`).
 :func:`label_points` then tells which sheet each input point lies on.
 
-Global sign rule of :func:`orient_normals`
-------------------------------------------
+Global sign rule of :func:`orient_normals` (the sheet numbering)
+----------------------------------------------------------------
 Within one connected component of the reference k-NN graph the signs are propagated along a
-minimum spanning tree (Hoppe et al., 1992), which fixes the normals up to one common sign. That
-sign is chosen as follows, with c the centroid of the component's references:
+minimum spanning tree (Hoppe et al., 1992), which fixes the normals up to one common sign. Sheets
+are then numbered along the normal, sheet 0 lowest, so that common sign decides which side is
+sheet 0. It is chosen as follows:
 
-1. *Closed or clearly curved component*: if the mean of n_i·(X_i − c) is at least
-   ``0.1`` times the RMS of ‖X_i − c‖ in magnitude, the normals point away from c (outward for a
-   sphere or cylinder shell, towards the convex side of a bowl).
-2. *Otherwise* (flat or nearly flat, e.g. a plane where every n_i·(X_i − c) is about zero): the
-   component's mean normal gets a positive coordinate along the axis where its magnitude is largest
-   (the lowest such axis on a tie), so a plane near z = const gets +z.
+1. *Curved or closed wall*: the divergence of the normal field (twice the mean curvature) is
+   estimated at every reference point from its neighbours' normals. If its mean, times the RMS
+   distance of the component's references from their centroid, is at least ``0.1`` in magnitude,
+   the normals are made to diverge (mean divergence > 0): they point away from the centre of
+   curvature, and sheet 0 is the inner, concave side, the one facing the centre of curvature
+   (the inside of a sphere shell or a tube, the inside of a bowl).
+2. *Flat wall* (or one with no inside, such as a saddle, whose mean curvature averages out):
+   with a the principal axis of least variance of the points (the cloud's, where given, else
+   the references'), signed so that the points' third central moment along a is positive, the
+   normals get a positive mean component along a and sheet 0 is the lower side along a. Both
+   the axis and its sign move with the points under a rigid motion, so the numbering does not
+   change. A cloud symmetric to round-off (third moment 0) falls back to the coordinate axis
+   where the mean normal is largest, positive.
 """
 
 from __future__ import annotations
@@ -27,11 +35,19 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
-__all__ = ["label_points", "order_sheets", "orient_normals", "tangent_basis", "valid_references"]
+__all__ = [
+    "label_points",
+    "normal_divergence",
+    "order_sheets",
+    "orient_normals",
+    "tangent_basis",
+    "valid_references",
+]
 
-# |mean n·(X − c)| / rms‖X − c‖ above which a component counts as closed/curved (sign rule 1).
-# A sphere gives 1, a closed cylinder of length 4 R about 0.65, a plane 0.
-_DECISIVE_RATIO = 0.1
+# |mean divergence of n| × rms‖X − c‖ above which a component counts as curved (sign rule 1).
+# A sphere gives 2, a tube of radius R and length L about L/(√12 R) + ..., a plane or a
+# symmetric saddle about 0.
+_DECISIVE_CURVATURE = 0.1
 
 
 def tangent_basis(normals: np.ndarray) -> np.ndarray:
@@ -87,6 +103,7 @@ def orient_normals(
     *,
     valid: np.ndarray | None = None,
     k: int = 8,
+    points: np.ndarray | None = None,
 ) -> np.ndarray:
     """Flip normals so that their signs agree over the cloud.
 
@@ -105,6 +122,8 @@ def orient_normals(
         Rows to use; rows with a non-finite normal or reference are always excluded.
     k : int
         Number of neighbours per reference in the graph.
+    points : (n, d) float, optional
+        The cloud, for the flat-wall rule (a one-component wall only; else the references).
 
     Returns
     -------
@@ -162,24 +181,74 @@ def orient_normals(
         n_comp = 1
     N *= sign[:, None]
 
+    cloud = points if (points is not None and n_comp == 1) else None
     for c in range(n_comp):
         members = comp == c
-        N[members] *= _global_sign(X[members], N[members])
+        N[members] *= _global_sign(X[members], N[members], cloud, k)
     out[idx] = N
     return out
 
 
-def _global_sign(X: np.ndarray, N: np.ndarray) -> float:
+def normal_divergence(X: np.ndarray, N: np.ndarray, k: int = 8) -> np.ndarray:
+    """Divergence of a consistently oriented normal field at every point (2 H in 3-D).
+
+    The tangent part of N_j − N_i over the k nearest neighbours j of X_i is fitted as a linear
+    map S of the tangent offsets (the shape operator); its trace is the divergence.
+
+    Parameters
+    ----------
+    X : (m, d) float
+    N : (m, d) float
+        Consistently oriented unit normals.
+
+    Returns
+    -------
+    (m,) float
+        NaN where there are too few neighbours.
+    """
+    m, d = X.shape
+    q = d - 1
+    out = np.full(m, np.nan)
+    kk = min(k, m - 1)
+    if kk < q:
+        return out
+    _, nb = cKDTree(X).query(X, k=kk + 1)
+    nb = nb[:, 1:]
+    B = tangent_basis(N)
+    T = np.einsum("iqd,ikd->ikq", B, X[nb] - X[:, None, :])
+    Y = np.einsum("iqd,ikd->ikq", B, N[nb] - N[:, None, :])
+    TT = np.einsum("ikp,ikq->ipq", T, T)
+    TY = np.einsum("ikp,ikq->ipq", T, Y)
+    scale = np.maximum(np.einsum("ipp->i", TT), np.finfo(float).tiny)
+    S = np.linalg.solve(TT + 1e-12 * scale[:, None, None] * np.eye(q), TY)
+    return np.einsum("ipp->i", S)
+
+
+def _global_sign(X: np.ndarray, N: np.ndarray, points: np.ndarray | None = None,
+                 k: int = 8) -> float:
     """+1 or −1: the sign rule of the module docstring for one consistently oriented component."""
     rel = X - X.mean(axis=0)
     rms = np.sqrt(np.mean(np.einsum("ij,ij->i", rel, rel)))
-    if rms > 0:
-        ratio = np.mean(np.einsum("ij,ij->i", N, rel)) / rms
-        if abs(ratio) >= _DECISIVE_RATIO:
-            return 1.0 if ratio > 0 else -1.0
+    if rms > 0 and len(X) > X.shape[1]:
+        div = normal_divergence(X, N, k)
+        curvature = np.nanmean(div) * rms if np.isfinite(div).any() else 0.0
+        if abs(curvature) >= _DECISIVE_CURVATURE:
+            return 1.0 if curvature > 0 else -1.0
+    cloud = X if points is None else np.asarray(points, dtype=float)
+    cloud = cloud[np.isfinite(cloud).all(axis=1)]
+    centred = cloud - cloud.mean(axis=0)
+    if len(cloud) > cloud.shape[1]:
+        _, vec = np.linalg.eigh(centred.T @ centred)
+        axis = vec[:, 0]
+        along = centred @ axis
+        m3 = np.mean(along**3)
+        scale = np.mean(along**2) ** 1.5
+        if abs(m3) > 1e-9 * scale:
+            axis = axis if m3 > 0 else -axis
+            return 1.0 if N.mean(axis=0) @ axis >= 0 else -1.0
     mean = N.mean(axis=0)
-    axis = int(np.argmax(np.abs(mean)))
-    return -1.0 if mean[axis] < 0 else 1.0
+    a = int(np.argmax(np.abs(mean)))
+    return -1.0 if mean[a] < 0 else 1.0
 
 
 def order_sheets(targets: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

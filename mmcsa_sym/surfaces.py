@@ -30,7 +30,13 @@ from mmcsa_sym.meshing import mesh_middle
 from mmcsa_sym.sheet import Sheet, build_sheets
 from mmcsa_sym.spec import ModelSpec
 
-__all__ = ["SurfaceStage", "default_spacing", "family_degree", "sheet_surfaces"]
+__all__ = [
+    "SurfaceStage",
+    "default_spacing",
+    "family_degree",
+    "jet_labels",
+    "sheet_surfaces",
+]
 
 _DEGREE = {"line": 1, "plane": 1, "parabola": 2, "paraboloid": 2}
 
@@ -49,6 +55,8 @@ class SurfaceStage:
     Attributes
     ----------
     jets : SheetJets
+    labels : (n,) int
+        Sheet of every point from the jets (−1 undecided).
     target_std : (m, s) float
         Standard error of every target along its normal.
     thickness : (m, s - 1) float
@@ -61,6 +69,7 @@ class SurfaceStage:
     """
 
     jets: SheetJets
+    labels: np.ndarray
     target_std: np.ndarray
     thickness: np.ndarray
     thickness_std: np.ndarray
@@ -74,6 +83,38 @@ def default_spacing(thickness: np.ndarray, slab: np.ndarray) -> float:
     if t.size:
         return 0.5 * float(np.median(t))
     return 0.5 * float(np.median(slab))
+
+
+def jet_labels(jets: SheetJets, points: np.ndarray, *, margin: float = 0.02,
+               max_offset: float = np.inf) -> np.ndarray:
+    """Label every point by the sheet whose blended jet passes nearest to it.
+
+    A point is undecided (−1) where the two nearest sheets are within ``margin`` of each other
+    relatively (D2 − D1 < margin·D2), the rule of :func:`~mmcsa_sym.sheets.label_points`,
+    where no jet is near, and where the nearest sheet is farther than ``max_offset`` (an
+    outlier).
+
+    Parameters
+    ----------
+    jets : SheetJets
+    points : (n, d) float
+    margin : float
+    max_offset : float
+
+    Returns
+    -------
+    (n,) int
+    """
+    off = np.abs(jets.blend(points, full=False)["offset"])
+    have = np.isfinite(off)
+    dist = np.where(have, off, np.inf)
+    out = np.argmin(dist, axis=1)
+    if dist.shape[1] > 1:
+        two = np.partition(dist, 1, axis=1)[:, :2]
+        with np.errstate(invalid="ignore"):
+            out[two[:, 1] - two[:, 0] < margin * two[:, 1]] = -1
+    out[~have.any(axis=1) | (dist.min(axis=1) > max_offset)] = -1
+    return out
 
 
 def sheet_surfaces(
@@ -93,6 +134,7 @@ def sheet_surfaces(
     scale: float,
     tree: cKDTree | None = None,
     mesh: bool = True,
+    relabel: int = 2,
 ) -> SurfaceStage:
     """Run the surface stage.
 
@@ -121,6 +163,9 @@ def sheet_surfaces(
         Tree of ``points``.
     mesh : bool
         Build the meshes (else the sheets carry empty meshes).
+    relabel : int
+        Rounds of "label every point by the nearest blended jet, refit the jets"
+        (:func:`jet_labels`).
 
     Returns
     -------
@@ -128,13 +173,21 @@ def sheet_surfaces(
     """
     m, s, d = targets.shape
     jets = fit_jets(points, labels, references, normals, index, weights, s)
-    tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
-                                             weights, s, degree=degree)
     ok_t = np.isfinite(targets).all(axis=2)
-    target_std = np.where(ok_t, tjets.height_std, np.nan)
     level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
     level[~ok_t] = np.nan
     thickness = np.diff(level, axis=1)
+    wall = float(np.nanmedian(thickness)) if np.isfinite(thickness).any() else 0.0
+    for _ in range(relabel):
+        # The jets follow each sheet's curvature between the reference points, which the
+        # targets alone do not: labels from them, then jets from those labels. Farther than
+        # half a wall plus 4 σ from every sheet is an outlier.
+        sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
+        labels = jet_labels(jets, points, max_offset=0.5 * wall + 4.0 * sigma)
+        jets = fit_jets(points, labels, references, normals, index, weights, s)
+    tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
+                                             weights, s, degree=degree)
+    target_std = np.where(ok_t, tjets.height_std, np.nan)
     thickness_std = np.hypot(target_std[:, 1:], target_std[:, :-1])
     h = default_spacing(thickness, slab) if spacing is None else float(spacing)
     sheets: list[Sheet]
@@ -154,6 +207,6 @@ def sheet_surfaces(
         width = 2 if (kind == "curve") else 3
         middle = MiddleMesh(np.zeros((0, d)), np.zeros((0, width), dtype=np.int64))
     sheets = build_sheets(jets, middle, kind, targets * scale + center, center=center,
-                          scale=scale)
-    return SurfaceStage(jets=jets, target_std=target_std, thickness=thickness,
+                          scale=scale, points=points, labels=labels, spacing=h)
+    return SurfaceStage(jets=jets, labels=labels, target_std=target_std, thickness=thickness,
                         thickness_std=thickness_std, spacing=h, sheets=sheets)

@@ -136,9 +136,9 @@ def bowl(n: int = 60000, radius: float = 0.4, d: float = 0.02, noise: float = 0.
     """A deep bowl whose wall folds over: sphere caps past the equator, thinning to the rim.
 
     The inner side is the sphere of radius R about 0; the outer is the sphere of radius
-    R + d(1 + shift) about (0, 0, shift·d), so the wall is about d(1 + shift·(1 + cos θ)) thick
-    at polar angle θ from the bottom: d(1 + 2 shift) at the bottom, d(1 + shift) at the
-    equator. Both sides end on the cone of polar angle ``rim_deg`` from the bottom about 0
+    R + d(1 + shift) about (0, 0, shift·d), so the wall is about d(1 + shift·(1 − cos θ)) thick
+    at polar angle θ from the bottom: d at the bottom, d(1 + shift) at the equator, thicker
+    still at the rim. Both sides end on the cone of polar angle ``rim_deg`` from the bottom about 0
     (> 90°, so the wall folds back over the equator and is no height field over any plane).
     ``density`` is the ratio of points on the inner to the outer side.
     """

@@ -21,7 +21,7 @@ import shutil
 import signal
 import tempfile
 import threading
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Mapping, Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from os import PathLike
 from pathlib import Path, PurePath
@@ -138,8 +138,12 @@ def write_ply(
     points: np.ndarray,
     binary: bool = True,
     comments: Sequence[str] = (),
+    *,
+    properties: Mapping[str, np.ndarray] | None = None,
+    faces: np.ndarray | None = None,
+    edges: np.ndarray | None = None,
 ) -> None:
-    """Write points as the ``vertex`` element of a PLY file, atomically.
+    """Write points (and optionally a mesh) as a PLY file, atomically.
 
     Parameters
     ----------
@@ -150,16 +154,41 @@ def write_ply(
         Binary little endian (default) or ASCII.
     comments : sequence of str
         Header comment lines.
+    properties : mapping of name -> (n,) float, optional
+        More vertex properties, stored as ``float`` (e.g. ``nx, ny, nz``, scalar fields).
+    faces : (f, 3) int, optional
+        Triangles, as the ``face`` element's ``vertex_indices`` list (MeshLab's and
+        CloudCompare's name).
+    edges : (e, 2) int, optional
+        Segments, as the ``edge`` element's ``vertex1, vertex2``.
     """
     import plyfile  # only needed here
 
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"write_ply: points must have shape (n, 3), got {pts.shape}")
-    vertex = np.empty(len(pts), dtype=[("x", "<f8"), ("y", "<f8"), ("z", "<f8")])
+    props = dict(properties or {})
+    for name, values in props.items():
+        if np.shape(values) != (len(pts),):
+            raise ValueError(f"write_ply: property {name!r} must have shape ({len(pts)},)")
+    dtype = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")] + [(n, "<f4") for n in props]
+    vertex = np.empty(len(pts), dtype=dtype)
     vertex["x"], vertex["y"], vertex["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
+    for name, values in props.items():
+        vertex[name] = values
+    elements = [plyfile.PlyElement.describe(vertex, "vertex")]
+    if faces is not None:
+        f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+        face = np.empty(len(f), dtype=[("vertex_indices", "<i4", (3,))])
+        face["vertex_indices"] = f
+        elements.append(plyfile.PlyElement.describe(face, "face"))
+    if edges is not None:
+        e = np.asarray(edges, dtype=np.int32).reshape(-1, 2)
+        edge = np.empty(len(e), dtype=[("vertex1", "<i4"), ("vertex2", "<i4")])
+        edge["vertex1"], edge["vertex2"] = e[:, 0], e[:, 1]
+        elements.append(plyfile.PlyElement.describe(edge, "edge"))
     ply = plyfile.PlyData(
-        [plyfile.PlyElement.describe(vertex, "vertex")],
+        elements,
         text=not binary,
         byte_order="<" if binary else "=",
         comments=[str(c) for c in comments],
