@@ -85,7 +85,7 @@ def wls_intercepts(
     sigma : (b,) float
         Estimated noise standard deviation of the observations.
     """
-    b, k, p = A.shape
+    p = A.shape[2]
     Aw = A * w[..., None]
     M = np.einsum("bkp,bkq->bpq", Aw, A)
     rhs = np.einsum("bkp,bk->bp", Aw, h)
@@ -288,7 +288,8 @@ def fit_jets(
     normals : (m, d) float
         Oriented unit normals; NaN rows give NaN jets.
     index : (m, kmax) int
-        Neighbours of every reference, −1 padded (:class:`~mmcsa_sym.neighbourhoods.Neighbourhoods`).
+        Neighbours of every reference, −1 padded
+        (:class:`~mmcsa_sym.neighbourhoods.Neighbourhoods`).
     weights : (m, kmax) float
         Weights of those neighbours (0 on padding), as in the local solves.
     s : int

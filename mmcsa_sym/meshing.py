@@ -41,8 +41,14 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets
 
-__all__ = ["MiddleMesh", "mesh_middle", "middle_jets", "edge_counts", "euler_characteristic",
-           "boundary_loops"]
+__all__ = [
+    "MiddleMesh",
+    "boundary_loops",
+    "edge_counts",
+    "euler_characteristic",
+    "mesh_middle",
+    "middle_jets",
+]
 
 # Cubes per block side: small blocks follow the wall closely, so few nodes far from it are
 # enumerated.

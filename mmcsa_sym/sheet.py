@@ -16,7 +16,7 @@ import numpy as np
 from mmcsa_sym.jets import SheetJets
 from mmcsa_sym.meshing import MiddleMesh
 
-__all__ = ["Sheet", "SheetMesh", "build_sheets"]
+__all__ = ["Sheet", "SheetMesh", "build_sheets", "single_patches"]
 
 # A mesh vertex belongs to sheet j where at least this share of the blend weight comes from
 # reference points that have sheet j (model="auto" can have fewer sheets in some regions).
@@ -246,6 +246,23 @@ def _near_own_points(vertices: np.ndarray, own: np.ndarray, spacing: float,
     reach = spacing + 2.0 * gap + 2.0 * (sigma if np.isfinite(sigma) else 0.0)
     dist, _ = tree.query(vertices, distance_upper_bound=reach)
     return np.isfinite(dist)
+
+
+def single_patches(sheets: list[Sheet]) -> list:
+    """Each sheet's B-spline where it has exactly one, else a SheetFitError saying why not.
+
+    The form the paper's experiments score: one B-spline curve or surface per sheet.
+    """
+    from mmcsa_sym.fitting import SheetFitError
+
+    out = []
+    for sh in sheets:
+        if len(sh.patches) == 1:
+            out.append(sh.patches[0])
+        else:
+            out.append(SheetFitError(sh.fit_error or f"sheet {sh.index}: "
+                                     f"{len(sh.patches)} B-spline patches"))
+    return out
 
 
 def _empty_mesh(d: int, width: int) -> SheetMesh:

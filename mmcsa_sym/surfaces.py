@@ -171,7 +171,7 @@ def sheet_surfaces(
     -------
     SurfaceStage
     """
-    m, s, d = targets.shape
+    s, d = targets.shape[1:]
     jets = fit_jets(points, labels, references, normals, index, weights, s)
     ok_t = np.isfinite(targets).all(axis=2)
     level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))

@@ -56,7 +56,7 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
     )
     assert code == 0, capsys.readouterr().err
     header, rows = _read_csv(out / "targets.csv")
-    assert header == ["reference", "sheet", "x", "y", "z", "success"]
+    assert header == ["reference", "sheet", "x", "y", "z", "success", "thickness", "std"]
     m = len(plane_data.references)
     assert len(rows) == 2 * m
     targets = np.array([[float(v) for v in r[2:5]] for r in rows]).reshape(m, 2, 3)
@@ -112,9 +112,11 @@ def test_fit_2d_with_automatic_references_and_preview(tmp_path, capsys):
         == 0
     )
     header, _rows = _read_csv(out / "targets.csv")
-    assert header == ["reference", "sheet", "x", "y", "success"]
-    assert (out / "sheet-0.csv").exists() and (out / "sheet-1.csv").exists()
+    assert header == ["reference", "sheet", "x", "y", "success", "thickness", "std"]
+    for j in (0, 1):
+        assert (out / f"sheet-{j}.csv").exists() and (out / f"points-{j}.csv").exists()
     assert (out / "preview.png").stat().st_size > 1000
+    assert (out / "thickness.png").stat().st_size > 1000
     assert not list(tmp_path.glob(".o*"))  # no staging folder left behind
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from mmcsa_sym import MMCSA
 from mmcsa_sym import datasets as D
-from mmcsa_sym.fitting import BSplineCurve, BSplineSurface, SheetFitError
+from mmcsa_sym.fitting import BSplineCurve, BSplineSurface
 from mmcsa_sym.metrics import label_accuracy, sheet_distances, target_error
 
 
@@ -33,9 +33,9 @@ def test_clean_plane_pair_is_recovered_exactly():
     assert est.success_.all()
     assert target_error(est.targets_, data) < 1e-8
     assert label_accuracy(est.labels_, data.side) == 1.0
-    assert all(isinstance(sh, BSplineSurface) for sh in est.sheets_)
+    assert all(isinstance(sh.patches[0], BSplineSurface) for sh in est.sheets_)
     for j, sh in enumerate(est.sheets_):
-        grid = sh.sample(10, 10).reshape(-1, 3)
+        grid = sh.patches[0].sample(10, 10).reshape(-1, 3)
         assert np.max(data.distance(grid, j)) < 1e-6
 
 
@@ -81,7 +81,7 @@ def test_sphere_shell_closed_shape():
     assert est.success_.mean() > 0.99
     assert target_error(est.targets_, data, success=est.success_) < 0.2 * data.offset  # 0.15 d
     assert label_accuracy(est.labels_, data.side) >= 0.97
-    assert all(isinstance(sh, SheetFitError) and "fold" in str(sh) for sh in est.sheets_)
+    assert all(not sh.patches and "fold" in sh.fit_error for sh in est.sheets_)
 
 
 def test_sine_curve_pair_with_two_lines():
@@ -91,7 +91,7 @@ def test_sine_curve_pair_with_two_lines():
     assert est.success_.all()
     assert target_error(est.targets_, data) < 0.1 * data.offset  # measured 0.062 d
     assert label_accuracy(est.labels_, data.side) >= 0.97
-    assert all(isinstance(sh, BSplineCurve) for sh in est.sheets_)
+    assert all(isinstance(sh.patches[0], BSplineCurve) for sh in est.sheets_)
     dist = sheet_distances(est.targets_, data)
     assert np.median(dist) < 0.05 * data.offset
 

@@ -20,9 +20,9 @@ import mmcsa_sym.solver as solver_module
 from mmcsa_sym import MMCSA
 from mmcsa_sym.datasets import plane_pair, sine_curves, single_sheet, sphere_pair
 from mmcsa_sym.errors import DataError, InputError
-from mmcsa_sym.fitting import SheetFitError
 from mmcsa_sym.io import write_json
 from mmcsa_sym.neighbourhoods import gauss_weights
+from mmcsa_sym.sheet import Sheet
 from mmcsa_sym.solver import STATUS_MESSAGES, SUCCESS_STATUSES, LocalSolver
 
 
@@ -70,8 +70,8 @@ def test_fewer_points_than_unknowns(tmp_path):
         # The chain stops at once: no weighting adds neighbours.
         assert msg == f"gauss: {STATUS_MESSAGES[5]}: 5 weighted neighbours for 7 unknowns"
     assert (est.labels_ == -1).all()
-    assert all(isinstance(sh, SheetFitError) for sh in est.sheets_)
-    assert all(text.startswith("error: sheet ") for text in summary["sheets"])
+    assert all(isinstance(sh, Sheet) and not sh.patches for sh in est.sheets_)
+    assert all(sh["fit_error"].startswith("sheet ") for sh in summary["sheets"])
 
     curve = sine_curves(n=300, seed=1).points[:3]
     est = fit("two-lines", curve)
@@ -200,6 +200,7 @@ def test_huge_coordinates_thin_wall(tmp_path):
     back = (big.targets_ - shift) / scale
     assert np.abs(back - base.targets_).max() < 1e-5 * data.offset
     np.testing.assert_array_equal(big.labels_, base.labels_)
+    np.testing.assert_allclose(big.slab_width_ / scale, base.slab_width_, rtol=1e-5)
     np.testing.assert_allclose(big.thickness_ / scale, base.thickness_, rtol=1e-5)
     np.testing.assert_allclose(big.normals_, base.normals_, atol=1e-5)
 

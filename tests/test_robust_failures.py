@@ -123,7 +123,7 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
     assert summary["counts"]["failed"] == 1 and summary["counts"]["succeeded"] == m - 1
     assert summary["statuses"] == {STATUS_MESSAGES[0]: m - 1, STATUS_MESSAGES[3]: 1}
     header, rows = _targets_rows(out)
-    assert header == ["reference", "sheet", "x", "y", "z", "success"]
+    assert header == ["reference", "sheet", "x", "y", "z", "success", "thickness", "std"]
     assert [r[5] for r in rows] == ["1"] * 4 + ["0"] * 2 + ["1"] * (2 * m - 6)
     assert rows[4][2:5] == ["nan"] * 3 and rows[5][2:5] == ["nan"] * 3
     # The fallback steps found the planes as the first step does elsewhere.

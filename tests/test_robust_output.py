@@ -24,7 +24,8 @@ import pytest
 from mmcsa_sym.datasets import plane_pair
 
 REPO = Path(__file__).resolve().parent.parent
-OUTPUTS = {"targets.csv", "labels.csv", "sheet-0.ply", "sheet-1.ply", "summary.json"}
+OUTPUTS = {"targets.csv", "labels.csv", "sheet-0.ply", "sheet-1.ply", "points-0.ply",
+           "points-1.ply", "summary.json"}
 
 # Runs ``mmcsa-sym`` after arranging for the process to signal itself at one moment:
 #   solve  - at the 3rd local solve;

@@ -75,7 +75,7 @@ def _mix(rng, sides: list[Array], noise: float) -> tuple[Array, Array]:
 
 
 def _split(n: int, density: float) -> tuple[int, int]:
-    n0 = int(round(n * density / (1 + density)))
+    n0 = round(n * density / (1 + density))
     return n0, n - n0
 
 

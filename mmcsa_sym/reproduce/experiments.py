@@ -31,6 +31,7 @@ import numpy as np
 
 from mmcsa_sym.datasets import DATASETS, PAPER_NOISE_FRACTION, PAPER_OFFSET, Dataset
 from mmcsa_sym.metrics import label_accuracy
+from mmcsa_sym.sheet import single_patches
 
 __all__ = [
     "COMPARISON_DATA",
@@ -553,7 +554,8 @@ class Runner:
         est.fit(ds.points, None if auto_references else ds.references)
         seconds = time.perf_counter() - t0
         self.n_fits += 1
-        sc = score(est.targets_, est.success_, est.sheets_, ds)
+        bsplines = single_patches(est.sheets_)
+        sc = score(est.targets_, est.success_, bsplines, ds)
         sc["seconds"] = seconds
         sc["radius"] = float(np.median(est.radius_))
         if auto_references:
@@ -563,7 +565,7 @@ class Runner:
             sc["interior"] = int(np.count_nonzero(inner))
         if labels and est.targets_.shape[1] == ds.n_sheets:
             sc["label_accuracy"] = label_accuracy(est.labels_, ds.side)
-        run = _Run(sc, est.radius_, est.targets_, est.normals_, est.sheets_)
+        run = _Run(sc, est.radius_, est.targets_, est.normals_, bsplines)
         self._cache[key] = run
         if keep is not None:
             self.artifacts.datasets[keep] = ds

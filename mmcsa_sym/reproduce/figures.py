@@ -35,6 +35,7 @@ from mmcsa_sym.reproduce.experiments import (
     wall_offset,
     wall_position,
 )
+from mmcsa_sym.sheet import single_patches
 
 __all__ = ["comparison_figure", "experiment_figure", "sweep_figure"]
 
@@ -240,7 +241,7 @@ def experiment_figure(
     ax_a.legend(fontsize=7, loc="upper left", markerscale=2.5)
     order = _true_index(ds, ours.targets_)
     _targets(ax_b, ours.targets_, order)
-    _sheet_curves(ax_b, ours.sheets_, ds, order)
+    _sheet_curves(ax_b, single_patches(ours.sheets_), ds, order)
     if ds.name in ("cylinder-scan", "double-helix"):
         # Closed-ish shapes: equal scales show the bend; graphs keep matplotlib's stretch of z,
         # without which a wall 0.02 thick over a unit square is one flat sheet.
@@ -257,7 +258,7 @@ def experiment_figure(
             a.set_aspect("equal", adjustable="datalim")
         ax_b.legend(fontsize=7, loc="best")
     _section(ax_c, ds, labels=ours.labels_,
-             methods=[("ours", ours.targets_, ours.sheets_, "x"),
+             methods=[("ours", ours.targets_, single_patches(ours.sheets_), "x"),
                       ("paper objective", paper.targets_, [], "+")],
              most=protocol.figure_points // 4)
     ax_c.legend(fontsize=6, loc="upper right", ncol=2)
