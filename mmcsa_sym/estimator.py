@@ -483,12 +483,19 @@ class MMCSA:
             return
         from mmcsa_sym.fitting import fit_sheets
 
+        space_curve = spec.kind == "curve" and self.targets_.shape[2] == 3
         for sheet, fitted in zip(self.sheets_, fit_sheets(self.targets_, kind=spec.kind),
                                  strict=True):
             if isinstance(fitted, Exception):
                 sheet.fit_error = str(fitted)
             else:
                 sheet.patches = [fitted]
+                if space_curve:
+                    from mmcsa_sym.sheet import curve_mesh
+
+                    # A space curve has no surface jets: its mesh is its B-spline, sampled.
+                    sheet.mesh = curve_mesh(fitted, self.mesh_spacing_, self.references_,
+                                            self.thickness_, self.target_std_, sheet.index)
 
     def _map_chunks(self) -> Callable | None:
         if self.executor is None or self.executor == "processes":

@@ -16,7 +16,7 @@ import numpy as np
 from mmcsa_sym.jets import SheetJets
 from mmcsa_sym.meshing import MiddleMesh
 
-__all__ = ["Sheet", "SheetMesh", "build_sheets", "single_patches"]
+__all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 
 # A mesh vertex belongs to sheet j where at least this share of the blend weight comes from
 # reference points that have sheet j (model="auto" can have fewer sheets in some regions).
@@ -91,12 +91,15 @@ class Sheet:
     _center: np.ndarray | None = field(default=None, repr=False)
     _scale: float = field(default=1.0, repr=False)
 
-    def _blend(self, points: np.ndarray) -> dict[str, np.ndarray]:
+    def _blend(self, points: np.ndarray) -> dict[str, np.ndarray] | None:
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != self.mesh.vertices.shape[1]:
             raise ValueError(f"points must be (q, {self.mesh.vertices.shape[1]}), got {pts.shape}")
         if self._jets is None:
-            raise ValueError("this sheet carries no local models to evaluate")
+            if len(self.patches) != 1 or not hasattr(self.patches[0], "project"):
+                raise ValueError(f"sheet {self.index} has no local models or B-spline to "
+                                 "evaluate")
+            return None
         return self._jets.blend((pts - self._center) / self._scale)
 
     def project(self, points: np.ndarray) -> np.ndarray:
@@ -113,6 +116,9 @@ class Sheet:
             NaN where no local model of this sheet is near.
         """
         b = self._blend(points)
+        if b is None:  # a space curve: its B-spline
+            curve = self.patches[0]
+            return curve(curve.project(np.asarray(points, dtype=float)))
         off = b["offset"][:, self.index] * self._scale
         return np.asarray(points, dtype=float) + off[:, None] * b["normal"]
 
@@ -126,12 +132,20 @@ class Sheet:
         Returns
         -------
         (q,) float
+            Unsigned for a space curve (it has no normal side).
         """
-        return -self._blend(points)["offset"][:, self.index] * self._scale
+        b = self._blend(points)
+        if b is None:
+            return self.patches[0].distance(np.asarray(points, dtype=float))
+        return -b["offset"][:, self.index] * self._scale
 
     def normals_at(self, points: np.ndarray) -> np.ndarray:
-        """(q, d) unit normal of the sheet near every point (NaN where none is near)."""
-        return self._blend(points)["sheet_normal"][:, self.index]
+        """(q, d) unit normal of the sheet near every point (NaN where none is near, and for
+        a space curve, which has no normal direction)."""
+        b = self._blend(points)
+        if b is None:
+            return np.full(np.shape(points), np.nan)
+        return b["sheet_normal"][:, self.index]
 
     def sample(self, spacing: float | None = None) -> np.ndarray:
         """An even sample of the sheet: its mesh vertices, thinned to ``spacing`` if given.
@@ -246,6 +260,32 @@ def _near_own_points(vertices: np.ndarray, own: np.ndarray, spacing: float,
     reach = spacing + 2.0 * gap + 2.0 * (sigma if np.isfinite(sigma) else 0.0)
     dist, _ = tree.query(vertices, distance_upper_bound=reach)
     return np.isfinite(dist)
+
+
+def curve_mesh(curve: Any, spacing: float, references: np.ndarray, thickness: np.ndarray,
+               target_std: np.ndarray, index: int) -> SheetMesh:
+    """A B-spline curve sampled at ``spacing`` as an ordered polyline, with the thickness and the
+    standard error of the nearest reference point (world units)."""
+    from scipy.spatial import cKDTree
+
+    dense = curve.sample(2000)
+    length = float(np.sum(np.linalg.norm(np.diff(dense, axis=0), axis=1)))
+    q = max(2, int(np.ceil(length / max(spacing, 1e-300))) + 1)
+    v = curve.sample(q)
+    k = len(v)
+    seg = np.column_stack([np.arange(k - 1), np.arange(1, k)])
+    if curve.closed:
+        seg = np.vstack([seg, [k - 1, 0]])
+    ok = np.isfinite(references).all(axis=1)
+    _, near = cKDTree(references[ok]).query(v)
+    near = np.flatnonzero(ok)[near]
+    s = target_std.shape[1]
+    thick = thickness[near, index] if index < s - 1 else np.full(k, np.nan)
+    tstd = (np.hypot(target_std[near, index], target_std[near, index + 1]) if index < s - 1
+            else np.full(k, np.nan))
+    return SheetMesh(vertices=v, faces=seg.astype(np.int64), normals=np.full(v.shape, np.nan),
+                     thickness=thick, std=target_std[near, index], thickness_std=tstd,
+                     pieces=((0, k),), closed=(bool(curve.closed),))
 
 
 def single_patches(sheets: list[Sheet]) -> list:

@@ -172,6 +172,10 @@ def sheet_surfaces(
     SurfaceStage
     """
     s, d = targets.shape[1:]
+    # Space curves are solved in a local plane each; surface jets do not describe them, so they
+    # keep their labels, get B-spline meshes (estimator) and no standard errors.
+    space_curve = kind == "curve" and d == 3
+    relabel = 0 if space_curve else relabel
     jets = fit_jets(points, labels, references, normals, index, weights, s)
     ok_t = np.isfinite(targets).all(axis=2)
     level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
@@ -187,11 +191,10 @@ def sheet_surfaces(
         jets = fit_jets(points, labels, references, normals, index, weights, s)
     tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
                                              weights, s, degree=degree)
-    target_std = np.where(ok_t, tjets.height_std, np.nan)
+    target_std = np.where(ok_t & (not space_curve), tjets.height_std, np.nan)
     thickness_std = np.hypot(target_std[:, 1:], target_std[:, :-1])
     h = default_spacing(thickness, slab) if spacing is None else float(spacing)
     sheets: list[Sheet]
-    space_curve = kind == "curve" and d == 3
     if mesh and not space_curve:
         tree = cKDTree(points) if tree is None else tree
         sample = points[:: max(1, len(points) // 20000)]
@@ -208,5 +211,8 @@ def sheet_surfaces(
         middle = MiddleMesh(np.zeros((0, d)), np.zeros((0, width), dtype=np.int64))
     sheets = build_sheets(jets, middle, kind, targets * scale + center, center=center,
                           scale=scale, points=points, labels=labels, spacing=h)
+    if space_curve:
+        for sh in sheets:
+            sh._jets = None
     return SurfaceStage(jets=jets, labels=labels, target_std=target_std, thickness=thickness,
                         thickness_std=thickness_std, spacing=h, sheets=sheets)

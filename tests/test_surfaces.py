@@ -136,8 +136,9 @@ def test_target_standard_errors_are_calibrated_over_repeated_draws():
         wall = walls.linear_wall(n=16000, size=1.0, d=0.04, noise=0.15, seed=100 + seed)
         est = MMCSA("two-planes", fit_sheets=False).fit(wall.points, references=refs)
         for j in (0, 1):
-            err = wall.distance(est.targets_[:, j], j)
-            # Signed along the normal: the side of the truth the target lies on.
+            # A flat wall's sheet 0 is fixed by the cloud's own moments, not by the generator.
+            side = np.bincount(wall.side[est.labels_ == j]).argmax()
+            err = wall.distance(est.targets_[:, j], side)
             z.append(err / est.target_std_[:, j])
     z = np.concatenate(z)
     rms = float(np.sqrt(np.mean(z**2)))
@@ -209,3 +210,47 @@ def test_sheet_object_projects_and_measures_distance():
         assert abs(np.median(dist) - expect) < 0.1 * wall.thickness
         assert len(sh.sample()) == sh.mesh.n_vertices
         assert sh.patches == [] and "fold" in sh.fit_error
+
+
+# ----------------------------------------------------------------------------- curves
+def test_closed_plane_curve_gives_closed_polylines(tmp_path):
+    from mmcsa_sym.outputs import write_fit
+
+    rng = np.random.default_rng(12)
+    n, d = 3000, 0.03
+    ang = rng.uniform(0, 2 * np.pi, 2 * n)
+    side = np.repeat([0, 1], n)
+    r = 0.4 + side * d
+    pts = np.column_stack([r * np.cos(ang), r * np.sin(ang)]) + rng.normal(0, 0.1 * d, (2 * n, 2))
+    est = MMCSA("two-parabolas").fit(pts)
+    assert np.mean(est.labels_ == side) >= 0.99  # sheet 0 is the inner circle
+    for sh in est.sheets_:
+        assert sh.mesh.closed == (True,)
+        rad = np.linalg.norm(sh.mesh.vertices, axis=1)
+        assert np.median(np.abs(rad - (0.4 + sh.index * d))) < 0.25 * 0.1 * d
+        assert np.max(np.linalg.norm(np.diff(sh.mesh.vertices, axis=0), axis=1)) < \
+            2 * est.mesh_spacing_
+    np.testing.assert_allclose(est.thickness_[:, 0], d, rtol=0.1)
+    write_fit(est, tmp_path / "out", points=pts, preview=False)
+    rows = np.loadtxt(tmp_path / "out" / "sheet-0.csv", delimiter=",", skiprows=1)
+    assert rows.shape[1] == 4 and np.all(np.isfinite(rows))
+    np.testing.assert_array_equal(rows[0], rows[-1])  # the polyline closes
+    side_pts = np.loadtxt(tmp_path / "out" / "points-0.csv", delimiter=",", skiprows=1)
+    assert len(side_pts) == np.count_nonzero(est.labels_ == 0)
+
+
+def test_space_curves_are_polylines_of_their_bsplines(tmp_path):
+    import plyfile
+
+    from mmcsa_sym.datasets import double_helix
+    from mmcsa_sym.outputs import write_fit
+
+    data = double_helix(n=3000, seed=16)
+    est = MMCSA("two-lines").fit(data.points)
+    for sh in est.sheets_:
+        assert sh.mesh.faces.shape[1] == 2 and sh.mesh.n_vertices > 10
+        near = min(np.median(data.distance(sh.mesh.vertices, j)) for j in range(2))
+        assert near < 0.2 * data.offset
+    write_fit(est, tmp_path / "out", points=data.points, preview=False)
+    ply = plyfile.PlyData.read(str(tmp_path / "out" / "sheet-0.ply"))
+    assert {e.name for e in ply.elements} == {"vertex", "edge"}
