@@ -41,7 +41,7 @@ def measure(wall: walls.Wall, est: MMCSA) -> dict:
         side = int(np.bincount(wall.side[est.labels_ == sh.index]).argmax())
         m = sh.mesh
         own = wall.distance(m.vertices, side)
-        other = wall.distance(m.vertices, 1 - side)
+        on_side = wall.side_of(m.vertices) == side
         true = wall.sample_side(side, 20000, seed=99)
         gap, _ = cKDTree(m.vertices).query(true)
         rows.append({
@@ -55,7 +55,7 @@ def measure(wall: walls.Wall, est: MMCSA) -> dict:
             "median_dist_sigma": float(np.median(own) / wall.noise),
             "p95_dist_sigma": float(np.percentile(own, 95) / wall.noise),
             "coverage_1.5h": float(np.mean(gap <= 1.5 * est.mesh_spacing_)),
-            "faces_crossing": float(np.mean(~(own < other)[m.faces].all(axis=1))),
+            "faces_crossing": float(np.mean(~on_side[m.faces].all(axis=1))),
         })
     t = est.thickness_[:, 0]
     true_t = wall.true_thickness(est.references_)

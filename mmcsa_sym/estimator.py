@@ -455,6 +455,7 @@ class MMCSA:
             nb.index,
             neighbourhood_weights(pn, refs, nb, self.weight),
             nb.thickness,
+            nb.radius,
             kind=spec.kind,
             degree=family_degree(None if selection is not None else spec),
             spacing=None if self.mesh_spacing is None else self.mesh_spacing / scale,

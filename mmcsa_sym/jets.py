@@ -18,8 +18,10 @@ own uncertainty moves a height on the normal line only at second order (the shee
 perpendicular to n_i there), so it is left out.
 
 Between the reference points the jets are blended as in moving least squares: a query point Q
-takes the k nearest references with Wendland weights whose support ends at the (k + 1)-th
-(so the blend is continuous as Q moves), and each jet moves Q along its n_i onto its sheet. This
+takes the k nearest references, each with a Wendland weight ψ(|Q − X_i| / r_i) that falls to 0
+at the edge of its ball (radius r_i), so the blend is continuous as Q moves and a jet is never
+used outside the ball it was fitted in; each jet moves Q along its n_i onto its sheet. A point
+in no ball gets NaN: there is no local model there. This
 is what turns ~100 reference points into a dense mesh without one more NLP solve
 (:mod:`mmcsa_sym.meshing`), gives every input point its signed distance to its sheet, and
 gives the thickness between adjacent sheets anywhere on the wall.
@@ -124,8 +126,10 @@ class SheetJets:
         Residual standard deviation of each fit.
     count : (m, s) int
         Points of sheet j in the ball of X_i.
+    radius : (m,) float
+        Ball radius of every reference point: the support of its jets in the blend.
     k : int
-        References blended per query point.
+        Most references blended per query point.
     """
 
     references: np.ndarray
@@ -135,7 +139,8 @@ class SheetJets:
     cov: np.ndarray
     sigma: np.ndarray
     count: np.ndarray
-    k: int = 8
+    radius: np.ndarray
+    k: int = 10
 
     @property
     def s(self) -> int:
@@ -197,22 +202,20 @@ class SheetJets:
             return out
         X, N, B = self.references[ok], self.normals[ok], self.basis[ok]
         coef, cov, valid = self.coef[ok], self.cov[ok], self.valid[ok]
+        R = self.radius[ok]
         k = min(self.k, len(ok))
-        kq = min(k + 1, len(ok))
         p = coef.shape[2]
         qdim = d - 1
         degree = {1: 0, 1 + qdim: 1}.get(p, 2)
         for start in range(0, q, chunk):
             Q = query[start:start + chunk]
-            dist, nb = tree.query(Q, k=kq)
-            if kq == 1:
+            dist, nb = tree.query(Q, k=k)
+            if k == 1:
                 dist, nb = dist[:, None], nb[:, None]
-            # Wendland C2 weights with support up to the (k+1)-th reference: continuous in Q.
-            support = dist[:, -1:] * (1.0 + 1e-9) if kq > k else dist[:, -1:] * 2.0 + 1e-300
-            dist, nb = dist[:, :k], nb[:, :k]
-            r = np.clip(dist / support, 0.0, 1.0)
+            # Wendland C2 weights on each reference's own ball: continuous in Q, and 0 where
+            # the jet was not fitted.
+            r = np.clip(dist / R[nb], 0.0, 1.0)
             w = (1 - r) ** 4 * (4 * r + 1)
-            w = np.where(w.sum(axis=1, keepdims=True) > 0, w, 1.0)  # all on the support edge
             rel = Q[:, None, :] - X[nb]  # (c, k, d)
             t = np.einsum("ckqd,ckd->ckq", B[nb], rel)
             phi = jet_features(t, degree)  # (c, k, p)
@@ -232,7 +235,8 @@ class SheetJets:
             sl = slice(start, start + len(Q))
             out["offset"][sl] = np.where(have, off, np.nan)
             out["normal"][sl] = normal
-            out["weight"][sl] = wsum / w.sum(axis=1, keepdims=True)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out["weight"][sl] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
                 continue
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -272,9 +276,10 @@ def fit_jets(
     index: np.ndarray,
     weights: np.ndarray,
     s: int,
+    radius: np.ndarray,
     *,
     degree: int = 2,
-    k: int = 8,
+    k: int = 10,
     chunk: int = 256,
 ) -> SheetJets:
     """Fit the jet of every sheet at every reference point to the points labelled with it.
@@ -294,6 +299,8 @@ def fit_jets(
         Weights of those neighbours (0 on padding), as in the local solves.
     s : int
         Number of sheets.
+    radius : (m,) float
+        Ball radius of every reference point.
     degree : {0, 1, 2}
         Highest degree of the jets; a sheet with fewer than 3 points per coefficient at a
         reference point falls back to a lower degree there, and to NaN below 3 points per
@@ -361,4 +368,5 @@ def fit_jets(
                 cov[r_[good], j] = full_c[good]
                 sigma[r_[good], j] = sg[good]
     return SheetJets(references=references, normals=normals, basis=basis, coef=coef,
-                     cov=cov, sigma=sigma, count=count, k=k)
+                     cov=cov, sigma=sigma, count=count,
+                     radius=np.asarray(radius, dtype=float), k=k)

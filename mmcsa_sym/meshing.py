@@ -42,14 +42,18 @@ from scipy.spatial import cKDTree
 from mmcsa_sym.jets import SheetJets
 
 __all__ = [
+    "MAX_CELLS",
     "MiddleMesh",
     "boundary_loops",
     "edge_counts",
     "euler_characteristic",
+    "grid_spacing",
     "mesh_middle",
     "middle_jets",
 ]
 
+# Largest number of grid cells along the cloud's longest side.
+MAX_CELLS = 4096
 # Cubes per block side: small blocks follow the wall closely, so few nodes far from it are
 # enumerated.
 _BLOCK = 16
@@ -102,12 +106,23 @@ def middle_jets(jets: SheetJets) -> SheetJets:
     cov = np.zeros((*coef.shape, coef.shape[1]))
     return SheetJets(references=jets.references, normals=jets.normals, basis=jets.basis,
                      coef=coef[:, None, :], cov=cov[:, None], sigma=np.zeros((len(coef), 1)),
-                     count=jets.count.sum(axis=1, keepdims=True), k=jets.k)
+                     count=jets.count.sum(axis=1, keepdims=True), radius=jets.radius,
+                     k=jets.k)
 
 
 def _implicit(mid: SheetJets, nodes: np.ndarray) -> np.ndarray:
     """f at the nodes: signed height above the middle surface (NaN where no jet is near)."""
     return -mid.blend(nodes, full=False)["offset"][:, 0]
+
+
+def grid_spacing(points: np.ndarray, spacing: float) -> float:
+    """The grid spacing actually used: ``spacing``, but never finer than the extent of the
+    cloud over ``MAX_CELLS`` (a degenerate wall thickness would otherwise ask for a grid of
+    astronomical size), and the extent over 8 where no spacing can be derived."""
+    extent = float(np.max(np.ptp(points, axis=0))) if len(points) else 0.0
+    if not (np.isfinite(spacing) and spacing > 0):
+        return extent / 8 if extent > 0 else 1.0
+    return max(float(spacing), extent / MAX_CELLS)
 
 
 def _grid(points: np.ndarray, h: float, pad: float) -> tuple[np.ndarray, np.ndarray]:
@@ -146,9 +161,12 @@ def mesh_middle(
     """
     points = np.asarray(points, dtype=float)
     d = points.shape[1]
-    tree = cKDTree(points) if tree is None else tree
+    empty = MiddleMesh(np.zeros((0, d)), np.zeros((0, 3 if d == 3 else 2), dtype=np.int64))
     mid = middle_jets(jets)
     h = float(spacing)
+    if np.count_nonzero(mid.valid[:, 0]) < 1 or not (np.isfinite(h) and h > 0):
+        return empty
+    tree = cKDTree(points) if tree is None else tree
     lo, shape = _grid(points, h, tau + h)
     if d == 2:
         return _contour_2d(mid, tree, lo, shape, h, tau)

@@ -228,10 +228,11 @@ def build_sheets(
         else:
             off = b["offset"][:, j]
             ok = np.isfinite(off) & (b["weight"][:, j] >= _MIN_WEIGHT_SHARE)
-            local = V + np.nan_to_num(off)[:, None] * b["normal"]
+            local = V + np.nan_to_num(off)[:, None] * np.nan_to_num(b["normal"])
+            ok &= np.isfinite(b["normal"]).all(axis=1)
             if points is not None and labels is not None:
-                ok &= _near_own_points(local, points[labels == j], spacing,
-                                       float(np.nanmedian(jets.sigma[:, j])))
+                ok[ok] = _near_own_points(local[ok], points[labels == j], spacing,
+                                          float(np.nanmedian(jets.sigma[:, j])))
             verts = local * scale + center
             if j + 1 < s:
                 thick = (b["offset"][:, j + 1] - off) * scale

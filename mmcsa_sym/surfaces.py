@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets, fit_jets
-from mmcsa_sym.meshing import mesh_middle
+from mmcsa_sym.meshing import grid_spacing, mesh_middle
 from mmcsa_sym.sheet import Sheet, build_sheets
 from mmcsa_sym.spec import ModelSpec
 
@@ -85,19 +85,24 @@ def default_spacing(thickness: np.ndarray, slab: np.ndarray) -> float:
     return 0.5 * float(np.median(slab))
 
 
-def jet_labels(jets: SheetJets, points: np.ndarray, *, margin: float = 0.02,
-               max_offset: float = np.inf) -> np.ndarray:
+def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: np.ndarray, *,
+               margin: float = 0.02, max_offset: float = np.inf) -> np.ndarray:
     """Label every point by the sheet whose blended jet passes nearest to it.
 
     A point is undecided (−1) where the two nearest sheets are within ``margin`` of each other
     relatively (D2 − D1 < margin·D2), the rule of :func:`~mmcsa_sym.sheets.label_points`,
     where no jet is near, and where the nearest sheet is farther than ``max_offset`` (an
-    outlier).
+    outlier). A jet describes its sheet inside its reference point's ball only, so a point in
+    no ball keeps its earlier label.
 
     Parameters
     ----------
     jets : SheetJets
     points : (n, d) float
+    labels : (n,) int
+        The earlier labels.
+    radius : (m,) float
+        Ball radius of every reference point.
     margin : float
     max_offset : float
 
@@ -105,6 +110,21 @@ def jet_labels(jets: SheetJets, points: np.ndarray, *, margin: float = 0.02,
     -------
     (n,) int
     """
+    tree, ok = jets._tree()
+    if len(ok) == 0:
+        return np.array(labels, copy=True)
+    dist_ref, near = tree.query(points)
+    inside = dist_ref <= np.asarray(radius)[ok][near]
+    out = np.array(labels, copy=True)
+    if not inside.any():
+        return out
+    new = _nearest_sheet(jets, points[inside], margin, max_offset)
+    out[inside] = new
+    return out
+
+
+def _nearest_sheet(jets: SheetJets, points: np.ndarray, margin: float,
+                   max_offset: float) -> np.ndarray:
     off = np.abs(jets.blend(points, full=False)["offset"])
     have = np.isfinite(off)
     dist = np.where(have, off, np.inf)
@@ -126,6 +146,7 @@ def sheet_surfaces(
     index: np.ndarray,
     weights: np.ndarray,
     slab: np.ndarray,
+    radius: np.ndarray,
     *,
     kind: str,
     degree: int,
@@ -152,6 +173,8 @@ def sheet_surfaces(
         Neighbourhoods and the solve's weights.
     slab : (m,) float
         Width of the noisy slab at each reference point (for the default spacing without a wall).
+    radius : (m,) float
+        Radius of every neighbourhood.
     kind : {"surface", "curve"}
     degree : int
         The model families' degree (:func:`family_degree`).
@@ -176,7 +199,7 @@ def sheet_surfaces(
     # keep their labels, get B-spline meshes (estimator) and no standard errors.
     space_curve = kind == "curve" and d == 3
     relabel = 0 if space_curve else relabel
-    jets = fit_jets(points, labels, references, normals, index, weights, s)
+    jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
     ok_t = np.isfinite(targets).all(axis=2)
     level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
     level[~ok_t] = np.nan
@@ -187,13 +210,14 @@ def sheet_surfaces(
         # targets alone do not: labels from them, then jets from those labels. Farther than
         # half a wall plus 4 σ from every sheet is an outlier.
         sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
-        labels = jet_labels(jets, points, max_offset=0.5 * wall + 4.0 * sigma)
-        jets = fit_jets(points, labels, references, normals, index, weights, s)
+        labels = jet_labels(jets, points, labels, radius, max_offset=0.5 * wall + 4.0 * sigma)
+        jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
     tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
-                                             weights, s, degree=degree)
+                                             weights, s, radius, degree=degree)
     target_std = np.where(ok_t & (not space_curve), tjets.height_std, np.nan)
     thickness_std = np.hypot(target_std[:, 1:], target_std[:, :-1])
     h = default_spacing(thickness, slab) if spacing is None else float(spacing)
+    h = grid_spacing(points, h)
     sheets: list[Sheet]
     if mesh and not space_curve:
         tree = cKDTree(points) if tree is None else tree

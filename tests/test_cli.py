@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import plyfile
 import pytest
 
 from mmcsa_sym.cli import main
@@ -70,8 +71,16 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
     labels = np.array([int(r[1]) for r in lrows])
     assert np.mean(labels == plane_data.side) > 0.97
     for j in range(2):
-        sheet = read_points(out / f"sheet-{j}.ply")
-        np.testing.assert_allclose(sheet, targets[:, j], rtol=0, atol=1e-12)
+        # A triangle mesh of the plane z = 0.02 j ... (sheet 0 lowest), denser than the targets.
+        ply = plyfile.PlyData.read(str(out / f"sheet-{j}.ply"))
+        vertex = ply["vertex"]
+        assert {"x", "y", "z", "nx", "ny", "nz", "thickness", "std"} <= {
+            p.name for p in vertex.properties}
+        assert vertex.count > 4 * m and ply["face"].count > 4 * m
+        z = np.asarray(vertex["z"])
+        assert np.median(np.abs(z - np.median(targets[:, j, 2]))) < 0.1 * plane_data.offset
+        side = read_points(out / f"points-{j}.ply")
+        assert len(side) == np.count_nonzero(labels == j)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model"]["name"] == "two-planes"
     assert summary["counts"]["references"] == m and summary["counts"]["failed"] == 0
@@ -80,6 +89,7 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
         "neighbourhoods",
         "local_solve",
         "sheets",
+        "meshes",
         "fitting",
     }
 

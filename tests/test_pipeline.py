@@ -17,7 +17,8 @@ def _check_contract(est, data):
     assert est.references_.shape == (m, d) and est.normals_.shape == (m, d)
     assert est.success_.shape == (m,) and est.labels_.shape == (len(data.points),)
     np.testing.assert_allclose(np.linalg.norm(est.normals_[est.success_], axis=1), 1, atol=1e-9)
-    assert set(est.timings_) == {"references", "neighbourhoods", "local_solve", "sheets", "fitting"}
+    assert set(est.timings_) == {"references", "neighbourhoods", "local_solve", "sheets", "meshes",
+                                 "fitting"}
     # Sheet j is the same side everywhere: targets ordered along the oriented normal.
     ok = est.success_
     along = np.einsum(

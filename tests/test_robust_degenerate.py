@@ -90,7 +90,9 @@ def test_k_larger_than_n(tmp_path):
     assert (est.n_neighbours_ == 12).all()
     assert est.success_.all()
     # Clean planes z = 0.02 and z = 0.04: the targets lie on them.
-    np.testing.assert_allclose(est.targets_[:, :, 2], [[0.02, 0.04]] * len(est.status_), atol=1e-9)
+    # (Sheet 0 of a flat wall is fixed by the cloud's own moments: either plane may be first.)
+    np.testing.assert_allclose(np.sort(est.targets_[:, :, 2], axis=1),
+                               [[0.02, 0.04]] * len(est.status_), atol=1e-9)
 
     curve = sine_curves(n=300, seed=1).points[:12]
     est = fit("two-lines", curve, fit_sheets=False)
@@ -104,11 +106,12 @@ def test_single_reference_point(tmp_path):
     est = fit("two-planes", data.points, ref)
     summary = check_clear(est, tmp_path, len(data.points))
     assert est.targets_.shape == (1, 2, 3) and est.success_.all()
-    assert abs(est.targets_[0, 0, 2] - 0.02) < 0.1 * data.offset
-    assert abs(est.targets_[0, 1, 2] - 0.04) < 0.1 * data.offset
+    low, high = np.sort(est.targets_[0, :, 2])  # a flat wall's sheet 0: the cloud's moments
+    assert abs(low - 0.02) < 0.1 * data.offset
+    assert abs(high - 0.04) < 0.1 * data.offset
     # One target per sheet cannot make a B-spline: said in the summary, not raised.
-    assert summary["sheets"] == [
-        f"error: sheet {j}: a degree-3 surface needs at least 16 distinct points, got 1"
+    assert [sh["fit_error"] for sh in summary["sheets"]] == [
+        f"sheet {j}: a degree-3 surface needs at least 16 distinct points, got 1"
         for j in range(2)
     ]
     with pytest.raises(DataError, match=r"a single point must be passed as shape \(1, d\)"):
@@ -171,7 +174,7 @@ def test_duplicated_points(tmp_path):
     assert np.abs(est.targets_ - base.targets_).max() < 0.1 * data.noise
     copies = est.labels_.reshape(-1, 3)
     assert (copies == copies[:, :1]).all()  # identical points, identical labels
-    assert np.mean(copies[:, 0] == data.side) > 0.97
+    assert max(np.mean(copies[:, 0] == data.side), np.mean(copies[:, 0] == 1 - data.side)) > 0.97
 
 
 def test_cluster_of_identical_points(tmp_path):

@@ -129,6 +129,7 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
     # The fallback steps found the planes as the first step does elsewhere.
     ok = [r for r in rows if r[5] == "1"]
     z = np.array([[float(r[4]) for r in ok if r[1] == str(j)] for j in range(2)])
+    z = z[np.argsort(z.mean(axis=1))]  # a flat wall's sheet 0 is set by the cloud's moments
     assert np.abs(z[0] - 0.02).max() < 0.15 * data.offset
     assert np.abs(z[1] - 0.04).max() < 0.15 * data.offset
 
@@ -183,7 +184,7 @@ def test_every_solve_stopped_by_max_iter(tmp_path, data):
     assert summary["counts"]["failed"] == m
     assert summary["statuses"] == {reason: m}
     assert all(r["step"] is None for r in summary["references"])
-    assert all(s.startswith("error: sheet ") for s in summary["sheets"])
+    assert all(s["fit_error"].startswith("sheet ") for s in summary["sheets"])
 
 
 def test_a_solve_that_raises_does_not_stop_the_run(tmp_path, data, monkeypatch, capsys):

@@ -27,10 +27,9 @@ def _check_sides(est: MMCSA, wall: walls.Wall) -> None:
     assert all(isinstance(sh, Sheet) for sh in est.sheets_)
     assert np.mean(est.labels_ == wall.side) >= 0.97
     for sh in est.sheets_:
-        v = sh.mesh.vertices
-        own, other = wall.distance(v, sh.index), wall.distance(v, 1 - sh.index)
-        # A face crosses the wall when one of its vertices is on the other side.
-        assert np.all((own < other)[sh.mesh.faces].all(axis=1))
+        # A face crosses the wall when one of its vertices is on the other side of the middle.
+        on_side = wall.side_of(sh.mesh.vertices) == sh.index
+        assert np.all(on_side[sh.mesh.faces].all(axis=1))
 
 
 def _accuracy(est: MMCSA, wall: walls.Wall) -> list[tuple[float, float]]:

@@ -52,6 +52,7 @@ class Wall:
     _distance: Callable[[Array, int], Array] = field(repr=False)
     _thickness_at: Callable[[Array], Array] = field(repr=False)
     _sample: Callable[[int, int, np.random.Generator], Array] = field(repr=False)
+    _side: Callable[[Array], Array] = field(repr=False)
 
     def distance(self, points: Array, sheet: int) -> Array:
         """(q,) unsigned distance of every point to true sheet ``sheet``."""
@@ -60,6 +61,12 @@ class Wall:
     def true_thickness(self, points: Array) -> Array:
         """(q,) the wall's true thickness at the points (measured along the wall's normal)."""
         return self._thickness_at(np.asarray(points, dtype=float))
+
+    def side_of(self, points: Array) -> Array:
+        """(q,) int: the side of the middle surface every point lies on (0 inner / lower),
+        with the wall continued beyond its sampled part (so a mesh that overhangs the border of
+        the data is still on its side)."""
+        return self._side(np.asarray(points, dtype=float)).astype(int)
 
     def sample_side(self, sheet: int, n: int, seed: int = 0) -> Array:
         """(n, 3) noise-free points spread evenly (by area) over the sampled part of a side."""
@@ -102,7 +109,8 @@ def sphere_shell(n: int = 60000, radius: float = 0.5, d: float = 0.02, noise: fl
                 {"n": n, "radius": radius, "d": d, "noise": noise * d, "density": density,
                  "seed": seed},
                 lambda p, j: np.abs(np.linalg.norm(p, axis=1) - radii[j]),
-                lambda p: np.full(len(p), d), sample)
+                lambda p: np.full(len(p), d), sample,
+                lambda p: np.linalg.norm(p, axis=1) > radius + d / 2)
 
 
 def tube(n: int = 60000, radius: float = 0.3, length: float = 1.2, d: float = 0.02,
@@ -127,7 +135,8 @@ def tube(n: int = 60000, radius: float = 0.3, length: float = 1.2, d: float = 0.
     return Wall("tube", pts, side, d, noise * d,
                 {"n": n, "radius": radius, "length": length, "d": d, "noise": noise * d,
                  "density": density, "seed": seed},
-                distance, lambda p: np.full(len(p), d), sample)
+                distance, lambda p: np.full(len(p), d), sample,
+                lambda p: np.hypot(p[:, 0], p[:, 1]) > radius + d / 2)
 
 
 def bowl(n: int = 60000, radius: float = 0.4, d: float = 0.02, noise: float = 0.15,
@@ -174,7 +183,8 @@ def bowl(n: int = 60000, radius: float = 0.4, d: float = 0.02, noise: float = 0.
     return Wall("bowl", pts, side, d, noise * d,
                 {"n": n, "radius": radius, "d": d, "shift": shift, "rim_deg": rim_deg,
                  "noise": noise * d, "density": density, "seed": seed},
-                distance, thickness_at, sample)
+                distance, thickness_at, sample,
+                lambda p: distance(p, 1) < distance(p, 0))
 
 
 def bent_sheet(n: int = 30000, bend_radius: float = 0.1, flange: float = 0.4, width: float = 0.5,
@@ -206,22 +216,25 @@ def bent_sheet(n: int = 30000, bend_radius: float = 0.1, flange: float = 0.4, wi
         y = g.uniform(-width / 2, width / 2, m)
         return np.column_stack([xz[:, 0], y, xz[:, 1]])
 
-    def distance(p, j):
+    def profile(p, j):
         x, z = p[:, 0], p[:, 2]
         r = Rb + e[j]
         d1 = np.where(x <= 0, np.abs(z + e[j]), np.hypot(x, z + e[j]))
         d2 = np.where(z >= Rb, np.abs(x - r), np.hypot(x - r, z - Rb))
         vx, vz = x - ctr[0], z - ctr[1]
         d3 = np.where((vx >= 0) & (vz <= 0), np.abs(np.hypot(vx, vz) - r), np.inf)
-        dp = np.minimum(np.minimum(d1, d2), d3)
-        return np.hypot(dp, np.maximum(np.abs(p[:, 1]) - width / 2, 0.0))
+        return np.minimum(np.minimum(d1, d2), d3)
+
+    def distance(p, j):
+        return np.hypot(profile(p, j), np.maximum(np.abs(p[:, 1]) - width / 2, 0.0))
 
     n0, n1 = _split(n, density)
     pts, side = _mix(rng, [sample(0, n0, rng), sample(1, n1, rng)], noise * d)
     return Wall("bent-sheet", pts, side, d, noise * d,
                 {"n": n, "bend_radius": Rb, "flange": flange, "width": width, "d": d,
                  "noise": noise * d, "density": density, "seed": seed},
-                distance, lambda p: np.full(len(p), d), sample)
+                distance, lambda p: np.full(len(p), d), sample,
+                lambda p: profile(p, 1) < profile(p, 0))
 
 
 def linear_wall(n: int = 40000, size: float = 1.0, d: float = 0.02, noise: float = 0.1,
@@ -253,4 +266,5 @@ def linear_wall(n: int = 40000, size: float = 1.0, d: float = 0.02, noise: float
     return Wall("linear-wall", pts, side, d, noise * d,
                 {"n": n, "size": size, "d": d, "noise": noise * d, "density": density,
                  "seed": seed},
-                distance, lambda p: top(p[:, 0]), sample)
+                distance, lambda p: top(p[:, 0]), sample,
+                lambda p: p[:, 2] > top(p[:, 0]) / 2)
