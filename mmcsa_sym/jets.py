@@ -36,7 +36,14 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.sheets import tangent_basis
 
-__all__ = ["SheetJets", "fit_jets", "jet_features", "wls_intercepts"]
+__all__ = [
+    "SheetJets",
+    "blend_values",
+    "fit_jets",
+    "fit_wall_thickness",
+    "jet_features",
+    "wls_intercepts",
+]
 
 # Points per coefficient below which a jet drops its quadratic terms (then its linear ones).
 _POINTS_PER_COEFFICIENT = 3
@@ -252,6 +259,43 @@ class SheetJets:
         return out
 
 
+def blend_values(jets: SheetJets, query: np.ndarray, values: np.ndarray,
+                 chunk: int = 1 << 15) -> np.ndarray:
+    """Per-reference values blended at the query points with the jets' weights.
+
+    Parameters
+    ----------
+    jets : SheetJets
+    query : (q, d) float
+    values : (m, c) float
+        NaN entries take no part.
+
+    Returns
+    -------
+    (q, c) float
+        NaN where no reference with a finite value covers the point.
+    """
+    query = np.asarray(query, dtype=float)
+    values = np.asarray(values, dtype=float)
+    out = np.full((len(query), values.shape[1]), np.nan)
+    tree, ok = jets._tree()
+    if len(ok) == 0 or len(query) == 0:
+        return out
+    R = jets.radius[ok]
+    V = values[ok]
+    k = min(jets.k, len(ok))
+    for start in range(0, len(query), chunk):
+        Q = query[start:start + chunk]
+        dist, nb = tree.query(Q, k=k)
+        if k == 1:
+            dist, nb = dist[:, None], nb[:, None]
+        r = np.clip(dist / R[nb], 0.0, 1.0)
+        w = ((1 - r) ** 4 * (4 * r + 1))[:, :, None] * np.isfinite(V[nb])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[start:start + len(Q)] = (w * np.nan_to_num(V[nb])).sum(axis=1) / w.sum(axis=1)
+    return out
+
+
 def _jet_gradient(t: np.ndarray, coef: np.ndarray, degree: int) -> np.ndarray:
     """∂a/∂t of every jet: t (c, k, q), coef (c, k, s, p) -> (c, k, s, q)."""
     c, k, q = t.shape
@@ -370,3 +414,85 @@ def fit_jets(
     return SheetJets(references=references, normals=normals, basis=basis, coef=coef,
                      cov=cov, sigma=sigma, count=count,
                      radius=np.asarray(radius, dtype=float), k=k)
+
+
+def fit_wall_thickness(
+    points: np.ndarray,
+    labels: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    index: np.ndarray,
+    weights: np.ndarray,
+    s: int,
+    *,
+    chunk: int = 256,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Thickness between adjacent sheets on every normal line, from one joint fit of all sheets.
+
+    In the ball of X_i the points of every sheet j are heights over the tangent plane,
+    h = a_j + b_j·t + tᵀCt/2: an intercept and a slope per sheet, and one curvature C shared by
+    all sheets (a thin wall's sides are parallel to second order: their curvatures differ by
+    about d/R², far below what a ball resolves). The thickness is a_{j+1} − a_j. Sharing C
+    removes its error from the difference (both intercepts see the same C), so the estimate has
+    about the variance of a difference of two means, like M3C2's, without M3C2's curvature
+    bias where the sides are not equally sampled.
+
+    Parameters
+    ----------
+    points, labels, references, normals, index, weights, s :
+        As :func:`fit_jets`.
+
+    Returns
+    -------
+    thickness : (m, s - 1) float
+        NaN where a sheet has fewer than 3 (1 + q) points in the ball.
+    std : (m, s - 1) float
+        Its standard error (the sandwich covariance of the joint fit).
+    """
+    points = np.asarray(points, dtype=float)
+    references = np.asarray(references, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    m, d = references.shape
+    q = d - 1
+    per = 1 + q
+    n_shared = 1 if q == 1 else 3
+    p = s * per + n_shared
+    thick = np.full((m, max(s - 1, 0)), np.nan)
+    std = np.full((m, max(s - 1, 0)), np.nan)
+    if s < 2:
+        return thick, std
+    ok = np.isfinite(normals).all(axis=1)
+    safe_labels = np.append(np.asarray(labels), -1)
+    for start in range(0, m, chunk):
+        rows = np.arange(start, min(start + chunk, m))
+        rows = rows[ok[rows]]
+        if rows.size == 0:
+            continue
+        idx = index[rows]
+        lab = safe_labels[idx]
+        rel = points[np.maximum(idx, 0)] - references[rows, None, :]
+        basis = tangent_basis(normals[rows])
+        h = np.einsum("rkd,rd->rk", rel, normals[rows])
+        t = np.einsum("rqd,rkd->rkq", basis, rel)
+        L = np.sqrt(np.max(np.einsum("rkq,rkq->rk", t, t) * (idx >= 0), axis=1))
+        L = np.where(L > 0, L, 1.0)
+        t = t / L[:, None, None]
+        feats = jet_features(t, 2)  # 1, t..., quadratic...
+        w = np.where(lab >= 0, weights[rows], 0.0)
+        A = np.zeros((*idx.shape, p))
+        for j in range(s):
+            on = (lab == j)[..., None]
+            A[..., j * per:(j + 1) * per] = np.where(on, feats[..., :per], 0.0)
+        A[..., s * per:] = np.where((lab >= 0)[..., None], feats[..., per:], 0.0)
+        counts = np.stack([np.count_nonzero((lab == j) & (w > 0), axis=1) for j in range(s)],
+                          axis=1)
+        beta, cov, _ = wls_intercepts(A, h, w)
+        for j in range(s - 1):
+            a, b = j * per, (j + 1) * per
+            enough = (counts[:, j] >= _POINTS_PER_COEFFICIENT * per) & (
+                counts[:, j + 1] >= _POINTS_PER_COEFFICIENT * per)
+            var = cov[:, a, a] + cov[:, b, b] - 2 * cov[:, a, b]
+            good = enough & np.isfinite(var)
+            thick[rows[good], j] = beta[good, b] - beta[good, a]
+            std[rows[good], j] = np.sqrt(np.maximum(var[good], 0.0))
+    return thick, std

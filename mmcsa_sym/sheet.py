@@ -186,6 +186,7 @@ def build_sheets(
     points: np.ndarray | None = None,
     labels: np.ndarray | None = None,
     spacing: float = 0.0,
+    thickness: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[Sheet]:
     """Move the middle mesh onto every sheet, and trim each to its own points.
 
@@ -208,6 +209,9 @@ def build_sheets(
     labels : (n,) int, optional
     spacing : float
         Vertex spacing (normalised).
+    thickness : ((m, s - 1), (m, s - 1)) float, optional
+        Thickness at every reference point and its standard error (normalised); blended to the
+        vertices. Default: the difference of the blended sheets.
     center : (d,) float
     scale : float
         World = normalised · scale + center.
@@ -221,6 +225,11 @@ def build_sheets(
     V = middle.vertices
     d = targets.shape[2]
     b = jets.blend(V) if len(V) else None
+    if b is not None and thickness is not None and s > 1:
+        from mmcsa_sym.jets import blend_values
+
+        vt = blend_values(jets, V, np.hstack(thickness))
+        v_thick, v_tstd = vt[:, : s - 1], vt[:, s - 1:]
     sheets = []
     for j in range(s):
         if b is None:
@@ -234,7 +243,9 @@ def build_sheets(
                 ok[ok] = _near_own_points(local[ok], points[labels == j], spacing,
                                           float(np.nanmedian(jets.sigma[:, j])))
             verts = local * scale + center
-            if j + 1 < s:
+            if j + 1 < s and thickness is not None:
+                thick, tstd = v_thick[:, j] * scale, v_tstd[:, j] * scale
+            elif j + 1 < s:
                 thick = (b["offset"][:, j + 1] - off) * scale
                 tstd = np.hypot(b["std"][:, j], b["std"][:, j + 1]) * scale
             else:

@@ -253,3 +253,25 @@ def test_space_curves_are_polylines_of_their_bsplines(tmp_path):
     write_fit(est, tmp_path / "out", points=data.points, preview=False)
     ply = plyfile.PlyData.read(str(tmp_path / "out" / "sheet-0.ply"))
     assert {e.name for e in ply.elements} == {"vertex", "edge"}
+
+
+@pytest.mark.slow
+def test_thickness_map_beats_m3c2_on_the_bowl():
+    """On the same split and at the same points, |T1 − T0| is at least as accurate as M3C2."""
+    from mmcsa_sym.bench.m3c2 import m3c2_thickness
+
+    wall = walls.bowl(seed=13)
+    est = _fit(wall)
+    refs = est.references_
+    r = float(np.median(est.radius_))
+    u = refs / np.linalg.norm(refs, axis=1, keepdims=True)
+    polar = np.degrees(np.arccos(np.clip(-u[:, 2], -1, 1)))
+    below = polar < wall.params["rim_deg"] - np.degrees(r / wall.params["radius"])
+    true = wall.true_thickness(refs[below])
+    ours = (est.thickness_[below, 0] - true) / true
+    m3c2 = m3c2_thickness(wall.points[est.labels_ == 0], wall.points[est.labels_ == 1],
+                          refs[below], normals=est.normals_[below], cyl_radius=0.5 * r,
+                          max_distance=5 * wall.thickness)
+    theirs = (np.abs(m3c2["distance"]) - true) / true
+    assert np.sqrt(np.mean(ours**2)) <= np.sqrt(np.nanmean(theirs**2))
+    assert abs(np.median(ours)) < 0.02
