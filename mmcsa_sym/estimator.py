@@ -9,21 +9,47 @@ parameters, normalises the coordinates and records what each stage returned.
 
 from __future__ import annotations
 
+import inspect
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mmcsa_sym.errors import InputError
+from mmcsa_sym.errors import InputError, NotFittedError
+from mmcsa_sym.params import PARAMETERS, PARAMS, validate_params
 from mmcsa_sym.spec import ModelSpec, load_model
 
 __all__ = ["MMCSA", "SOLVERS"]
 
-#: Names accepted by ``solver=``.
-SOLVERS = ("ipopt", "batch")
-EXECUTORS = ("processes", "dask")
+#: Names accepted by ``solver=`` (the options of its row in :data:`mmcsa_sym.params.PARAMETERS`).
+SOLVERS = PARAMS["solver"].constraints[0].options
+EXECUTORS = PARAMS["executor"].constraints[0].options
+
+# Set by fit; reading one before raises NotFittedError (see __getattr__).
+_FITTED = (
+    "spec_",
+    "selection_",
+    "models_",
+    "n_sheets_",
+    "references_",
+    "targets_",
+    "normals_",
+    "success_",
+    "status_",
+    "nit_",
+    "messages_",
+    "fallback_steps_",
+    "step_",
+    "labels_",
+    "thickness_",
+    "radius_",
+    "n_neighbours_",
+    "sheets_",
+    "timings_",
+    "n_failed_",
+)
 
 
 def _bad(name: str, value: Any, expected: str) -> InputError:
@@ -31,8 +57,24 @@ def _bad(name: str, value: Any, expected: str) -> InputError:
     return InputError(f"The '{name}' parameter of MMCSA must be {expected}. Got {value!r} instead.")
 
 
+def _same(a: Any, b: Any) -> bool:
+    # For the repr: is a parameter at its default? Arrays or odd objects are "changed".
+    if a is b:
+        return True
+    try:
+        return type(a) is type(b) and bool(a == b)
+    except (TypeError, ValueError):
+        return False
+
+
 class MMCSA:
     """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
+
+    A scikit-learn estimator without depending on scikit-learn: ``__init__``
+    stores the parameters, ``fit`` validates them against
+    :data:`mmcsa_sym.params.PARAMETERS` (the same table generates the options of
+    ``mmcsa-sym fit``), and ``get_params``/``set_params``, ``clone``, grid
+    search and pipelines work as for any scikit-learn clusterer.
 
     Parameters
     ----------
@@ -55,6 +97,8 @@ class MMCSA:
         Rounds of assignment refit after each product solve, which remove the
         product objective's bias under noise (see
         :meth:`mmcsa_sym.solver.LocalSolver._refine`). 0 runs the paper's method as is.
+    max_neighbours : int >= 16 or None, default 1024
+        Largest neighbourhood of a local model; a larger one is subsampled.
     spacing : float, optional
         Spacing of automatic reference points (world units). Default: from
         the estimated thickness (see :func:`mmcsa_sym.references.auto_references`).
@@ -66,6 +110,7 @@ class MMCSA:
         other side (see :mod:`mmcsa_sym.local`).
     n_jobs : int, default 1
         Worker processes for the local solves. Results do not depend on it.
+        ``--workers`` (or ``--jobs``) on the command line.
     executor : {"processes", "dask"} or callable, optional
         Where the local solves run. "dask": a dask ``LocalCluster`` of
         ``n_jobs`` workers, or the scheduler at dask's configured
@@ -81,6 +126,12 @@ class MMCSA:
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
         The candidates are solved by the IPOPT local solver whatever ``solver``.
+    mesh_spacing : float, optional
+        Vertex spacing of the sheet meshes (world units). Default: half the
+        median wall thickness.
+    min_thickness : float, optional
+        Reference points whose wall is thinner than this (world units) are
+        flagged in the summary and the figure. Default: none flagged.
 
     Attributes
     ----------
@@ -93,6 +144,7 @@ class MMCSA:
     selection_ : mmcsa_sym.selection.Selection or None
         ``model="auto"``: scores and choices of every candidate (else None).
     references_ : (m, d) float
+        The reference points used (given, or spread over the cloud).
     targets_ : (m, s, d) float
         Target point of sheet j at reference i; NaN where that local model failed.
         With ``model="auto"``, s is the largest number of sheets chosen and a
@@ -100,22 +152,46 @@ class MMCSA:
     normals_ : (m, d) float
         Unit normals, oriented consistently over the cloud.
     success_ : (m,) bool
+        Whether the local model at each reference point converged and passed
+        the checks (its status is 0 or 1).
     status_ : (m,) int
         See :data:`mmcsa_sym.solver.STATUS_MESSAGES`.
+    nit_ : (m,) int
+        Solver iterations of the step that decided each local model.
     messages_ : list of str
         Per reference point: the fallback step that succeeded, or why all failed.
+    fallback_steps_ : list of str
+        Names of the steps of the fallback chain, in the order they are tried
+        (the first uses ``weight``; with ``fallback=False`` it is the only one).
+    step_ : (m,) int
+        Index into ``fallback_steps_`` of the step that succeeded at each
+        reference point, -1 where every step failed.
     labels_ : (n,) int
         Sheet index of every input point, -1 where undecided.
     sheets_ : list
         One fitted B-spline curve/surface per sheet, or the
         :class:`~mmcsa_sym.fitting.SheetFitError` that explains why it could not be fitted.
     thickness_ : (m,) float
+        Wall thickness the neighbourhood of each reference point was sized from.
     radius_ : (m,) float
+        Neighbourhood radius at each reference point (``radius_factor * thickness_``).
     n_neighbours_ : (m,) int
+        Points in each neighbourhood.
+    n_failed_ : int
+        Number of reference points whose local model failed.
     timings_ : dict
         Seconds per stage: "references", "neighbourhoods", "local_solve", "sheets", "fitting".
+
+    Reading a fitted attribute, or calling :meth:`summary`, before :meth:`fit`
+    raises :class:`~mmcsa_sym.errors.NotFittedError`.
     """
 
+    #: The table of constraints, by name, as scikit-learn's estimators declare it.
+    _parameter_constraints: ClassVar[dict[str, list]] = {
+        p.name: list(p.constraints) for p in PARAMETERS
+    }
+
+    # The signature is the table's (tests/test_params.py checks name, order and default).
     def __init__(
         self,
         model: str | ModelSpec = "two-planes",
@@ -135,6 +211,8 @@ class MMCSA:
         fit_sheets: bool = True,
         progress: bool = False,
         selection: dict | None = None,
+        mesh_spacing: float | None = None,
+        min_thickness: float | None = None,
     ) -> None:
         self.model = model
         self.radius_factor = radius_factor
@@ -152,72 +230,108 @@ class MMCSA:
         self.fit_sheets = fit_sheets
         self.progress = progress
         self.selection = selection
+        self.mesh_spacing = mesh_spacing
+        self.min_thickness = min_thickness
 
     # -- parameters ------------------------------------------------------------
 
-    def get_params(self) -> dict[str, Any]:
-        """Constructor parameters, by name."""
-        return {
-            name: getattr(self, name)
-            for name in (
-                "model",
-                "radius_factor",
-                "weight",
-                "solver",
-                "init",
-                "refine",
-                "max_neighbours",
-                "spacing",
-                "thickness",
-                "fallback",
-                "n_jobs",
-                "executor",
-                "nlpsol_opts",
-                "fit_sheets",
-                "progress",
-                "selection",
+    @classmethod
+    def _get_param_names(cls) -> list[str]:
+        # By introspection of __init__, as scikit-learn does.
+        sig = inspect.signature(cls.__init__)
+        return [
+            p.name
+            for p in sig.parameters.values()
+            if p.name != "self" and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        ]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """Parameters of the estimator, by name.
+
+        Parameters
+        ----------
+        deep : bool, default True
+            Also the parameters of parameters that are estimators themselves
+            (as ``name__key``), as scikit-learn does; none of MMCSA's is one today.
+        """
+        out: dict[str, Any] = {}
+        for name in self._get_param_names():
+            value = getattr(self, name)
+            if deep and hasattr(value, "get_params") and not isinstance(value, type):
+                out.update((f"{name}__{k}", v) for k, v in value.get_params().items())
+            out[name] = value
+        return out
+
+    def set_params(self, **params: Any) -> MMCSA:
+        """Set parameters by name; values are checked by the next :meth:`fit`.
+
+        Returns
+        -------
+        self
+
+        Raises
+        ------
+        InputError
+            For a name that is not a parameter.
+        """
+        valid = self._get_param_names()
+        for key, value in params.items():
+            name, _, sub = key.partition("__")
+            if name not in valid:
+                raise InputError(
+                    f"Invalid parameter {name!r} for estimator MMCSA. "
+                    f"Valid parameters are: {sorted(valid)!r}."
+                )
+            if sub:
+                getattr(self, name).set_params(**{sub: value})
+            else:
+                setattr(self, name, value)
+        return self
+
+    def __repr__(self) -> str:
+        # Only the parameters that differ from their default, as scikit-learn prints.
+        changed = [
+            f"{name}={value!r}"
+            for name, value in self.get_params(deep=False).items()
+            if not _same(value, PARAMS[name].default if name in PARAMS else None)
+        ]
+        return f"{type(self).__name__}({', '.join(changed)})"
+
+    def __getattr__(self, name: str) -> Any:
+        # Only called for a missing attribute: a fitted one before fit gets a clear error.
+        if name in _FITTED:
+            raise NotFittedError(
+                f"This {type(self).__name__} instance is not fitted yet: "
+                f"call fit first (no attribute {name!r})."
             )
-        }
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    # -- scikit-learn's protocol: called by scikit-learn only, so importing it adds no dependency.
+
+    def __sklearn_tags__(self):
+        from sklearn.utils import Tags, TargetTags
+
+        return Tags(estimator_type="clusterer", target_tags=TargetTags(required=False))
+
+    def __sklearn_is_fitted__(self) -> bool:
+        return "labels_" in vars(self)
+
+    def _check_fitted(self) -> None:
+        if "labels_" not in vars(self):
+            raise NotFittedError(
+                f"This {type(self).__name__} instance is not fitted yet: call fit first."
+            )
 
     def _validate_params(self) -> ModelSpec | None:
         """The loaded spec, or None for ``model="auto"``."""
-        from mmcsa_sym.initial import INIT_SCHEMES
-        from mmcsa_sym.neighbourhoods import WEIGHTS
         from mmcsa_sym.selection import AUTO, check_selection
 
+        validate_params(self.get_params(deep=False))
         auto = isinstance(self.model, str) and self.model == AUTO
         spec = None if auto else load_model(self.model)
         if self.selection is not None and not auto:
             raise _bad("selection", self.selection, "None unless model='auto'")
         check_selection(self.selection)
-        if not (isinstance(self.radius_factor, int | float) and self.radius_factor > 0):
-            raise _bad("radius_factor", self.radius_factor, "a positive number")
-        if self.weight not in WEIGHTS:
-            raise _bad("weight", self.weight, f"one of {sorted(WEIGHTS)}")
-        if self.solver not in SOLVERS:
-            raise _bad("solver", self.solver, f"one of {list(SOLVERS)}")
-        if self.init not in INIT_SCHEMES:
-            raise _bad("init", self.init, f"one of {list(INIT_SCHEMES)}")
-        if not (
-            isinstance(self.refine, int) and not isinstance(self.refine, bool) and self.refine >= 0
-        ):
-            raise _bad("refine", self.refine, "a non-negative integer")
-        if self.spacing is not None and not (
-            isinstance(self.spacing, int | float) and self.spacing > 0
-        ):
-            raise _bad("spacing", self.spacing, "a positive number or None")
-        if self.max_neighbours is not None and not (
-            isinstance(self.max_neighbours, int) and self.max_neighbours >= 16
-        ):
-            raise _bad("max_neighbours", self.max_neighbours, "an integer >= 16 or None")
-        if not (isinstance(self.n_jobs, int) and self.n_jobs >= 1):
-            raise _bad("n_jobs", self.n_jobs, "a positive integer")
-        if (
-            self.executor is not None
-            and not callable(self.executor)
-            and self.executor not in EXECUTORS
-        ):
-            raise _bad("executor", self.executor, f"one of {list(EXECUTORS)}, a callable or None")
         return spec
 
     # -- fitting ---------------------------------------------------------------
@@ -231,7 +345,8 @@ class MMCSA:
             The cloud: d = 2 for plane curves, 3 for surfaces or space curves.
         references : (m, d) float, optional
             Reference points. Default: spread evenly over the cloud and pulled
-            onto its middle surface or curve.
+            onto its middle surface or curve. scikit-learn's pipelines pass
+            ``y=None`` in this place, which is the default.
 
         Returns
         -------
@@ -277,16 +392,12 @@ class MMCSA:
         tree = cKDTree(pn)
 
         t0 = time.perf_counter()
-        thickness = self.thickness
-        if isinstance(thickness, int | float) and not isinstance(thickness, bool):
-            if not thickness > 0:
-                raise _bad("thickness", thickness, "a positive number, 'global', 'local' or None")
-            thickness = float(thickness) / scale
-        elif thickness is None or thickness == "global":
+        thickness = self.thickness  # validated: a number > 0, "global", "local" or None
+        if thickness is None or thickness == "global":
             # Once, for both the reference points and the neighbourhoods.
             thickness = global_thickness(pn, tree=tree, dim_manifold=dim_manifold)
         elif thickness != "local":
-            raise _bad("thickness", thickness, "a positive number, 'global', 'local' or None")
+            thickness = float(thickness) / scale
         if references is None:
             spacing = None if self.spacing is None else self.spacing / scale
             refs = auto_references(
@@ -415,6 +526,21 @@ class MMCSA:
         self.timings_ = timings
         return self
 
+    def fit_predict(self, points: np.ndarray, references: np.ndarray | None = None) -> np.ndarray:
+        """Fit, and return the sheet of every point.
+
+        Parameters
+        ----------
+        points, references
+            As for :meth:`fit`.
+
+        Returns
+        -------
+        labels : (n,) int
+            ``labels_``: sheet index of every point, -1 where undecided.
+        """
+        return self.fit(points, references).labels_
+
     def _fit_sheets(self, spec: ModelSpec) -> list:
         if not self.fit_sheets:
             return []
@@ -444,7 +570,8 @@ class MMCSA:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""
         from mmcsa_sym.solver import STATUS_MESSAGES
 
-        params = self.get_params()
+        self._check_fitted()
+        params = self.get_params(deep=False)
         params["model"] = self.spec_.name
         # How the work ran, not what it computed: kept apart so that the rest
         # of the summary is identical for any number of workers.

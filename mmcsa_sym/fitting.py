@@ -40,7 +40,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
-from mmcsa_sym.errors import InputError
+from mmcsa_sym.errors import FitError, InputError
 
 try:  # SciPy >= 1.15
     from scipy.interpolate import make_splprep
@@ -67,7 +67,7 @@ _CLOSE_GAP = 1.5
 _MAX_CURVE_KNOTS = 400
 
 
-class SheetFitError(InputError):
+class SheetFitError(FitError):
     """A sheet cannot be fitted by a B-spline curve or surface; the message says why."""
 
 

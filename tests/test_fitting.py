@@ -7,7 +7,7 @@ import pytest
 from conftest import random_rotation
 from scipy.optimize import minimize_scalar
 
-from mmcsa_sym.errors import InputError
+from mmcsa_sym.errors import FitError, InputError
 from mmcsa_sym.fitting import (
     BSplineCurve,
     BSplineSurface,
@@ -300,7 +300,8 @@ def test_fit_sheets_bad_arguments():
         fit_sheets(np.zeros((5, 2, 3)), kind="volume")
     with pytest.raises(InputError, match="targets"):
         fit_sheets(np.zeros((5, 3)), kind="curve")
-    assert issubclass(SheetFitError, InputError)
+    # A sheet that cannot be fitted is a fit failure, not bad input (issue 13).
+    assert issubclass(SheetFitError, FitError) and not issubclass(SheetFitError, InputError)
 
 
 def test_closure_detection_with_random_sampling_and_noise(rng):
