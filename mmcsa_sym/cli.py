@@ -1,4 +1,8 @@
-"""The ``mmcsa-sym`` command line (DESIGN.md, "Command line").
+"""The ``mmcsa-sym`` command line.
+
+The options of ``fit`` and ``demo`` are generated from the estimator's
+parameter table (:data:`mmcsa_sym.params.PARAMETERS`): one flag per parameter,
+with its default and help; ``--workers`` and ``--jobs`` are both ``n_jobs``.
 
 Exit status: 0 on success, 2 on bad input or usage (one line on stderr naming
 the file, line or key, no traceback), 1 on an internal error.
@@ -13,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from mmcsa_sym.errors import InputError
+from mmcsa_sym.params import PARAMETERS, add_cli_options
 
 __all__ = ["main"]
 
@@ -34,70 +39,9 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _add_fit_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--solver",
-        default="batch",
-        choices=["batch", "ipopt"],
-        help="local solver: batched Newton with IPOPT fallback (default), or IPOPT per model",
-    )
-    p.add_argument(
-        "--workers",
-        type=_positive_int,
-        default=1,
-        help="worker processes for the local solves (results do not depend on it)",
-    )
-    p.add_argument(
-        "--weight",
-        default="gauss",
-        choices=["gauss", "inverse-square"],
-        help="weights of the objective (default: gauss, eq. 4)",
-    )
-    p.add_argument(
-        "--init",
-        default="cluster",
-        choices=["cluster", "paper"],
-        help="initial guess scheme (default: cluster)",
-    )
-    p.add_argument(
-        "--refine",
-        type=int,
-        default=3,
-        help="rounds of assignment refit after each product solve (0: the paper's method)",
-    )
-    p.add_argument(
-        "--radius-factor",
-        type=_positive_float,
-        default=2.5,
-        help="neighbourhood radius / local thickness (default: 2.5)",
-    )
-    p.add_argument(
-        "--spacing",
-        type=_positive_float,
-        default=None,
-        help="spacing of the automatic reference points (default: from the thickness)",
-    )
-    p.add_argument(
-        "--thickness",
-        default=None,
-        help="wall thickness: a number, 'global' (default) or 'local' (estimated)",
-    )
-    p.add_argument(
-        "--executor",
-        default=None,
-        choices=["processes", "dask"],
-        help="where the local solves run (default: this process or --workers processes)",
-    )
+def _add_fit_options(p: argparse.ArgumentParser, *, require_model: bool = False) -> None:
+    # Every estimator parameter, from its row of the table (flag, default, help).
+    add_cli_options(p, required=("model",) if require_model else ())
     p.add_argument(
         "--scheduler",
         default=None,
@@ -137,11 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     fit = sub.add_parser("fit", help="separate the sheets of a point cloud")
     fit.add_argument("input", help="point file: .xyz .txt .pts .csv .ply .npy")
-    fit.add_argument(
-        "--model",
-        required=True,
-        help="built-in model name, TOML spec path, or 'auto' (chosen per reference point)",
-    )
     fit.add_argument("--references", default=None, help="file of reference points")
     fit.add_argument("--out", default="mmcsa-out", help="output folder (default: mmcsa-out)")
     fit.add_argument(
@@ -149,13 +88,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="skip unparsable or non-finite rows instead of failing",
     )
-    _add_fit_options(fit)
+    _add_fit_options(fit, require_model=True)
 
     sub.add_parser("models", help="list the built-in models and their variables")
 
     demo = sub.add_parser("demo", help="the main job on a built-in noisy thin-wall sample")
     demo.add_argument("--out", default="mmcsa-demo", help="output folder (default: mmcsa-demo)")
-    demo.add_argument("--model", default="two-planes", help="model (default: two-planes)")
     _add_fit_options(demo)
 
     rep = sub.add_parser("reproduce", help="regenerate the paper-reproduction report")
@@ -173,41 +111,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _estimator(args: argparse.Namespace, model: str):
+def _estimator(args: argparse.Namespace, model):
     from mmcsa_sym.estimator import MMCSA
 
-    thickness = args.thickness
-    if thickness is not None and thickness not in ("global", "local"):
-        try:
-            thickness = _positive_float(thickness)
-        except argparse.ArgumentTypeError as exc:
-            raise InputError(f"--thickness: {exc}") from None
-    executor = args.executor
-    if executor == "dask":
+    params = {p.name: getattr(args, p.name) for p in PARAMETERS if p.flags}
+    params["model"] = model
+    if args.executor == "dask":
         from mmcsa_sym.distributed import dask_map
 
-        executor = dask_map(args.scheduler, n_workers=args.workers)
+        # The cluster gets the workers; the estimator then maps over it.
+        params["executor"] = dask_map(args.scheduler, n_workers=args.n_jobs)
+        params["n_jobs"] = 1
     elif args.scheduler:
         raise InputError("--scheduler: only meaningful with --executor dask")
-    selection = _selection_options(args, model)
-    return MMCSA(
-        model,
-        radius_factor=args.radius_factor,
-        weight=args.weight,
-        solver=args.solver,
-        init=args.init,
-        refine=args.refine,
-        spacing=args.spacing,
-        thickness=thickness,
-        n_jobs=args.workers if executor is None else 1,
-        executor=executor,
-        progress=not args.quiet,
-        selection=selection,
-    )
+    params["selection"] = _selection_options(args, model)
+    params["progress"] = args.progress and not args.quiet
+    return MMCSA(**params)
 
 
 def _selection_options(args: argparse.Namespace, model) -> dict | None:
     given = {
+        "--selection": args.selection is not None,
         "--s-max": args.s_max is not None,
         "--families": args.families is not None,
         "--no-mixed": args.no_mixed,
@@ -217,7 +141,7 @@ def _selection_options(args: argparse.Namespace, model) -> dict | None:
             if used:
                 raise InputError(f"{flag}: only meaningful with --model auto")
         return None
-    options: dict = {}
+    options: dict = dict(args.selection or {})
     if args.s_max is not None:
         options["s_max"] = args.s_max
     if args.families is not None:

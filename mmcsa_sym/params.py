@@ -203,6 +203,7 @@ PARAMETERS: tuple[Param, ...] = (
         "wall thickness in world units, or estimated once ('global', the default) "
         "or per reference point ('local')",
         _flag("thickness"),
+        "T|global|local",
     ),
     Param(
         "fallback",
@@ -223,15 +224,15 @@ PARAMETERS: tuple[Param, ...] = (
         "executor",
         None,
         (StrOptions(("processes", "dask")), callable, None),
-        "where the local solves run: worker processes, or dask (a callable map(fn, args) "
-        "from Python)",
+        "where the local solves run: worker processes, or dask (default: this process or "
+        "--workers processes; from Python also a callable map(fn, args))",
         _flag("executor"),
     ),
     Param(
         "nlpsol_opts",
         None,
         (dict, None),
-        "options passed to casadi.nlpsol (JSON on the command line, e.g. "
+        "options passed to casadi.nlpsol (default: none; JSON on the command line, e.g. "
         "'{\"ipopt.max_iter\": 500}')",
         _flag("nlpsol_opts"),
         "JSON",
@@ -255,7 +256,7 @@ PARAMETERS: tuple[Param, ...] = (
         None,
         (dict, None),
         "options of model 'auto' (s_max, families, mixed, kind, score_weights, n_pool, "
-        "bandwidth), JSON on the command line",
+        "bandwidth), JSON on the command line (default: none)",
         _flag("selection"),
         "JSON",
     ),
@@ -272,7 +273,7 @@ PARAMETERS: tuple[Param, ...] = (
         None,
         (_POSITIVE, None),
         "reference points whose wall is thinner than this (world units) are flagged in the "
-        "summary and the figure",
+        "summary and the figure (default: none flagged)",
         _flag("min_thickness"),
     ),
 )
@@ -384,9 +385,8 @@ def cli_value(param: Param) -> Callable[[str], Any]:
                     return value
             elif c in (str, os.PathLike):
                 return text
-        raise argparse.ArgumentTypeError(
-            f"expected {describe(constraints)}, got {text!r}".replace("None", "none")
-        )
+        words = describe(constraints).replace("None", "none").replace("a dict", "a JSON object")
+        raise argparse.ArgumentTypeError(f"expected {words}, got {text!r}")
 
     parse.__name__ = param.name  # argparse names the type in some messages
     return parse
@@ -411,15 +411,16 @@ def add_cli_options(
             kw["action"] = argparse.BooleanOptionalAction
         else:
             kw["type"] = cli_value(p)
-            if p.metavar:
-                kw["metavar"] = p.metavar
             options = [c for c in p.constraints if isinstance(c, StrOptions)]
             if len(p.constraints) == 1 and options:
                 kw.pop("type")
                 kw["choices"] = list(options[0].options)
+            elif p.metavar or options:
+                kw["metavar"] = p.metavar or "{" + ",".join(options[0].options) + "}"
         if p.name in required:
             kw["required"] = True
         else:
             kw["default"] = p.default
-            kw["help"] += " (default: %(default)s)"
+            if p.default is not None:  # else the help says what None means
+                kw["help"] += " (default: %(default)s)"
         parser.add_argument(*p.flags, **kw)
