@@ -26,7 +26,7 @@ import os
 import statistics
 import time
 
-from mmcsa_sym.datasets import plane_pair
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.distributed import dask_map
 from mmcsa_sym.estimator import MMCSA
 

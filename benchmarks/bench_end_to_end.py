@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mmcsa_sym.datasets import plane_pair
-from mmcsa_sym.metrics import label_accuracy, target_error
+from mmcsa_sym.bench.datasets import plane_pair
+from mmcsa_sym.bench.metrics import label_accuracy, target_error
 
 
 def run(n_points: int, workers: int, tmp: Path) -> dict:

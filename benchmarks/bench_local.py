@@ -50,8 +50,8 @@ from scipy.optimize import minimize  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from mmcsa_sym import batch  # noqa: E402
+from mmcsa_sym.bench.datasets import elliptic_paraboloid_pair, plane_pair  # noqa: E402
 from mmcsa_sym.compiled import model_kernels  # noqa: E402
-from mmcsa_sym.datasets import elliptic_paraboloid_pair, plane_pair  # noqa: E402
 from mmcsa_sym.initial import initial_guess  # noqa: E402
 from mmcsa_sym.neighbourhoods import gauss_weights  # noqa: E402
 from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver, padded_size  # noqa: E402

@@ -43,7 +43,7 @@ def one(solver: str, m: int, k: int, refine: int) -> dict:
     """One configuration, in this process."""
     from scipy.spatial import cKDTree
 
-    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.bench.datasets import plane_pair
     from mmcsa_sym.local import solve_local_models
     from mmcsa_sym.solver import LocalSolver, padded_size
 

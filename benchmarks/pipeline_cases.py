@@ -13,8 +13,8 @@ import time
 import numpy as np
 
 from mmcsa_sym import MMCSA
-from mmcsa_sym import datasets as D
-from mmcsa_sym.metrics import label_accuracy, target_error
+from mmcsa_sym.bench import datasets as D
+from mmcsa_sym.bench.metrics import label_accuracy, target_error
 
 CASES = [
     ("plane pair clean", lambda: D.plane_pair(n=20000, noise_fraction=0.0, seed=0), "two-planes"),

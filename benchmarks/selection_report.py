@@ -23,7 +23,8 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import brentq
 
-from mmcsa_sym import MMCSA, datasets
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench import datasets
 
 SEED = 20140719  # as in tests/conftest.py; the test of each case uses SEED + its index
 

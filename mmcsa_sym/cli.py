@@ -227,8 +227,8 @@ def _check_out(out: str, overwrite: bool) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from mmcsa_sym.datasets import sphere_pair
-    from mmcsa_sym.metrics import label_accuracy, target_error
+    from mmcsa_sym.bench.datasets import sphere_pair
+    from mmcsa_sym.bench.metrics import label_accuracy, target_error
     from mmcsa_sym.outputs import write_fit
 
     _check_out(args.out, args.overwrite)
@@ -278,7 +278,7 @@ def _cmd_models(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from mmcsa_sym.reproduce import reproduce
+    from mmcsa_sym.bench.reproduce import reproduce
 
     reproduce(args.out, quick=args.quick, verbose=not args.quiet)
     return 0

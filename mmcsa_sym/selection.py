@@ -92,9 +92,9 @@ Sheet indices where s changes (:func:`order_by_level`)
 ------------------------------------------------------
 Reference point i of a model with s_i sheets gets its targets in sheets 0 .. s_i - 1, ordered
 along the oriented normal (sheet 0 lowest); sheets s_i .. S - 1 (S = the largest s chosen
-anywhere) are NaN. So where a two-sheet wall merges into one sheet (:func:`~mmcsa_sym.datasets.
-merging_wall`), the merged sheet continues sheet 0 and sheet 1 ends. Points are labelled by the
-references of the nearest level (see :func:`label_by_level`).
+anywhere) are NaN. So where a two-sheet wall merges into one sheet
+(:func:`~mmcsa_sym.bench.datasets.merging_wall`), the merged sheet continues sheet 0 and sheet 1
+ends. Points are labelled by the references of the nearest level (see :func:`label_by_level`).
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ from conftest import FAMILIES, exact_neighbourhood, match_targets
 from scipy.spatial import cKDTree
 
 from mmcsa_sym import batch
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.compiled import Kernels, model_kernels
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.initial import initial_guess
 from mmcsa_sym.local import make_chunks, solve_chunk, solve_local_models
 from mmcsa_sym.solver import LocalSolver

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
+from mmcsa_sym.bench.datasets import plane_pair, sine_curves
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair, sine_curves
 from mmcsa_sym.io import read_points, write_csv, write_ply
 
 

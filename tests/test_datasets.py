@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from mmcsa_sym import datasets as dsm
-from mmcsa_sym.datasets import DATASETS, Dataset
+from mmcsa_sym.bench import datasets as dsm
+from mmcsa_sym.bench.datasets import DATASETS, Dataset
 from mmcsa_sym.errors import DataError, InputError
 
 SEED = 7
@@ -428,3 +428,20 @@ def test_distance_is_fast(name):
     ds.distance(q, 0)
     # "well under a second" for 10^5 points; generous for loaded machines
     assert time.perf_counter() - start < 1.0
+
+
+def test_the_quadric_pairs_are_one_table():
+    # Each figure's generator is made from its row, under the registry name.
+    assert set(dsm.QUADRIC_PAIRS) <= set(DATASETS)
+    for name, row in dsm.QUADRIC_PAIRS.items():
+        gen = DATASETS[name]
+        assert gen.__name__ == name.replace("-", "_") + "_pair" and row.surface in gen.__doc__
+        a = gen(n=200, noise_fraction=0.1, seed=SEED)
+        b = dsm.quadric_pair(name, n=200, noise_fraction=0.1, seed=SEED)
+        np.testing.assert_array_equal(a.points, b.points)
+        assert a.name == name and a.params["surface"] == row.surface
+        # The points of sheet 0 lie on the row's graph up to the noise.
+        x, y, z = a.points[a.side == 0].T
+        assert np.abs(z - row.graph.f(x, y)).max() < 6 * a.noise
+    with pytest.raises(InputError, match="name"):
+        dsm.quadric_pair("torus")

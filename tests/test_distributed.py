@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 import mmcsa_sym
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.distributed import MISSING_DASK, DistributedWarning, dask_map
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.estimator import MMCSA

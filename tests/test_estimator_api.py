@@ -12,10 +12,10 @@ from sklearn.pipeline import Pipeline
 from sklearn.preprocessing import FunctionTransformer
 
 from mmcsa_sym import MMCSA
-from mmcsa_sym.datasets import plane_pair
+from mmcsa_sym.bench.datasets import plane_pair
+from mmcsa_sym.bench.metrics import label_accuracy, target_error
 from mmcsa_sym.errors import FitError, InputError, NotFittedError
 from mmcsa_sym.fitting import SheetFitError
-from mmcsa_sym.metrics import label_accuracy, target_error
 from mmcsa_sym.params import PARAMETERS
 
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
-from mmcsa_sym import datasets as D
+from mmcsa_sym.bench import datasets as D
+from mmcsa_sym.bench.metrics import label_accuracy, sheet_distances, target_error
 from mmcsa_sym.fitting import BSplineCurve, BSplineSurface, SheetFitError
-from mmcsa_sym.metrics import label_accuracy, sheet_distances, target_error
 
 
 def _check_contract(est, data):

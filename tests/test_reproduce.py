@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmcsa_sym.datasets import plane_pair, sphere_pair
-from mmcsa_sym.reproduce.baselines import boundary_targets, cluster_targets, kmeans_1d
-from mmcsa_sym.reproduce.experiments import (
+from mmcsa_sym.bench.datasets import plane_pair, sphere_pair
+from mmcsa_sym.bench.reproduce.baselines import boundary_targets, cluster_targets, kmeans_1d
+from mmcsa_sym.bench.reproduce.experiments import (
     EXPERIMENTS,
     FULL,
     TABLE_EXPERIMENTS,
@@ -138,7 +138,7 @@ def test_committed_report_tables():
 
 @pytest.mark.slow
 def test_quick_reproduce_writes_a_complete_report(tmp_path):
-    from mmcsa_sym.reproduce import reproduce
+    from mmcsa_sym.bench.reproduce import reproduce
 
     out = tmp_path / "paper"
     results = reproduce(out, quick=True, verbose=False)

@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 
 import mmcsa_sym.solver as solver_module
 from mmcsa_sym import MMCSA
-from mmcsa_sym.datasets import plane_pair, sine_curves, single_sheet, sphere_pair
+from mmcsa_sym.bench.datasets import plane_pair, sine_curves, single_sheet, sphere_pair
 from mmcsa_sym.errors import DataError, InputError
 from mmcsa_sym.fitting import SheetFitError
 from mmcsa_sym.io import write_json

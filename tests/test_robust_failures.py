@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.neighbourhoods import gauss_weights, inverse_square_weights
 from mmcsa_sym.outputs import write_fit
 from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from plyfile import PlyData, PlyElement
 
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.io import write_ply
 
 PREFIX = "mmcsa-sym: error: "

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmcsa_sym.datasets import plane_pair
+from mmcsa_sym.bench.datasets import plane_pair
 
 REPO = Path(__file__).resolve().parent.parent
 OUTPUTS = {"targets.csv", "labels.csv", "sheet-0.ply", "sheet-1.ply", "summary.json"}

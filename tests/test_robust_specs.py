@@ -165,7 +165,7 @@ def test_spec_that_fails_only_when_built(tmp_path, cloud, capsys):
 
 def test_a_valid_custom_spec_runs(tmp_path, capsys):
     # Control: the same CLI path accepts a hand-written custom family (a plane, as expr).
-    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.bench.datasets import plane_pair
 
     data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=5)
     src = tmp_path / "c.npy"

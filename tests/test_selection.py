@@ -14,9 +14,10 @@ import pytest
 from conftest import SEED
 from scipy.optimize import brentq
 
-from mmcsa_sym import MMCSA, datasets
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench import datasets
+from mmcsa_sym.bench.metrics import sheet_distances
 from mmcsa_sym.errors import InputError
-from mmcsa_sym.metrics import sheet_distances
 from mmcsa_sym.selection import (
     auto_candidates,
     candidate_models,

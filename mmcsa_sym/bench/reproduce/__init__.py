@@ -1,8 +1,8 @@
 """Reproduction of the paper's experiments: ``mmcsa-sym reproduce``.
 
 :func:`reproduce` runs every experiment of Sect. 5 under a stated protocol
-(:data:`~mmcsa_sym.reproduce.experiments.FULL`, or the reduced
-:data:`~mmcsa_sym.reproduce.experiments.QUICK`), and writes into one folder:
+(:data:`~mmcsa_sym.bench.reproduce.experiments.FULL`, or the reduced
+:data:`~mmcsa_sym.bench.reproduce.experiments.QUICK`), and writes into one folder:
 
 - ``README.md``: Tables 1 and 2 beside the paper's values, one figure per experiment, the Fig. 19
   comparison, the noise and density sweeps, the initial-guess comparison and the protocol;
@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mmcsa_sym.reproduce.experiments import (
+from mmcsa_sym.bench.reproduce.experiments import (
     COMPARISON_DATA,
     EXPERIMENTS,
     FULL,
@@ -99,9 +99,9 @@ def reproduce(out: str | Path, *, quick: bool = False, verbose: bool = True) -> 
     dict
         The results written to ``results.json``.
     """
+    from mmcsa_sym.bench.reproduce import figures
+    from mmcsa_sym.bench.reproduce.report import render_readme
     from mmcsa_sym.io import staged_output
-    from mmcsa_sym.reproduce import figures
-    from mmcsa_sym.reproduce.report import render_readme
 
     protocol = QUICK if quick else FULL
     results, runner = run(protocol, verbose=verbose)

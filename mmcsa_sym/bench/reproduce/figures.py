@@ -18,9 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from mmcsa_sym.datasets import Dataset
-from mmcsa_sym.plotting import SHEET_COLOURS
-from mmcsa_sym.reproduce.experiments import (
+from mmcsa_sym.bench.datasets import Dataset
+from mmcsa_sym.bench.reproduce.experiments import (
     COMPARISON_METHODS,
     EXPERIMENTS,
     SWEEP_METHODS,
@@ -35,6 +34,7 @@ from mmcsa_sym.reproduce.experiments import (
     wall_offset,
     wall_position,
 )
+from mmcsa_sym.plotting import SHEET_COLOURS
 
 __all__ = ["comparison_figure", "experiment_figure", "sweep_figure"]
 

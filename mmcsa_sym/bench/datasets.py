@@ -50,7 +50,9 @@ __all__ = [
     "DATASETS",
     "PAPER_NOISE_FRACTION",
     "PAPER_OFFSET",
+    "QUADRIC_PAIRS",
     "Dataset",
+    "QuadricPair",
     "bspline_curves",
     "cylinder_scan",
     "double_helix",
@@ -62,6 +64,7 @@ __all__ = [
     "offset_surface_pair",
     "parabolic_cylinder_pair",
     "plane_pair",
+    "quadric_pair",
     "sine_curves",
     "single_sheet",
     "sphere_pair",
@@ -601,13 +604,28 @@ def offset_surface_pair(
     )
 
 
-def _quadric_pair(name: str, quadric: Quadric | SphereCap, surface: str, **kwargs: Any) -> Dataset:
-    return offset_surface_pair(
-        quadric.f, quadric.grad, quadric.hess, name=name, surface=surface, **kwargs
-    )
+@dataclass(frozen=True)
+class QuadricPair:
+    """One row of :data:`QUADRIC_PAIRS`: a paper figure's graph and its true offset."""
+
+    figures: str
+    graph: Quadric | SphereCap
+    surface: str
 
 
-def plane_pair(
+#: The quadric pairs of the paper (Figs. 9-16), by dataset name. Each is a
+#: generator ``<name>_pair(n, offset, noise_fraction, *, grid, outliers, seed)``
+#: made by :func:`quadric_pair` from its row.
+QUADRIC_PAIRS: dict[str, QuadricPair] = {
+    "plane": QuadricPair("Figs. 9-10", Quadric(0.0, 0.0, 0.02), "z = 0.02"),
+    "sphere": QuadricPair("Figs. 11-12", SphereCap(0.9), "z = sqrt(0.9^2 - x^2 - y^2)"),
+    "elliptic-paraboloid": QuadricPair("Figs. 13-14", Quadric(-1.0, -1.0, 0.0), "z = -x^2 - y^2"),
+    "hyperbolic-paraboloid": QuadricPair("Figs. 15-16", Quadric(1.0, -1.0, 0.0), "z = x^2 - y^2"),
+}
+
+
+def quadric_pair(
+    name: str,
     n: int = 20000,
     offset: float = PAPER_OFFSET,
     noise_fraction: float = 0.0,
@@ -616,24 +634,31 @@ def plane_pair(
     outliers: int = 0,
     seed: int = 0,
 ) -> Dataset:
-    """Figs. 9-10: the plane z = 0.02 and the plane z = 0.02 + offset.
+    """The quadric pair `name` of :data:`QUADRIC_PAIRS`: its graph and the true offset.
 
     Parameters
     ----------
+    name : str
+        A key of :data:`QUADRIC_PAIRS`.
     n : int, default 20000
         Points per sheet, (x, y) uniform in [-0.5, 0.5]^2.
     offset : float, default 0.02
     noise_fraction : float, default 0.0
-        0 for Fig. 9, 0.225 for Fig. 10.
+        0 for the clean figures (9, 11, 13, 15), 0.225 for the noisy ones.
     grid : int, default 8
         8 x 8 references = the paper's 64 local models.
     outliers : int, default 0
     seed : int, default 0
     """
-    return _quadric_pair(
-        "plane",
-        Quadric(0.0, 0.0, 0.02),
-        "z = 0.02",
+    if name not in QUADRIC_PAIRS:
+        raise InputError(f"name: expected one of {sorted(QUADRIC_PAIRS)}, got {name!r}")
+    row = QUADRIC_PAIRS[name]
+    return offset_surface_pair(
+        row.graph.f,
+        row.graph.grad,
+        row.graph.hess,
+        name=name,
+        surface=row.surface,
         n=n,
         offset=offset,
         noise_fraction=noise_fraction,
@@ -643,82 +668,34 @@ def plane_pair(
     )
 
 
-def sphere_pair(
-    n: int = 20000,
-    offset: float = PAPER_OFFSET,
-    noise_fraction: float = 0.0,
-    *,
-    grid: int = 8,
-    outliers: int = 0,
-    seed: int = 0,
-) -> Dataset:
-    """Figs. 11-12: z = sqrt(0.9^2 - x^2 - y^2) and its offset (the sphere of radius 0.9 + offset).
+def _quadric_generator(name: str) -> Callable[..., Dataset]:
+    row = QUADRIC_PAIRS[name]
 
-    Parameters are those of :func:`plane_pair`.
-    """
-    return _quadric_pair(
-        "sphere",
-        SphereCap(0.9),
-        "z = sqrt(0.9^2 - x^2 - y^2)",
-        n=n,
-        offset=offset,
-        noise_fraction=noise_fraction,
-        grid=grid,
-        outliers=outliers,
-        seed=seed,
+    def generate(
+        n: int = 20000,
+        offset: float = PAPER_OFFSET,
+        noise_fraction: float = 0.0,
+        *,
+        grid: int = 8,
+        outliers: int = 0,
+        seed: int = 0,
+    ) -> Dataset:
+        return quadric_pair(
+            name, n, offset, noise_fraction, grid=grid, outliers=outliers, seed=seed
+        )
+
+    generate.__name__ = generate.__qualname__ = name.replace("-", "_") + "_pair"
+    generate.__doc__ = (
+        f"{row.figures}: {row.surface} and its true offset.\n\n"
+        "    Parameters are those of :func:`quadric_pair` after `name`.\n"
     )
+    return generate
 
 
-def elliptic_paraboloid_pair(
-    n: int = 20000,
-    offset: float = PAPER_OFFSET,
-    noise_fraction: float = 0.0,
-    *,
-    grid: int = 8,
-    outliers: int = 0,
-    seed: int = 0,
-) -> Dataset:
-    """Figs. 13-14: z = -x^2 - y^2 and its true offset.
-
-    Parameters are those of :func:`plane_pair`.
-    """
-    return _quadric_pair(
-        "elliptic-paraboloid",
-        Quadric(-1.0, -1.0, 0.0),
-        "z = -x^2 - y^2",
-        n=n,
-        offset=offset,
-        noise_fraction=noise_fraction,
-        grid=grid,
-        outliers=outliers,
-        seed=seed,
-    )
-
-
-def hyperbolic_paraboloid_pair(
-    n: int = 20000,
-    offset: float = PAPER_OFFSET,
-    noise_fraction: float = 0.0,
-    *,
-    grid: int = 8,
-    outliers: int = 0,
-    seed: int = 0,
-) -> Dataset:
-    """Figs. 15-16: z = x^2 - y^2 and its true offset.
-
-    Parameters are those of :func:`plane_pair`.
-    """
-    return _quadric_pair(
-        "hyperbolic-paraboloid",
-        Quadric(1.0, -1.0, 0.0),
-        "z = x^2 - y^2",
-        n=n,
-        offset=offset,
-        noise_fraction=noise_fraction,
-        grid=grid,
-        outliers=outliers,
-        seed=seed,
-    )
+plane_pair = _quadric_generator("plane")
+sphere_pair = _quadric_generator("sphere")
+elliptic_paraboloid_pair = _quadric_generator("elliptic-paraboloid")
+hyperbolic_paraboloid_pair = _quadric_generator("hyperbolic-paraboloid")
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from mmcsa_sym.reproduce.experiments import (
+from mmcsa_sym.bench.reproduce.experiments import (
     COMPARISON_METHODS,
     CURVE_EXPERIMENTS,
     EXPERIMENTS,
@@ -379,7 +379,7 @@ def render_readme(
     Parameters
     ----------
     results : dict
-        What :func:`mmcsa_sym.reproduce.reproduce` writes to ``results.json``.
+        What :func:`mmcsa_sym.bench.reproduce.reproduce` writes to ``results.json``.
     figures : dict
         Figure key -> file name (relative to the page) of every figure that was written.
     command : str

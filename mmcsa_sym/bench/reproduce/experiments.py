@@ -3,7 +3,7 @@
 Every run is a plain function of a :class:`Protocol`; the numbers it returns are JSON-able
 dicts, and the fitted objects needed by the figures are kept in :class:`Artifacts`.
 
-Scores (all against the exact geometry of :mod:`mmcsa_sym.datasets`)
+Scores (all against the exact geometry of :mod:`mmcsa_sym.bench.datasets`)
 --------------------------------------------------------------------
 ``err``
     The paper's err (14): sqrt(sum_i sum_j d_ij^2 / m) over the solved reference points, d_ij the
@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from mmcsa_sym.datasets import DATASETS, PAPER_NOISE_FRACTION, PAPER_OFFSET, Dataset
-from mmcsa_sym.metrics import label_accuracy
+from mmcsa_sym.bench.datasets import DATASETS, PAPER_NOISE_FRACTION, PAPER_OFFSET, Dataset
+from mmcsa_sym.bench.metrics import label_accuracy
 
 __all__ = [
     "COMPARISON_DATA",
@@ -195,7 +195,7 @@ class Experiment:
         The paper's figure, e.g. ``"Fig. 10"``.
     title : str
     dataset : str
-        A key of :data:`mmcsa_sym.datasets.DATASETS`.
+        A key of :data:`mmcsa_sym.bench.datasets.DATASETS`.
     model : str
         A built-in model.
     noisy : bool
@@ -579,8 +579,8 @@ class Runner:
         self, method: str, name: str, kwargs: dict[str, Any], radius: np.ndarray
     ) -> tuple[dict[str, Any], np.ndarray, list, Dataset]:
         """Score the boundary or cluster baseline on the balls of radius ``radius``."""
+        from mmcsa_sym.bench.reproduce.baselines import boundary_targets, cluster_targets
         from mmcsa_sym.fitting import fit_sheets
-        from mmcsa_sym.reproduce.baselines import boundary_targets, cluster_targets
         from mmcsa_sym.sheets import label_points
 
         ds = self.dataset(name, kwargs)

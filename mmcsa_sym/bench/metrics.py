@@ -58,7 +58,7 @@ def target_error(targets: np.ndarray, truth: _Truth, *, success: np.ndarray | No
     Parameters
     ----------
     targets : (m, s, d) float
-    truth : dataset with exact sheets (see :mod:`mmcsa_sym.datasets`)
+    truth : dataset with exact sheets (see :mod:`mmcsa_sym.bench.datasets`)
     success : (m,) bool, optional
     """
     d = sheet_distances(targets, truth, success=success)
