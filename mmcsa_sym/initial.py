@@ -22,7 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmcsa_sym.symbolic import SymbolicModel, frame_vectors
+from mmcsa_sym.geometry import frame_vectors, frame_with_normal, normal_rotation, weighted_plane
+from mmcsa_sym.symbolic import SymbolicModel
 
 __all__ = ["INIT_SCHEMES", "InitialGuess", "initial_guess", "normal_rotation", "weighted_plane"]
 
@@ -43,68 +44,6 @@ class InitialGuess:
 
     rotation: np.ndarray
     x0: np.ndarray
-
-
-def weighted_plane(q: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted PCA of a neighbourhood.
-
-    Parameters
-    ----------
-    q : (k, d) float
-    w : (k,) float, non-negative
-
-    Returns
-    -------
-    centroid : (d,) float
-    axes : (d, d) float
-        Rows are the principal directions by decreasing variance; the last
-        row is the plane (hyperplane) normal.
-    """
-    wsum = w.sum()
-    wn = w / wsum if wsum > 0 else np.full_like(w, 1.0 / len(w))
-    centroid = wn @ q
-    dq = q - centroid
-    cov = (dq * wn[:, None]).T @ dq
-    _, vecs = np.linalg.eigh(cov)
-    return centroid, vecs[:, ::-1].T.copy()
-
-
-def _frame_with_normal(axes: np.ndarray, normal: np.ndarray) -> np.ndarray:
-    """Orthonormal rows with ``normal`` last; the tangents follow the PCA axes (Gram-Schmidt)."""
-    normal = normal / np.linalg.norm(normal)
-    rows = []
-    for a in axes:
-        for b in [*rows, normal]:
-            a = a - (a @ b) * b
-        if np.linalg.norm(a) > 1e-8 and len(rows) < len(normal) - 1:
-            rows.append(a / np.linalg.norm(a))
-    return np.array([*rows, normal])
-
-
-def normal_rotation(axes: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:
-    """Rotation whose last row is the normal ``±axes[-1]``, det +1.
-
-    Parameters
-    ----------
-    axes : (d, d) float
-        Orthonormal rows, normal last (see :func:`weighted_plane`).
-    centroid : (d,) float, optional
-        Weighted centroid of the neighbourhood relative to X. The normal is
-        signed so that X lies on its positive side of the centroid: a choice
-        made by the data alone, so that a rigid motion of the neighbourhood
-        moves the whole solve with it.
-    """
-    rot = axes.copy()
-    normal = rot[-1]
-    key = -float(centroid @ normal) if centroid is not None else 0.0
-    if abs(key) <= 1e-12:  # q is normalised to the unit ball, so this is relative
-        # X sits on the centroid's plane: fall back to a fixed convention.
-        key = normal[np.argmax(np.abs(normal))]
-    if key < 0:
-        rot[-1] = -normal
-    if np.linalg.det(rot) < 0:
-        rot[0] = -rot[0]
-    return rot
 
 
 def _weighted_kmeans_1d(values: np.ndarray, w: np.ndarray, s: int, n_iter: int = 50) -> np.ndarray:
@@ -346,7 +285,7 @@ def initial_guess(
     d = model.dim
     centroid, axes = weighted_plane(q, w)
     if normal is not None:
-        axes = _frame_with_normal(axes, np.asarray(normal, dtype=float))
+        axes = frame_with_normal(axes, np.asarray(normal, dtype=float))
     rot = normal_rotation(axes, centroid)
     qr = q @ rot.T
     e_d = np.zeros(d)

@@ -47,6 +47,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
 from mmcsa_sym.errors import InputError
+from mmcsa_sym.geometry import canonical_sign, fit_graphs, quadratic_design, weighted_pca
 from mmcsa_sym.io import validate_points
 
 __all__ = [
@@ -87,7 +88,7 @@ INVERSE_SQUARE_EPS = 0.1  # floor distance of 1/|P-X|^2, relative to rho
 
 
 # ----------------------------------------------------------------------------- validation
-def _check_points(points: Any, name: str = "points") -> np.ndarray:
+def check_points(points: Any, name: str = "points") -> np.ndarray:
     return validate_points(points, name=name)
 
 
@@ -95,7 +96,7 @@ def _check_centers(centers: Any, d: int, name: str = "centers") -> np.ndarray:
     return validate_points(centers, dim=d, name=name)
 
 
-def _check_dim_manifold(d: int, dim_manifold: int | None) -> int:
+def check_dim_manifold(d: int, dim_manifold: int | None) -> int:
     """Manifold dimension: 1 for curves (plane or space), 2 for surfaces; default d - 1."""
     if dim_manifold is None:
         return d - 1
@@ -113,7 +114,7 @@ def _check_positive_int(value: Any, name: str) -> int:
     return int(value)
 
 
-def _tree_for(points: np.ndarray, tree: cKDTree | None) -> cKDTree:
+def tree_for(points: np.ndarray, tree: cKDTree | None) -> cKDTree:
     if tree is None:
         return cKDTree(points)
     if tree.n != len(points) or tree.m != points.shape[1]:
@@ -162,7 +163,7 @@ def _search_bound(radius: float | np.ndarray) -> np.ndarray:
     return np.maximum(np.asarray(radius, dtype=float) * (1 + 1e-9), 1e-150)
 
 
-def _k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray:
+def k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray:
     """Distance from every centre to its k-th nearest point (inf if fewer points).
 
     Widened by a relative 1e-9: a ball of exactly this radius has the k-th point on its
@@ -174,7 +175,7 @@ def _k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarra
     return dist[:, 0] * (1 + 1e-9)
 
 
-class _BallSampler:
+class BallSampler:
     """Uniform samples of at most about ``n_sample`` points from balls B(c, r) of any size.
 
     Level l of the pyramid is the first ceil(n / 2^l) points of a fixed random permutation, i.e. a
@@ -199,7 +200,7 @@ class _BallSampler:
         self.n_sample = n_sample
         rng = np.random.default_rng(seed)
         self.perm = rng.permutation(self.n)
-        self._trees: dict[int, cKDTree] = {0: _tree_for(points, tree)}
+        self._trees: dict[int, cKDTree] = {0: tree_for(points, tree)}
 
     def tree(self, level: int) -> cKDTree:
         if level not in self._trees:
@@ -286,38 +287,6 @@ class _LocalFit:
     count: np.ndarray  # (m,) points used by the quadratic fit
 
 
-def _orient(vectors: np.ndarray) -> np.ndarray:
-    """Flip (..., d) unit vectors so that their largest-magnitude component is positive.
-
-    Only a deterministic sign; orienting normals consistently over a cloud is done elsewhere.
-    """
-    big = np.take_along_axis(vectors, np.abs(vectors).argmax(axis=-1)[..., None], axis=-1)
-    return vectors * np.where(big < 0, -1.0, 1.0)
-
-
-def _pca(q: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigen-decomposition of the covariance of the valid rows of q (m, k, d).
-
-    Returns eigenvalues (m, d) ascending and eigenvectors (m, d, d) as rows, same order.
-    """
-    w = valid.astype(float)
-    sw = np.maximum(w.sum(axis=1), 1.0)
-    mu = (w[:, None, :] @ q)[:, 0, :] / sw[:, None]
-    x = (q - mu[:, None, :]) * w[..., None]
-    cov = (np.swapaxes(x, 1, 2) @ x) / sw[:, None, None]
-    evals, evecs = np.linalg.eigh(cov)
-    return evals, np.swapaxes(evecs, 1, 2)
-
-
-def _quadratic_design(t: np.ndarray) -> np.ndarray:
-    """Columns 1, t_j, t_j t_l (j <= l) of a quadratic in t (m, k, p) -> (m, k, n_terms)."""
-    cols = [np.ones(t.shape[:2])]
-    p = t.shape[2]
-    cols += [t[..., j] for j in range(p)]
-    cols += [t[..., j] * t[..., l] for j in range(p) for l in range(j, p)]
-    return np.stack(cols, axis=-1)
-
-
 def _local_fit(
     points: np.ndarray,
     centers: np.ndarray,
@@ -330,7 +299,7 @@ def _local_fit(
 
     The PCA frame is taken from the balls ``frame_idx`` (default ``idx``). A ball hardly wider
     than the wall is about as thick as it is wide and its PCA may take a tangent for the normal;
-    :func:`_fit_balls` therefore passes balls of twice the radius for the frame.
+    :func:`fit_balls` therefore passes balls of twice the radius for the frame.
     """
     m, d = centers.shape
     codim = d - dim_manifold
@@ -338,14 +307,14 @@ def _local_fit(
     q = points[np.maximum(idx, 0)] - centers[:, None, :]
     q[~valid] = 0.0
     if frame_idx is None:
-        _, vecs = _pca(q, valid)
+        _, _, vecs = weighted_pca(q, valid)
     else:
         fvalid = frame_idx >= 0
         fq = points[np.maximum(frame_idx, 0)] - centers[:, None, :]
         fq[~fvalid] = 0.0
-        _, vecs = _pca(fq, fvalid)
-    normals = _orient(vecs[:, :codim, :])
-    tangents = _orient(vecs[:, codim:, :][:, ::-1, :])
+        _, _, vecs = weighted_pca(fq, fvalid)
+    normals = canonical_sign(vecs[:, :codim, :])
+    tangents = canonical_sign(vecs[:, codim:, :][:, ::-1, :])
     h = q @ np.swapaxes(normals, 1, 2)
     t = q @ np.swapaxes(tangents, 1, 2)
 
@@ -369,7 +338,7 @@ def _local_fit(
     # (+15 % width seen; a fitted tilt alone adds +10 %), so the model with the smaller width is
     # kept: the plane on flat walls, the quadratic where the wall bends.
     ts = t / rt[:, None, None]
-    design = _quadratic_design(ts)
+    design = quadratic_design(ts)
     count = use.sum(axis=1)
     coef_lin, width_lin = _graph_fit(design[..., :1], h, use)
     coef_quad, width_quad = _graph_fit(design, h, use)
@@ -409,37 +378,20 @@ def _graph_fit(
     width (m,) (the quantile range along the normal, or for codim 2 along the direction of
     largest residual spread: the offset of two space curves is one direction of the normal plane).
     """
-    m, _, n_terms = design.shape
-    codim = h.shape[2]
-    a = design * use[..., None]
-    at = np.swapaxes(a, 1, 2)
-    gram = at @ a
-    rhs = at @ (h * use[..., None])
-    count = use.sum(axis=1)
-    enough = count >= 2 * n_terms
-    ridge = 1e-9 * np.maximum(np.trace(gram, axis1=1, axis2=2), 1e-300)
-    gram = gram + ridge[:, None, None] * np.eye(n_terms)
-    coef = np.zeros((m, n_terms, codim))
-    if enough.any():
-        coef[enough] = np.linalg.solve(gram[enough], rhs[enough])
-    few = ~enough
-    if few.any():
-        coef[few, 0, :] = (h[few] * use[few][..., None]).sum(axis=1) / np.maximum(
-            count[few], 1
-        )[:, None]
+    coef = fit_graphs(design, h, use)
     resid = h - design @ coef
-    if codim == 1:
+    if h.shape[2] == 1:
         e = resid[..., 0]
     else:
-        _, rvecs = _pca(resid, use)
+        _, _, rvecs = weighted_pca(resid, use)
         e = (resid @ rvecs[:, -1, :, None])[..., 0]
     lo, hi = _masked_quantile(e, use, *WIDTH_QUANTILES)
     width = hi - lo
     return coef, np.where(np.isfinite(width), width, 0.0)
 
 
-def _fit_balls(
-    sampler: _BallSampler,
+def fit_balls(
+    sampler: BallSampler,
     centers: np.ndarray,
     radii: np.ndarray,
     r_k0: np.ndarray,
@@ -465,7 +417,7 @@ def _fit_balls(
 
 
 def _scan(
-    sampler: _BallSampler,
+    sampler: BallSampler,
     centers: np.ndarray,
     r_lo: np.ndarray,
     r_hi: float,
@@ -549,11 +501,11 @@ def local_frames(
     tangents : (m, dim_manifold, d) float
         Unit tangent directions, largest variance first.
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     n, d = pts.shape
     ctr = _check_centers(centers, d)
-    dm = _check_dim_manifold(d, dim_manifold)
-    tree = _tree_for(pts, tree)
+    dm = check_dim_manifold(d, dim_manifold)
+    tree = tree_for(pts, tree)
     if isinstance(radius_or_k, int | np.integer) and not isinstance(radius_or_k, bool):
         k = min(_check_positive_int(radius_or_k, "radius_or_k"), n)
         _, idx = tree.query(ctr, k=[*range(1, k + 1)])
@@ -561,14 +513,14 @@ def local_frames(
         radii = np.broadcast_to(np.asarray(radius_or_k, dtype=float), (len(ctr),)).copy()
         if not np.all(np.isfinite(radii) & (radii > 0)):
             raise InputError("radius_or_k: radii must be finite and positive")
-        sampler = _BallSampler(pts, tree, dim_manifold=dm, n_sample=SAMPLE_POINTS)
-        r_k0 = _k_nearest_distance(tree, ctr, DEFAULT_K0)
+        sampler = BallSampler(pts, tree, dim_manifold=dm, n_sample=SAMPLE_POINTS)
+        r_k0 = k_nearest_distance(tree, ctr, DEFAULT_K0)
         idx, _ = sampler.sample(ctr, radii, r_k0, DEFAULT_K0)
     valid = idx >= 0
     q = pts[np.maximum(idx, 0)] - ctr[:, None, :]
-    _, vecs = _pca(q, valid)
-    normals = _orient(vecs[:, 0, :])
-    tangents = _orient(vecs[:, d - dm:, :][:, ::-1, :])
+    _, _, vecs = weighted_pca(q, valid)
+    normals = canonical_sign(vecs[:, 0, :])
+    tangents = canonical_sign(vecs[:, d - dm:, :][:, ::-1, :])
     return normals, tangents
 
 
@@ -624,19 +576,19 @@ def estimate_thickness(
         noisy sheet and ≈ 0 for one clean sheet (callers then fall back to a sampling radius, see
         :func:`find_neighbourhoods`).
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     d = pts.shape[1]
     ctr = pts if centers is None else _check_centers(centers, d)
-    dm = _check_dim_manifold(d, dim_manifold)
+    dm = check_dim_manifold(d, dim_manifold)
     k0 = DEFAULT_K0 if k0 is None else _check_positive_int(k0, "k0")
     if not (np.isfinite(scale_factor) and scale_factor > 0):
         raise InputError(f"scale_factor: expected a positive number, got {scale_factor!r}")
-    tree = _tree_for(pts, tree)
-    sampler = _BallSampler(pts, tree, dim_manifold=dm, seed=seed)
+    tree = tree_for(pts, tree)
+    sampler = BallSampler(pts, tree, dim_manifold=dm, seed=seed)
     m = len(ctr)
     if m == 0:
         return np.empty(0)
-    r_k0 = _k_nearest_distance(tree, ctr, k0)
+    r_k0 = k_nearest_distance(tree, ctr, k0)
     r_hi = MAX_RADIUS_FRACTION * _bbox_diagonal(pts) if max_radius is None else float(max_radius)
     if not (np.isfinite(r_hi) and r_hi > 0):
         # All points coincide: no thickness at any scale.
@@ -650,10 +602,10 @@ def estimate_thickness(
         lo = np.minimum(r_k0, r_hi)
         hi = np.maximum(4 * scale_factor * prior, lo)
         r = np.clip(np.full(m, 1.5 * scale_factor * prior), lo, hi)
-        width = _fit_balls(sampler, ctr, r, r_k0, k0).width
+        width = fit_balls(sampler, ctr, r, r_k0, k0).width
         for _ in range(n_iter):
             r = np.clip(scale_factor * width, lo, hi)
-            width = _fit_balls(sampler, ctr, r, r_k0, k0).width
+            width = fit_balls(sampler, ctr, r, r_k0, k0).width
         return width
 
     r_lo = np.minimum(r_k0, r_hi)
@@ -665,7 +617,7 @@ def estimate_thickness(
     # Refine on the fixed point r = scale_factor * w(r) the scan has bracketed.
     for _ in range(n_iter):
         r = np.clip(scale_factor * thickness, r_lo, None)
-        thickness = _fit_balls(sampler, ctr, r, r_k0, k0).width
+        thickness = fit_balls(sampler, ctr, r, r_k0, k0).width
     return thickness
 
 
@@ -696,7 +648,7 @@ def global_thickness(
     -------
     thickness : float
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     n_centers = _check_positive_int(n_centers, "n_centers")
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(len(pts), size=min(n_centers, len(pts)), replace=False))
@@ -738,7 +690,8 @@ class Neighbourhoods:
     index : (m, kmax) int
         Indices into ``points``; row i holds its ``count[i]`` neighbours first, sorted by distance
         to the reference point and then by index, then ``-1`` padding. The layout pads up to one
-        size, which is what one compiled solver for many reference points needs (DESIGN.md).
+        size, which is what one compiled solver for many reference points needs
+        (docs/architecture.md, "The local NLP").
     count : (m,) int
         Number of real neighbours k_i.
     radius : (m,) float
@@ -835,11 +788,11 @@ def find_neighbourhoods(
     -------
     Neighbourhoods
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     n, d = pts.shape
     refs = _check_centers(references, d, name="references")
     m = len(refs)
-    tree = _tree_for(pts, tree)
+    tree = tree_for(pts, tree)
     min_k = 8 * (d + 1) if min_k is None else _check_positive_int(min_k, "min_k")
     if max_k is not None:
         max_k = _check_positive_int(max_k, "max_k")
@@ -848,7 +801,7 @@ def find_neighbourhoods(
     thick = _resolve_thickness(thickness, pts, refs, tree, dim_manifold)
     radius = neighbourhood_radius(thick, radius_factor)
     if m:
-        radius = np.maximum(radius, _k_nearest_distance(tree, refs, min(min_k, n)))
+        radius = np.maximum(radius, k_nearest_distance(tree, refs, min(min_k, n)))
 
     # Counts on slightly larger balls (a ball of radius 0 finds nothing in cKDTree); the exact
     # ball |P - X| <= r is cut from the query below.
@@ -1018,7 +971,7 @@ def neighbourhood_weights(
     """
     if weight not in WEIGHTS:
         raise InputError(f"weight: expected one of {sorted(WEIGHTS)}, got {weight!r}")
-    pts = _check_points(points)
+    pts = check_points(points)
     refs = _check_centers(references, pts.shape[1], name="references")
     nb = neighbourhoods
     if len(nb) != len(refs):

@@ -35,13 +35,13 @@ from scipy.spatial import cKDTree
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.neighbourhoods import (
     DEFAULT_SCALE_FACTOR,
-    _BallSampler,
-    _check_dim_manifold,
-    _check_points,
-    _fit_balls,
-    _k_nearest_distance,
-    _tree_for,
+    BallSampler,
+    check_dim_manifold,
+    check_points,
+    fit_balls,
     global_thickness,
+    k_nearest_distance,
+    tree_for,
 )
 
 __all__ = ["auto_references", "poisson_disk"]
@@ -74,7 +74,7 @@ def poisson_disk(points: Any, spacing: float, *, seed: int = 0) -> np.ndarray:
     index : (m,) int
         Indices into ``points``, in lexicographic order of the candidates' voxels.
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     spacing = float(spacing)
     if not (np.isfinite(spacing) and spacing > 0):
         raise InputError(f"spacing: expected a positive number, got {spacing!r}")
@@ -160,10 +160,10 @@ def auto_references(
     -------
     references : (m, d) float
     """
-    pts = _check_points(points)
+    pts = check_points(points)
     d = pts.shape[1]
-    dm = _check_dim_manifold(d, dim_manifold)
-    tree = _tree_for(pts, tree)
+    dm = check_dim_manifold(d, dim_manifold)
+    tree = tree_for(pts, tree)
     if isinstance(n_iter, bool) or not isinstance(n_iter, int | np.integer) or n_iter < 0:
         raise InputError(f"n_iter: expected a non-negative integer, got {n_iter!r}")
     if not (np.isfinite(radius_factor) and radius_factor > 0):
@@ -187,7 +187,7 @@ def auto_references(
     if spacing is None:
         rng = np.random.default_rng(seed)
         probe = pts[rng.choice(len(pts), size=min(len(pts), 256), replace=False)]
-        spacing = max(radius, float(np.median(_k_nearest_distance(tree, probe, k))))
+        spacing = max(radius, float(np.median(k_nearest_distance(tree, probe, k))))
         if dm == 1:
             # A curve needs few reference points anyway (their count grows as 1/spacing),
             # and labels between references follow the bending sheets better at half the
@@ -209,17 +209,17 @@ def auto_references(
     refs = pts[chosen].copy()
     if n_iter == 0 or len(pts) < 2:
         return refs
-    sampler = _BallSampler(pts, tree, dim_manifold=dm, n_sample=PULL_SAMPLE_POINTS, seed=seed)
+    sampler = BallSampler(pts, tree, dim_manifold=dm, n_sample=PULL_SAMPLE_POINTS, seed=seed)
     k0 = min(16, len(pts))
     # Enough points that the height of the fit is precise (about 0.03 d for PULL_POINTS), but no
     # more than PULL_RADIUS_CAP neighbourhood radii, where a quadratic still holds. The radii are
     # set once: the reference points move by about half a wall thickness.
-    r_nb = np.maximum(radius, _k_nearest_distance(tree, refs, k))
+    r_nb = np.maximum(radius, k_nearest_distance(tree, refs, k))
     cap = PULL_RADIUS_CAP if dm == 2 else PULL_RADIUS_CAP_CURVE
-    r = np.clip(_k_nearest_distance(tree, refs, PULL_POINTS), r_nb, cap * r_nb)
-    r_k0 = _k_nearest_distance(tree, refs, k0)
+    r = np.clip(k_nearest_distance(tree, refs, PULL_POINTS), r_nb, cap * r_nb)
+    r_k0 = k_nearest_distance(tree, refs, k0)
     for _ in range(n_iter):
-        fit = _fit_balls(sampler, refs, r, r_k0, k0)
+        fit = fit_balls(sampler, refs, r, r_k0, k0)
         step = np.einsum("mc,mcd->md", fit.offset, fit.normals)
         refs += step
         # Converged: the first step does nearly all (on a flat wall, exactly all) of the work.

@@ -27,40 +27,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 from scipy.spatial import cKDTree
 
+from mmcsa_sym.geometry import tangent_basis
+
 __all__ = ["label_points", "order_sheets", "orient_normals", "tangent_basis", "valid_references"]
 
 # |mean n·(X − c)| / rms‖X − c‖ above which a component counts as closed/curved (sign rule 1).
 # A sphere gives 1, a closed cylinder of length 4 R about 0.65, a plane 0.
 _DECISIVE_RATIO = 0.1
-
-
-def tangent_basis(normals: np.ndarray) -> np.ndarray:
-    """Orthonormal bases of the tangent spaces of unit normals.
-
-    Parameters
-    ----------
-    normals : (m, d) float
-        Unit normals, d = 2 or 3.
-
-    Returns
-    -------
-    basis : (m, d - 1, d) float
-        ``basis[i]`` holds d − 1 orthonormal rows perpendicular to ``normals[i]``; in 3-D the
-        frame (t1, t2, n) is right-handed.
-    """
-    normals = np.asarray(normals, dtype=float)
-    m, d = normals.shape
-    if d == 2:
-        return np.stack([-normals[:, 1], normals[:, 0]], axis=1)[:, None, :]
-    if d != 3:
-        raise ValueError(f"tangent_basis: normals must be 2-D or 3-D, got d={d}")
-    # Cross with the coordinate axis least aligned with n, so the result never degenerates.
-    helper = np.zeros_like(normals)
-    helper[np.arange(m), np.argmin(np.abs(normals), axis=1)] = 1.0
-    t1 = np.cross(normals, helper)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(normals, t1)
-    return np.stack([t1, t2], axis=1)
 
 
 def valid_references(normals: np.ndarray, targets: np.ndarray | None = None) -> np.ndarray:

@@ -27,6 +27,7 @@ import numpy as np
 import sympy
 
 from mmcsa_sym.errors import SpecError
+from mmcsa_sym.geometry import frame_vectors
 from mmcsa_sym.spec import ModelSpec, load_model
 
 __all__ = [
@@ -128,44 +129,6 @@ def sympy_to_casadi(expr: sympy.Expr, symbols: Mapping[sympy.Symbol, object]):
         # Never sympify here: text must have gone through the whitelist parser.
         raise TypeError(f"sympy_to_casadi: expected a SymPy expression, got {type(expr).__name__}")
     return conv(expr)
-
-
-# ---------------------------------------------------------------------------
-# Local frame
-# ---------------------------------------------------------------------------
-
-
-def frame_vectors(n, module=np):
-    """Tangent vectors of the local frame at unit normal ``n``.
-
-    2-D: t(n) = (-n2, n1). 3-D: the paper's u(n), v(n) (Sect. 3.3), singular
-    at n3 = -1 only; callers rotate the data so that n stays near e3.
-
-    Parameters
-    ----------
-    n : (d,) array or CasADi column
-    module : numpy or casadi
-        Supplies ``vertcat``/``array`` so the same formula serves both.
-
-    Returns
-    -------
-    list of (d,) vectors
-    """
-    if module is np:
-        n = np.asarray(n, dtype=float)
-        d = n.shape[0]
-        cat = np.array
-    else:
-        d = n.shape[0]
-        cat = lambda items: ca.vertcat(*items)  # noqa: E731
-    if d == 2:
-        return [cat([-n[1], n[0]])]
-    if d != 3:
-        raise ValueError(f"frame_vectors: expected d = 2 or 3, got {d}")
-    den = 1 + n[2]
-    u = cat([n[0] * n[0] / den - 1, n[0] * n[1] / den, n[0]])
-    v = cat([n[0] * n[1] / den, n[1] * n[1] / den - 1, n[1]])
-    return [u, v]
 
 
 # ---------------------------------------------------------------------------
