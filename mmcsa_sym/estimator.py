@@ -377,15 +377,15 @@ class MMCSA:
         # tolerances inside the stages are relative and the result is
         # equivariant under translation and uniform scaling.
         center = pts.mean(axis=0)
-        scale = float(np.sqrt(np.mean(np.sum((pts - center) ** 2, axis=1))))
-        if not scale > 0:
+        rms_radius = float(np.sqrt(np.mean(np.sum((pts - center) ** 2, axis=1))))
+        if not rms_radius > 0:
             raise InputError("points: all points coincide")
         # Canonical point order: every stage then sees the same array whatever
         # order the points came in, so sampling inside the stages (thickness
         # probes, ball subsamples) cannot depend on it. By distance from the
         # centre (coordinates only for exact ties): a rotation, translation or
         # scaling keeps that order, so the samples, and the result, follow it.
-        rel = (pts - center) / scale
+        rel = (pts - center) / rms_radius
         order = np.lexsort((*rel.T[::-1], np.linalg.norm(rel, axis=1)))
         pn = rel[order]
         dim_manifold = lead.local_dim - 1
@@ -397,9 +397,9 @@ class MMCSA:
             # Once, for both the reference points and the neighbourhoods.
             thickness = global_thickness(pn, tree=tree, dim_manifold=dim_manifold)
         elif thickness != "local":
-            thickness = float(thickness) / scale
+            thickness = float(thickness) / rms_radius
         if references is None:
-            spacing = None if self.spacing is None else self.spacing / scale
+            spacing = None if self.spacing is None else self.spacing / rms_radius
             refs = auto_references(
                 pn,
                 spacing=spacing,
@@ -413,7 +413,7 @@ class MMCSA:
                 raise InputError(
                     f"references: expected {dim}-D points like the cloud, got {refs.shape[1]}-D"
                 )
-            refs = (refs - center) / scale
+            refs = (refs - center) / rms_radius
         timings["references"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -505,8 +505,8 @@ class MMCSA:
         self.selection_ = selection
         self.models_ = None if selection is None else selection.names
         self.n_sheets_ = n_sheets
-        self.references_ = refs * scale + center
-        self.targets_ = targets * scale + center
+        self.references_ = refs * rms_radius + center
+        self.targets_ = targets * rms_radius + center
         self.normals_ = normals
         self.success_ = sol.success
         self.status_ = sol.status
@@ -516,8 +516,8 @@ class MMCSA:
         self.step_ = sol.step
         self.labels_ = np.empty_like(labels)
         self.labels_[order] = labels
-        self.thickness_ = nb.thickness * scale
-        self.radius_ = nb.radius * scale
+        self.thickness_ = nb.thickness * rms_radius
+        self.radius_ = nb.radius * rms_radius
         self.n_neighbours_ = nb.count
 
         t0 = time.perf_counter()

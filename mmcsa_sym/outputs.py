@@ -1,4 +1,4 @@
-"""The files of a fit (DESIGN.md, "Command line"), written as one transaction."""
+"""The files of ``mmcsa-sym fit`` (see README.md), written as one transaction."""
 
 from __future__ import annotations
 

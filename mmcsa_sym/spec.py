@@ -4,7 +4,8 @@ A spec names the kind of the model (plane or space ``"curve"``, or ``"surface"``
 and an ordered list of components, one per curve or surface of the local model
 (s = number of components). Each component is an explicit graph in the local
 frame, ``h = g(t)`` for curves and ``h = g(u, v)`` for surfaces, given either by a
-built-in family or by a custom expression. See DESIGN.md, "The model spec".
+built-in family or by a custom expression. See README.md, "The model spec", and
+docs/architecture.md, "How to add ...".
 
 >>> spec = load_model("two-planes")
 >>> spec.s, spec.kind, [c.family for c in spec.components]

@@ -40,3 +40,14 @@ def test_no_shim_of_the_bench_in_the_core_namespace(name):
     with pytest.raises(ModuleNotFoundError):
         importlib.import_module(f"mmcsa_sym.{name}")
     importlib.import_module(f"mmcsa_sym.bench.{name}")
+
+
+def test_no_module_cites_a_file_outside_the_repository():
+    # The design brief lives outside the repository; the package points to docs/ instead.
+    for path in PACKAGE.rglob("*.py"):
+        text = path.read_text()
+        for word in ("DESIGN.md", "../shared", "/shared/"):
+            assert word not in text, f"{path.relative_to(PACKAGE)} cites {word}"
+    root = PACKAGE.parent
+    assert (root / "docs" / "architecture.md").is_file()
+    assert "docs/architecture.md" in (root / "README.md").read_text()
