@@ -8,7 +8,14 @@
 
 from __future__ import annotations
 
-from mmcsa_sym.errors import DataError, InputError, MMCSAError, SpecError
+from mmcsa_sym.errors import (
+    DataError,
+    FitError,
+    InputError,
+    MMCSAError,
+    NotFittedError,
+    SpecError,
+)
 from mmcsa_sym.estimator import MMCSA
 from mmcsa_sym.io import read_points
 from mmcsa_sym.spec import ModelSpec, builtin_model_names, load_model
@@ -18,9 +25,11 @@ __version__ = "0.1.0"
 __all__ = [
     "MMCSA",
     "DataError",
+    "FitError",
     "InputError",
     "MMCSAError",
     "ModelSpec",
+    "NotFittedError",
     "SpecError",
     "builtin_model_names",
     "load_model",
