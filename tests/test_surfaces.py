@@ -241,7 +241,7 @@ def test_closed_plane_curve_gives_closed_polylines(tmp_path):
 def test_space_curves_are_polylines_of_their_bsplines(tmp_path):
     import plyfile
 
-    from mmcsa_sym.datasets import double_helix
+    from mmcsa_sym.bench.datasets import double_helix
     from mmcsa_sym.outputs import write_fit
 
     data = double_helix(n=3000, seed=16)
