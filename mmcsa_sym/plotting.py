@@ -60,11 +60,11 @@ def _section_frame(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     refs, nrm = est.references_[ok], est.normals_[ok]
     i = int(np.argmin(np.linalg.norm(refs - np.median(refs, axis=0), axis=1)))
     n = nrm[i]
-    # The tangent of largest extent of the cloud, so the section is as long as possible.
+    # The tangent of least extent of the cloud: across a tube or a bend rather than along it.
     rel = refs - refs[i]
     rel_t = rel - np.outer(rel @ n, n)
     _, _, vt = np.linalg.svd(rel_t, full_matrices=False)
-    t = vt[0] - (vt[0] @ n) * n
+    t = vt[1] - (vt[1] @ n) * n
     return refs[i], t / np.linalg.norm(t), n
 
 
@@ -155,7 +155,7 @@ def _thickness_norm(est: Any) -> tuple[Any, Any]:
 
 
 def plot_thickness(est: Any, path: str | Path, *, units: str | None = "input units",
-                   max_faces: int = 30000) -> None:
+                   max_faces: int = 150000) -> None:
     """The wall thickness over the middle surface (or along the middle curve), with a colour bar.
 
     Reference points thinner than ``est.min_thickness`` are circled.
@@ -204,7 +204,7 @@ def plot_fit(
     path: str | Path,
     *,
     max_points: int = 20000,
-    max_faces: int = 20000,
+    max_faces: int = 150000,
     title: str | None = None,
     units: str | None = "input units",
 ) -> None:
