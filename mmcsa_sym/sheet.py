@@ -240,8 +240,8 @@ def build_sheets(
             local = V + np.nan_to_num(off)[:, None] * np.nan_to_num(b["normal"])
             ok &= np.isfinite(b["normal"]).all(axis=1)
             if points is not None and labels is not None:
-                ok[ok] = _near_own_points(local[ok], points[labels == j], spacing,
-                                          float(np.nanmedian(jets.sigma[:, j])))
+                ok[ok] = _near_own_points(local[ok], b["normal"][ok], points[labels == j],
+                                          spacing, float(np.nanmedian(jets.sigma[:, j])))
             verts = local * scale + center
             if j + 1 < s and thickness is not None:
                 thick, tstd = v_thick[:, j] * scale, v_tstd[:, j] * scale
@@ -260,8 +260,15 @@ def build_sheets(
     return sheets
 
 
-def _near_own_points(vertices: np.ndarray, own: np.ndarray, spacing: float,
-                     sigma: float) -> np.ndarray:
+def _near_own_points(vertices: np.ndarray, normals: np.ndarray, own: np.ndarray,
+                     spacing: float, sigma: float, k: int = 16) -> np.ndarray:
+    """Vertices within reach of the sheet's own points and not beyond the edge of their scan.
+
+    Beyond the edge of a scan the points near a vertex all lie to one side of it: the centroid
+    of its neighbours within ``reach`` shifts, along the sheet, by more than half the reach
+    (for a vertex on the edge of a half disk it is 4/(3π) ≈ 0.42 of it; inside, about the
+    reach over the square root of the neighbour count).
+    """
     from scipy.spatial import cKDTree
 
     if len(own) < 2:
@@ -270,8 +277,19 @@ def _near_own_points(vertices: np.ndarray, own: np.ndarray, spacing: float,
     sample = own[:: max(1, len(own) // 20000)]
     gap = float(np.median(tree.query(sample, k=2)[0][:, 1]))
     reach = spacing + 2.0 * gap + 2.0 * (sigma if np.isfinite(sigma) else 0.0)
-    dist, _ = tree.query(vertices, distance_upper_bound=reach)
-    return np.isfinite(dist)
+    kk = min(k, len(own))
+    dist, idx = tree.query(vertices, k=kk, distance_upper_bound=reach)
+    if kk == 1:
+        dist, idx = dist[:, None], idx[:, None]
+    found = np.isfinite(dist)
+    near = found.any(axis=1)
+    safe = np.where(found, idx, 0)
+    cnt = np.maximum(found.sum(axis=1), 1)
+    centroid = (own[safe] * found[..., None]).sum(axis=1) / cnt[:, None]
+    shift = centroid - vertices
+    shift -= np.einsum("vd,vd->v", shift, normals)[:, None] * normals
+    inside = np.linalg.norm(shift, axis=1) <= 0.5 * reach
+    return near & inside
 
 
 def curve_mesh(curve: Any, spacing: float, references: np.ndarray, thickness: np.ndarray,
