@@ -19,8 +19,10 @@ from mmcsa_sym.io import write_csv
 
 CASES = {
     # automatic references: their choice is part of what must not change
-    "surface": ("two-planes", ".npy", ["sheet-0.ply", "sheet-1.ply"]),
-    "curve": ("two-lines", ".csv", ["sheet-0.csv", "sheet-1.csv"]),
+    "surface": ("two-planes", ".npy", ["sheet-0.ply", "sheet-1.ply", "points-0.ply",
+                                       "points-1.ply"]),
+    "curve": ("two-lines", ".csv", ["sheet-0.csv", "sheet-1.csv", "points-0.csv",
+                                    "points-1.csv"]),
 }
 
 

@@ -99,7 +99,10 @@ def test_pickle_round_trip_keeps_the_fit(data, fitted):
         np.testing.assert_array_equal(getattr(back, name), getattr(fitted, name))
     assert back.fallback_steps_ == fitted.fallback_steps_
     for a, b in zip(back.sheets_, fitted.sheets_, strict=True):
-        np.testing.assert_array_equal(a.sample(5, 5), b.sample(5, 5))
+        np.testing.assert_array_equal(a.sample(), b.sample())
+        np.testing.assert_array_equal(a.mesh.faces, b.mesh.faces)
+        q = a.mesh.vertices[:50]
+        np.testing.assert_array_equal(a.distance(q), b.distance(q))
     assert back.summary()["counts"] == fitted.summary()["counts"]
 
 

@@ -54,12 +54,18 @@ def test_orient_sphere_inward_input_still_outward(rng):
     assert np.all(np.einsum("ij,ij->i", orient_normals(u, -u), u) > 0)
 
 
-def test_orient_plane_gets_plus_z(rng):
+def test_orient_flat_wall_follows_the_points_skew(rng):
+    # A flat wall: the normals point to the side of positive third moment of the points
+    # along the least-variance axis, whatever the coordinates (here the skew is downwards).
     m = 1000
-    refs = np.c_[rng.uniform(0, 10, (m, 2)), 5.0 + rng.normal(0, 0.01, m)]
+    refs = np.c_[rng.uniform(0, 10, (m, 2)), 5.0 - rng.exponential(0.01, m)]
     normals = _unit(np.array([0.0, 0.0, 1.0]) + rng.normal(0, 0.05, (m, 3)))
     out = orient_normals(refs, normals * _random_signs(rng, m))
-    assert np.all(out[:, 2] > 0)
+    assert np.all(out[:, 2] < 0)
+    # A rotation of the wall rotates the choice with it.
+    rot = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    turned = orient_normals(refs @ rot.T, (normals * _random_signs(rng, m)) @ rot.T)
+    np.testing.assert_allclose(turned, out @ rot.T, atol=1e-12)
 
 
 def test_orient_tilted_plane_positive_along_dominant_axis(rng):
