@@ -46,9 +46,7 @@ def run(seed: int, n: int = 60000) -> dict:
     fit_s = time.perf_counter() - t0
     refs = est.references_
     r = float(np.median(est.radius_))
-    u = refs / np.linalg.norm(refs, axis=1, keepdims=True)
-    polar = np.degrees(np.arccos(np.clip(-u[:, 2], -1, 1)))
-    below = polar < wall.params["rim_deg"] - np.degrees(r / wall.params["radius"])
+    below = wall.below_rim(refs, r)
     true = wall.true_thickness(refs[below])
     ours = _scores(est.thickness_[below, 0], true, est.thickness_std_[below, 0])
     s0, s1 = wall.points[est.labels_ == 0], wall.points[est.labels_ == 1]

@@ -312,6 +312,21 @@ def _jet_gradient(t: np.ndarray, coef: np.ndarray, degree: int) -> np.ndarray:
     return lin + np.stack([cuu * u + cuv * v, cuv * u + cvv * v], axis=-1)
 
 
+def _ball_coordinates(points: np.ndarray, labels: np.ndarray, references: np.ndarray,
+                      normals: np.ndarray, index: np.ndarray, rows: np.ndarray):
+    """Labels, heights along n_i, tangent coordinates in units of the ball and that unit, for the
+    balls of ``rows``: (r, k), (r, k), (r, k, q), (r,)."""
+    idx = index[rows]
+    lab = np.append(np.asarray(labels), -1)[idx]  # index −1 (padding) reads the appended −1
+    rel = points[np.maximum(idx, 0)] - references[rows, None, :]
+    h = np.einsum("rkd,rd->rk", rel, normals[rows])
+    t = np.einsum("rqd,rkd->rkq", tangent_basis(normals[rows]), rel)
+    # Tangent coordinates in units of the ball, so the normal equations are well scaled.
+    L = np.sqrt(np.max(np.einsum("rkq,rkq->rk", t, t) * (idx >= 0), axis=1))
+    L = np.where(L > 0, L, 1.0)
+    return lab, h, t / L[:, None, None], L
+
+
 def fit_jets(
     points: np.ndarray,
     labels: np.ndarray,
@@ -370,20 +385,12 @@ def fit_jets(
     basis = np.full((m, q, d), np.nan)
     if ok.any():
         basis[ok] = tangent_basis(normals[ok])
-    safe_labels = np.append(np.asarray(labels), -1)  # index −1 (padding) reads the appended −1
     for start in range(0, m, chunk):
         rows = np.arange(start, min(start + chunk, m))
         rows = rows[ok[rows]]
         if rows.size == 0:
             continue
-        idx = index[rows]
-        lab = safe_labels[idx]
-        rel = points[np.maximum(idx, 0)] - references[rows, None, :]
-        h = np.einsum("rkd,rd->rk", rel, normals[rows])
-        t = np.einsum("rqd,rkd->rkq", basis[rows], rel)
-        # Tangent coordinates in units of the ball, so the normal equations are well scaled.
-        L = np.sqrt(np.max(np.einsum("rkq,rkq->rk", t, t) * (idx >= 0), axis=1))
-        L = np.where(L > 0, L, 1.0)
+        lab, h, t, L = _ball_coordinates(points, labels, references, normals, index, rows)
         for j in range(s):
             wj = np.where(lab == j, weights[rows], 0.0)
             nj = np.count_nonzero(wj > 0, axis=1)
@@ -396,7 +403,7 @@ def fit_jets(
                 if not pick.any():
                     continue
                 r_ = rows[pick]
-                A = jet_features(t[pick] / L[pick, None, None], deg)
+                A = jet_features(t[pick], deg)
                 beta, cv, sg = wls_intercepts(A, h[pick], wj[pick])
                 # Back to world tangent units: column c of degree e scales by L^-e.
                 e = np.array([0] + [1] * q + [2] * (pd - 1 - q))[:pd]
@@ -462,24 +469,15 @@ def fit_wall_thickness(
     if s < 2:
         return thick, std
     ok = np.isfinite(normals).all(axis=1)
-    safe_labels = np.append(np.asarray(labels), -1)
     for start in range(0, m, chunk):
         rows = np.arange(start, min(start + chunk, m))
         rows = rows[ok[rows]]
         if rows.size == 0:
             continue
-        idx = index[rows]
-        lab = safe_labels[idx]
-        rel = points[np.maximum(idx, 0)] - references[rows, None, :]
-        basis = tangent_basis(normals[rows])
-        h = np.einsum("rkd,rd->rk", rel, normals[rows])
-        t = np.einsum("rqd,rkd->rkq", basis, rel)
-        L = np.sqrt(np.max(np.einsum("rkq,rkq->rk", t, t) * (idx >= 0), axis=1))
-        L = np.where(L > 0, L, 1.0)
-        t = t / L[:, None, None]
+        lab, h, t, _ = _ball_coordinates(points, labels, references, normals, index, rows)
         feats = jet_features(t, 2)  # 1, t..., quadratic...
         w = np.where(lab >= 0, weights[rows], 0.0)
-        A = np.zeros((*idx.shape, p))
+        A = np.zeros((*lab.shape, p))
         for j in range(s):
             on = (lab == j)[..., None]
             A[..., j * per:(j + 1) * per] = np.where(on, feats[..., :per], 0.0)

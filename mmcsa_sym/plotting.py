@@ -139,6 +139,18 @@ def _draw_thickness_3d(fig: Any, ax: Any, est: Any, max_faces: int, units: str |
     ax.tick_params(labelsize=7)
 
 
+def _draw_thickness_2d(ax: Any, est: Any, norm: Any, cmap: Any) -> None:
+    """The middle curve as segments coloured by the thickness."""
+    from matplotlib.collections import LineCollection
+
+    V, F, t = _middle_and_thickness(est)
+    if len(F):
+        seg_t = np.nanmean(t[F], axis=1)
+        keep = np.isfinite(seg_t)
+        ax.add_collection(LineCollection(V[F[keep]], colors=cmap(norm(seg_t[keep])), lw=3))
+        ax.autoscale()
+
+
 def _thickness_norm(est: Any) -> tuple[Any, Any]:
     import matplotlib as mpl
 
@@ -169,14 +181,7 @@ def plot_thickness(est: Any, path: str | Path, *, units: str | None = "input uni
         _draw_thickness_3d(fig, ax, est, max_faces, units, norm, cmap)
     else:
         fig, ax = plt.subplots(figsize=(8, 5))
-        V, F, t = _middle_and_thickness(est)
-        if len(F):
-            from matplotlib.collections import LineCollection
-
-            seg_t = np.nanmean(t[F], axis=1)
-            keep = np.isfinite(seg_t)
-            ax.add_collection(LineCollection(V[F[keep]], colors=cmap(norm(seg_t[keep])), lw=3))
-            ax.autoscale()
+        _draw_thickness_2d(ax, est, norm, cmap)
         thin = est.thin_references()
         if thin.size:
             r = est.references_[thin]
@@ -289,14 +294,7 @@ def plot_fit(
         ax.set_ylabel(_units("y", units))
         ax.legend(loc="best", fontsize=8)
         ax.set_title("labelled points, sheets (lines) and targets (x)", fontsize=9)
-        V, F, tv = _middle_and_thickness(est)
-        if len(F):
-            from matplotlib.collections import LineCollection
-
-            seg_t = np.nanmean(tv[F], axis=1)
-            keep = np.isfinite(seg_t)
-            ax_t.add_collection(LineCollection(V[F[keep]], colors=cmap(norm(seg_t[keep])), lw=3))
-            ax_t.autoscale()
+        _draw_thickness_2d(ax_t, est, norm, cmap)
         ax_t.set_aspect("equal", adjustable="datalim")
         ax_t.set_xlabel(_units("x", units))
         ax_t.set_ylabel(_units("y", units))

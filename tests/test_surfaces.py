@@ -264,9 +264,7 @@ def test_thickness_map_beats_m3c2_on_the_bowl():
     est = _fit(wall)
     refs = est.references_
     r = float(np.median(est.radius_))
-    u = refs / np.linalg.norm(refs, axis=1, keepdims=True)
-    polar = np.degrees(np.arccos(np.clip(-u[:, 2], -1, 1)))
-    below = polar < wall.params["rim_deg"] - np.degrees(r / wall.params["radius"])
+    below = wall.below_rim(refs, r)
     true = wall.true_thickness(refs[below])
     ours = (est.thickness_[below, 0] - true) / true
     m3c2 = m3c2_thickness(wall.points[est.labels_ == 0], wall.points[est.labels_ == 1],

@@ -68,6 +68,13 @@ class Wall:
         the data is still on its side)."""
         return self._side(np.asarray(points, dtype=float)).astype(int)
 
+    def below_rim(self, points: Array, margin: float) -> Array:
+        """Bowl only: (q,) bool, the points more than ``margin`` (a length along the inner
+        sphere) below the rim."""
+        u = points / np.linalg.norm(points, axis=1, keepdims=True)
+        polar = np.degrees(np.arccos(np.clip(-u[:, 2], -1, 1)))
+        return polar < self.params["rim_deg"] - np.degrees(margin / self.params["radius"])
+
     def sample_side(self, sheet: int, n: int, seed: int = 0) -> Array:
         """(n, 3) noise-free points spread evenly (by area) over the sampled part of a side."""
         return self._sample(int(sheet), int(n), np.random.default_rng(seed))
