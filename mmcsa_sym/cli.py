@@ -7,6 +7,7 @@ the file, line or key, no traceback), 1 on an internal error.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 from collections.abc import Sequence
@@ -247,11 +248,13 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from mmcsa_sym.outputs import write_fit
     from mmcsa_sym.spec import load_model
 
+    # Cheap checks first, the points last: arguments (parsed), spec, output folder, cache.
     spec = None if args.model == "auto" else load_model(args.model)
+    _check_out(args.out, args.overwrite)
+    _check_cache()
     pf = load_points(args.input, drop_invalid=args.drop_invalid)
     refs = read_points(args.references) if args.references else None
     _check_dims(spec, pf.points, args.input, refs, args.references)
-    _check_out(args.out, args.overwrite)
     est = _estimator(args, spec or args.model).fit(pf.points, references=refs)
     extra = {
         "input": {
@@ -300,6 +303,15 @@ def _check_out(out: str, overwrite: bool) -> None:
         raise InputError(f"{out}: exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise InputError(f"{out}: exists and is not empty; pass --overwrite")
+
+
+def _check_cache() -> None:
+    # A kernel cache that others can write to is refused (exit 2) before any work.
+    from mmcsa_sym.compiled import check_cache, compile_enabled
+
+    if compile_enabled():
+        with contextlib.suppress(OSError):  # cannot be created: interpreted, warned later
+            check_cache()
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:

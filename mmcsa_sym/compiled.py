@@ -25,9 +25,12 @@ compiles in about a second.
 
 The cache key is the SHA-256 of the serialized kernels, the driver source,
 the casadi version, the compiler and its flags. The cache folder is
-``platformdirs.user_cache_dir("mmcsa_sym")``, or ``$MMCSA_SYM_CACHE``. A
-library is compiled in a temporary folder and renamed into place; a lock
-file makes concurrent processes compile it once. Set
+``platformdirs.user_cache_dir("mmcsa_sym")``, or ``$MMCSA_SYM_CACHE``; a
+folder that other users can write to is refused. Every entry is verified
+against its manifest (hash of the library, casadi version, compiler, key)
+before it is loaded, and rebuilt when damaged or when it does not load (see
+:mod:`mmcsa_sym.kernel_cache`); a lock file makes concurrent processes
+compile it once. Set
 ``MMCSA_SYM_NO_COMPILE=1`` to never compile. Without a working C compiler
 everything falls back to interpreted CasADi evaluation, with one warning per
 process.
@@ -35,15 +38,12 @@ process.
 
 from __future__ import annotations
 
-import contextlib
 import ctypes
 import hashlib
 import os
 import shlex
 import shutil
 import subprocess
-import sys
-import tempfile
 import threading
 import time
 import warnings
@@ -55,6 +55,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mmcsa_sym import kernel_cache
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import (
     LENGTH,
@@ -68,9 +69,11 @@ __all__ = [
     "CACHE_ENV",
     "COMPILE_FLAGS",
     "NO_COMPILE_ENV",
+    "CacheWarning",
     "CompilerWarning",
     "Kernels",
     "cache_dir",
+    "check_cache",
     "compile_enabled",
     "compiled_nlpsol",
     "find_compiler",
@@ -86,7 +89,7 @@ NO_COMPILE_ENV = "MMCSA_SYM_NO_COMPILE"
 COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")
 #: Bumped whenever the generated code changes meaning (part of the cache key).
 _FORMAT = "mmcsa-kernels-1"
-_SUFFIX = ".dll" if sys.platform == "win32" else ".so"
+_SUFFIX = kernel_cache.SUFFIX
 
 #: Number of compiler invocations in this process (tests count them).
 compilations = 0
@@ -94,6 +97,10 @@ compilations = 0
 
 class CompilerWarning(UserWarning):
     """No usable C compiler: evaluation stays interpreted (slower, same results)."""
+
+
+class CacheWarning(UserWarning):
+    """A damaged entry of the kernel cache was found (and is rebuilt)."""
 
 
 _WARNED = False
@@ -592,22 +599,6 @@ def _run_compiler(cmd: list[str], cwd: Path) -> None:
         raise RuntimeError(f"{cmd[0]} exited with status {proc.returncode}: " + " | ".join(tail))
 
 
-@contextlib.contextmanager
-def _file_lock(path: Path) -> Iterator[None]:
-    """Exclusive lock between processes (POSIX); elsewhere the final rename alone is atomic."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - Windows
-        yield
-        return
-    with open(path, "a+b") as fh:
-        fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-
-
 def _library_key(defs: _KernelDefs, driver: str, compiler: list[str]) -> str:
     h = hashlib.sha256()
     for part in (
@@ -623,26 +614,41 @@ def _library_key(defs: _KernelDefs, driver: str, compiler: list[str]) -> str:
     return h.hexdigest()
 
 
-def _build(defs: _KernelDefs, driver: str, compiler: list[str], target: Path) -> None:
-    """Generate and compile the library into ``target`` atomically."""
-    folder = target.parent
-    build = Path(tempfile.mkdtemp(prefix=".build-", dir=folder))
+def _build(defs: _KernelDefs, driver: str, compiler: list[str], build: Path, out: Path) -> None:
+    """Generate and compile the library into ``out`` inside the temporary folder ``build``."""
+    gen = ca.CodeGenerator("kernels.c", {"with_header": False})
+    for fn in defs.functions():
+        gen.add(fn)
+    # CasADi differentiates the value kernel through the NLP oracle when it
+    # builds IPOPT's auxiliary functions; its Jacobian makes that possible.
+    gen.add(defs.objectives["product"].value.jacobian())
+    gen.generate(str(build) + os.sep)
+    (build / "driver.c").write_text(driver)
+    _run_compiler(
+        [*compiler, *COMPILE_FLAGS, "kernels.c", "driver.c", "-o", out.name, "-lm"], build
+    )
+
+
+def _loads(library: Path, symbol: str) -> bool:
+    """Whether a verified library loads and has the driver's entry points."""
     try:
-        gen = ca.CodeGenerator("kernels.c", {"with_header": False})
-        for fn in defs.functions():
-            gen.add(fn)
-        # CasADi differentiates the value kernel through the NLP oracle when it
-        # builds IPOPT's auxiliary functions; its Jacobian makes that possible.
-        gen.add(defs.objectives["product"].value.jacobian())
-        gen.generate(str(build) + os.sep)
-        (build / "driver.c").write_text(driver)
-        tmp = build / ("lib" + _SUFFIX)
-        _run_compiler(
-            [*compiler, *COMPILE_FLAGS, "kernels.c", "driver.c", "-o", tmp.name, "-lm"], build
-        )
-        os.replace(tmp, target)
-    finally:
-        shutil.rmtree(build, ignore_errors=True)
+        return hasattr(ctypes.CDLL(str(library)), symbol)
+    except OSError:
+        return False
+
+
+def check_cache() -> Path:
+    """The cache folder, created private (mode 700) if missing; refused if others can write it.
+
+    Raises
+    ------
+    mmcsa_sym.kernel_cache.CacheFolderError
+        One line naming ``MMCSA_SYM_CACHE`` (an :class:`~mmcsa_sym.errors.InputError`).
+    """
+    folder = cache_dir()
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    kernel_cache.check_folder(folder, CACHE_ENV)
+    return folder
 
 
 def kernel_library(
@@ -669,22 +675,52 @@ def kernel_library(
     driver = _driver_source(defs, model)
     key = _library_key(defs, driver, compiler)
     folder = cache_dir()
-    target = folder / f"{_safe(model.spec.name)}-{key[:24]}{_SUFFIX}"
-    if target.is_file():
-        return target, False
+    stem = f"{_safe(model.spec.name)}-{key[:24]}"
+    meta = {
+        "key": key,
+        "casadi": ca.__version__,
+        "compiler": _compiler_id(compiler),
+        "flags": " ".join(COMPILE_FLAGS),
+    }
+    symbol = defs.residuals.name() + "_eval"
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        with _file_lock(folder / f".{target.stem}.lock"):
-            if target.is_file():  # another process compiled it while we waited
-                return target, False
-            _build(defs, driver, compiler, target)
-    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        check_cache()
+    except OSError as exc:  # cannot be created: interpreted, as without a compiler
         _warn_once(
-            f"mmcsa_sym: compiling the kernels of model '{model.spec.name}' in {folder} "
-            f"failed ({exc}); using interpreted CasADi evaluation (slower, same results)"
+            f"mmcsa_sym: kernel cache {folder} unusable ({exc}); "
+            "using interpreted CasADi evaluation (slower, same results)"
         )
         return None, False
-    return target, True
+    # Only a verified library reaches dlopen: a damaged one is rebuilt.
+    found, problem = kernel_cache.inspect_entry(folder, stem, meta)
+    if found is not None:
+        if _loads(found, symbol):
+            return found, False
+        problem = "does not load"
+    try:
+        target, built = kernel_cache.build_entry(
+            folder,
+            stem,
+            meta,
+            lambda work, out: _build(defs, driver, compiler, work, out),
+            usable=lambda path: _loads(path, symbol),
+        )
+        if not _loads(target, symbol):
+            raise OSError(f"{target.name} was rebuilt but does not load")
+    except (OSError, RuntimeError, subprocess.SubprocessError) as exc:
+        damaged = f"cached library {problem}, " if problem else ""
+        _warn_once(
+            f"mmcsa_sym: compiling the kernels of model '{model.spec.name}' in {folder} "
+            f"failed ({damaged}{exc}); using interpreted CasADi evaluation (slower, same results)"
+        )
+        return None, False
+    if problem is not None and built:
+        warnings.warn(
+            f"mmcsa_sym: cached kernels {folder / (stem + _SUFFIX)}: {problem}; rebuilt",
+            CacheWarning,
+            stacklevel=2,
+        )
+    return target, built
 
 
 def _safe(name: str) -> str:
