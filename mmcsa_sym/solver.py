@@ -40,6 +40,7 @@ STATUS_MESSAGES: dict[int, str] = {
     7: "degenerate neighbourhood",
     8: "the normal turned away from the surface normal",
     9: "the local solve raised an error",
+    10: "too few points on a sheet for its free parameters",
 }
 SUCCESS_STATUSES = frozenset({0, 1})
 
@@ -52,6 +53,10 @@ _IPOPT_STATUS = {
 #: A solved normal more than this angle (degrees) away from a given normal
 #: hint has fitted something other than the wall (e.g. the border of the cloud).
 MAX_NORMAL_TURN = 60.0
+
+#: Residuals (normalised by L) closer than this to a point's smallest residual are ties:
+#: the point counts for each of those sheets in the per-sheet check of status 10.
+TIE_TOLERANCE = 1e-9
 
 #: A surface neighbourhood whose weighted spread across its main direction is below this
 #: fraction of the spread along it lies on a line: every plane through the line fits it, so the
@@ -322,6 +327,12 @@ class LocalSolver:
                 model, q, w, scheme=init or self.init, side=side, length=length, normal=normal_hint
             )
         res = self.solve_normalised(q, w, length, guess, origin=origin, basis=basis)
+        if res.success:
+            short = self._thin_sheets(q @ guess.rotation.T, w, length, res.x)
+            if short:
+                res = replace(
+                    res, success=False, status=10, message=f"{STATUS_MESSAGES[10]}: {short}"
+                )
         if res.success and normal_hint is not None:
             cos = abs(res.normal @ normal_hint) / np.linalg.norm(normal_hint)
             if cos < np.cos(np.radians(MAX_NORMAL_TURN)):
@@ -363,6 +374,45 @@ class LocalSolver:
         )
 
     # -- refinement ------------------------------------------------------------
+
+    def sheet_parameters(self) -> np.ndarray:
+        """(s,) int: free parameters of each sheet.
+
+        The anchored sheet owns the normal (d - 1 degrees of freedom) and the
+        offset xi besides its own parameters; every other sheet only its own.
+        """
+        own = np.array([len(ps) for ps in self.model.params], dtype=np.int64)
+        own[0] += self.model.dim
+        return own
+
+    def _thin_sheets(self, q: np.ndarray, w: np.ndarray, length: float, x: np.ndarray) -> str:
+        """Why a solution is underdetermined ("" if it is not).
+
+        Each weighted neighbour belongs to its nearest sheet (smallest
+        residual); a sheet with fewer points than free parameters fits them
+        whatever they are, so it says nothing about a wall (20 points of two
+        planes split 2/18 "succeeded" before this check).
+        """
+        if self.model.s < 2:
+            return ""
+        k = len(q)
+        size = padded_size(k)
+        qp = np.zeros((size, q.shape[1]))
+        qp[:k] = q
+        wp = np.zeros(size)
+        wp[:k] = w
+        p = np.concatenate([qp.ravel(order="F"), wp, [length]])
+        r = np.abs(np.asarray(self.residual_function(size)(x, p))[:k][w > 0])
+        # A point as near to two sheets (coincident sheets: a single wall) counts for both.
+        near = r <= r.min(axis=1, keepdims=True) + TIE_TOLERANCE
+        counts = near.sum(axis=0)
+        need = self.sheet_parameters()
+        thin = [
+            f"sheet {j} has {counts[j]} points for {need[j]} parameters"
+            for j in range(self.model.s)
+            if counts[j] < need[j]
+        ]
+        return "; ".join(thin)
 
     def residual_function(self, size: int) -> ca.Function:
         """(x, p) -> (size, s) residuals h_i - xi - g_l(c_i) of every point to every component."""
