@@ -13,6 +13,7 @@ built-in family or by a custom expression. See DESIGN.md, "The model spec".
 
 from __future__ import annotations
 
+import cmath
 import hashlib
 import json
 import keyword
@@ -327,6 +328,52 @@ def _parse_component(raw: dict[str, Any], index: int, kind: str, source: str) ->
     extra = [p for p in params if p not in used]
     if extra:
         raise SpecError(f"{where}.params: parameter '{extra[0]}' is declared but not used in expr")
+    _check_at_anchor(expression, VARIABLES[kind], tuple(params), f"{where}.expr")
     return Component(
         family=family, expr=expr, params=tuple(params), anchored=anchored, expression=expression
     )
+
+
+# Parameter values for the check at the anchor point: generic (no small integer, no value
+# that cancels a usual singularity), so that a finite value there holds for almost every value.
+def _generic_value(k: int) -> sympy.Float:
+    return sympy.Float(0.6180339887498949 + 0.1414213562373095 * (k + 1))
+
+
+def _finite(value: sympy.Expr) -> bool:
+    try:
+        z = complex(value.evalf())
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return False
+    return cmath.isfinite(z)
+
+
+def _check_at_anchor(
+    expression: sympy.Expr, variables: tuple[str, ...], params: tuple[str, ...], where: str
+) -> None:
+    """The graph, its gradient and its Hessian must be finite at the anchor point (0).
+
+    The local model evaluates every component and its first and second derivatives
+    (in the coordinates and the parameters) around t = 0 (u = v = 0): a graph that
+    is singular there fails in the middle of a fit, so it is refused at load time.
+    """
+    coords = [sympy.Symbol(c, real=True) for c in variables]
+    syms = [sympy.Symbol(p, real=True) for p in params]
+    at = {c: sympy.Integer(0) for c in coords}
+    at.update({p: _generic_value(k) for k, p in enumerate(syms)})
+    point = " = ".join(variables) + " = 0"
+    if not _finite(expression.xreplace(at)):
+        raise SpecError(f"{where}: singular at {point} (the anchor point)")
+    variables_all = coords + syms
+    for i, a in enumerate(variables_all):
+        da = sympy.diff(expression, a)
+        if not _finite(da.xreplace(at)):
+            raise SpecError(
+                f"{where}: not differentiable at {point} (the anchor point): d/d{a} is not finite"
+            )
+        for b in variables_all[i:]:
+            if not _finite(sympy.diff(da, b).xreplace(at)):
+                raise SpecError(
+                    f"{where}: not twice differentiable at {point} (the anchor point): "
+                    f"d2/d{a}d{b} is not finite"
+                )

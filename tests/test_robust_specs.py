@@ -153,13 +153,16 @@ def test_spec_file_problems(tmp_path, cloud, capsys):
 
 def test_spec_that_fails_only_when_built(tmp_path, cloud, capsys):
     # sqrt(u) parses, but its first-order Taylor polynomial at 0 (the anchoring) does not exist:
-    # the error comes from the model builder inside the fit, still one line and status 2.
+    # refused when the spec is loaded (issue 12; before, by the model builder inside the fit).
     spec = tmp_path / "root.toml"
     spec.write_text("kind = 'surface'\n[[component]]\nexpr = 'a*sqrt(u) + v'\nparams = ['a']\n")
     out = tmp_path / "out"
     code, err = _fit(cloud, str(spec), out, capsys)
     assert code == 2
-    assert _one_line(err) == f"{spec}: component[0]: anchoring failed (offset nan at 0)"
+    assert _one_line(err) == (
+        f"{spec}: component[0].expr: not differentiable at u = v = 0 (the anchor point): "
+        "d/du is not finite"
+    )
     assert not out.exists()
 
 

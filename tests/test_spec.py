@@ -145,3 +145,44 @@ def test_unknown_name_and_missing_files():
         load_model("no-such-model")
     with pytest.raises(SpecError, match="no such file"):
         load_model("missing/dir/model.toml")
+
+
+_AT_ANCHOR = [
+    # (kind, expr, params, message after "component[1].expr: ")
+    ("curve", "a/t + b*t + c", ["a", "b", "c"], "singular at t = 0 (the anchor point)"),
+    ("curve", "a*log(t)", ["a"], "singular at t = 0 (the anchor point)"),
+    (
+        "curve",
+        "a*sqrt(t) + b",
+        ["a", "b"],
+        "not differentiable at t = 0 (the anchor point): d/dt is not finite",
+    ),
+    (
+        "curve",
+        "a*t*sqrt(t)",
+        ["a"],
+        "not twice differentiable at t = 0 (the anchor point): d2/dtdt is not finite",
+    ),
+    ("surface", "a*u + b/v", ["a", "b"], "singular at u = v = 0 (the anchor point)"),
+    ("surface", "sqrt(a)*u + v", ["a"], None),  # singular in a parameter only at a = 0: allowed
+    ("surface", "a*u*v + sqrt(b + u)", ["a", "b"], None),
+    ("curve", "c*sqrt(t**2 + 1)", ["c"], None),  # smooth at 0, not a polynomial
+]
+
+
+@pytest.mark.parametrize(("kind", "expr", "params", "message"), _AT_ANCHOR)
+def test_families_are_checked_at_the_anchor_point_when_loaded(
+    tmp_path, kind, expr, params, message
+):
+    first = "line" if kind == "curve" else "plane"
+    text = (
+        f"kind = '{kind}'\n[[component]]\nfamily = '{first}'\n"
+        f"[[component]]\nexpr = '{expr}'\nparams = {params!r}\n"
+    )
+    path = _write(tmp_path, text)
+    if message is None:
+        assert load_model(path).components[1].expr == expr
+        return
+    with pytest.raises(SpecError) as info:
+        load_model(path)
+    assert str(info.value) == f"{path}: component[1].expr: {message}"
