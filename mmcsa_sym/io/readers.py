@@ -390,7 +390,8 @@ def _field_problem(token: str) -> str | None:
             return f"not UTF-8 text (byte 0x{ord(bad[0]) - 0xDC00:02x})"
         if not token.strip():
             return "empty field"
-        return f"cannot parse {_quote(token.strip())} as a number"
+        hint = "; looks like ';'-separated: use commas or spaces" if ";" in token else ""
+        return f"cannot parse {_quote(token.strip())} as a number{hint}"
     if not math.isfinite(value):
         return f"non-finite value {_quote(token.strip())}"
     return None
@@ -404,8 +405,17 @@ def _no_rows(path: Path, pre: _Preamble) -> DataError:
     return DataError(f"{path}: no data rows (only comments or blank lines)")
 
 
-def _one_d(path: Path, lineno: int) -> DataError:
-    return DataError(f"{path}:{lineno}: 1-D data (one column); expected 2 or 3 columns")
+def _one_d(path: Path, lineno: int, fields: list[str] | None = None) -> DataError:
+    hint = ""
+    if fields is not None and len(fields) == 1:
+        for sep in (";", "|"):
+            # Two separators or more (a 2-D or 3-D point): a field separator, not a typo.
+            if fields[0].count(sep) >= 1 and all(
+                _is_number(f) for f in fields[0].split(sep) if f.strip()
+            ):
+                hint = f"; looks like '{sep}'-separated: use commas or spaces"
+                break
+    return DataError(f"{path}:{lineno}: 1-D data (one column); expected 2 or 3 columns{hint}")
 
 
 def _check_count(path: Path, pre: _Preamble, nrows: int) -> None:
@@ -536,7 +546,7 @@ def _slow_parse(
     else:
         ncols = len(pre.first[1])
     if ncols == 1:
-        raise _one_d(path, pre.first[0])
+        raise _one_d(path, pre.first[0], pre.first[1])
     cols = _columns(pre.header, ncols)
 
     # Rows with the right column count, up to the first wrong one unless it is dropped.
@@ -610,8 +620,10 @@ def load_ply(path: Path, *, drop_invalid: bool = False) -> PointFile:
     data = _read_bytes(path)
     if not data:
         raise DataError(f"{path}: empty file")
+    stream = io.BytesIO(data)
     try:
-        ply = plyfile.PlyData.read(io.BytesIO(data))
+        ply = plyfile.PlyData.read(stream)
+        end = None if ply.text else stream.tell()
     except plyfile.PlyHeaderParseError as exc:
         raise DataError(f"{path}:{exc.line}: invalid PLY header: {exc.message}") from exc
     except plyfile.PlyElementParseError as exc:
@@ -619,6 +631,7 @@ def load_ply(path: Path, *, drop_invalid: bool = False) -> PointFile:
     except (plyfile.PlyParseError, ValueError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: invalid PLY file: {_one_line(exc)}") from exc
 
+    _check_ply_body(path, data, ply, end)
     names = [el.name for el in ply.elements]
     if "vertex" not in names:
         raise DataError(
@@ -641,6 +654,47 @@ def load_ply(path: Path, *, drop_invalid: bool = False) -> PointFile:
     points = np.column_stack([np.asarray(vertex[c], dtype=np.float64) for c in "xyz"])
     points, n_dropped = _drop_nonfinite(path, points, drop_invalid, "vertex")
     return PointFile(points, path, "ply", n_dropped)
+
+
+# Bytes of a text body: a binary body made only of these is text read as binary.
+_TEXT_BYTES = frozenset(b"0123456789+-.eEinfaINFA \t\r\n")
+
+
+def _check_ply_body(path: Path, data: bytes, ply, end: int | None) -> None:
+    """The body must be exactly what the header declares: nothing left over, no text as binary.
+
+    plyfile stops reading after the last declared element, so a body that does not match
+    its header (a binary header over a text body, a wrong count) is otherwise read as
+    garbage without an error.
+    """
+    mark = data.find(b"end_header")
+    start = data.find(b"\n", mark) + 1 if mark >= 0 else 0
+    body = data[start:]
+    declared = sum(el.count for el in ply.elements)
+    if ply.text:
+        rows = sum(1 for line in body.splitlines() if line.strip())
+        if rows > declared:
+            raise DataError(
+                f"{path}: the PLY body does not match the header: {rows - declared} text "
+                f"line(s) left over after the {declared} declared element rows"
+            )
+        return
+    if body and declared and set(body) <= _TEXT_BYTES:
+        raise DataError(
+            f"{path}: the PLY body does not match the header: the header says "
+            f"'{_ply_format_line(ply)}' but the body is text "
+            "(use 'format ascii 1.0')"
+        )
+    if end is not None and end != len(data):
+        raise DataError(
+            f"{path}: the PLY body does not match the header: {len(data) - end} byte(s) left "
+            "over after the last element (a wrong element count or property type?)"
+        )
+
+
+def _ply_format_line(ply) -> str:
+    lines = [line.strip() for line in ply.header.splitlines()]
+    return next((line for line in lines if line.startswith("format ")), "format binary")
 
 
 def _ply_element_error(path: Path, data: bytes, exc) -> str:
