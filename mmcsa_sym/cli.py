@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import os
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -163,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--out", default="reports/paper", help="report folder")
     rep.add_argument("--quick", action="store_true", help="a reduced run (under a minute)")
     rep.add_argument("--quiet", action="store_true")
+    rep.add_argument(
+        "--overwrite", action="store_true", help="replace the files of an earlier report in --out"
+    )
 
     comp = sub.add_parser("compile", help="precompile the generated solvers of models")
     comp.add_argument("models", nargs="+", help="built-in names or TOML paths")
@@ -244,25 +248,30 @@ def _report(est, out: Path, files: list[Path]) -> None:
 
 
 def _cmd_fit(args: argparse.Namespace) -> int:
+    from mmcsa_sym import capture
     from mmcsa_sym.io import load_points, read_points
     from mmcsa_sym.outputs import write_fit
-    from mmcsa_sym.spec import load_model
 
-    # Cheap checks first, the points last: arguments (parsed), spec, output folder, cache.
-    spec = None if args.model == "auto" else load_model(args.model)
+    # Cheap checks first, the points last: arguments, spec, output folder (and the
+    # kernel cache), the input file; only then the work.
+    est = _estimator(args, args.model)
+    spec = est._validate_params()
+    if spec is not None:
+        est.model = spec
     _check_out(args.out, args.overwrite)
     _check_cache()
     pf = load_points(args.input, drop_invalid=args.drop_invalid)
     refs = read_points(args.references) if args.references else None
     _check_dims(spec, pf.points, args.input, refs, args.references)
-    est = _estimator(args, spec or args.model).fit(pf.points, references=refs)
+    est.fit(pf.points, references=refs)
     extra = {
         "input": {
             "path": str(args.input),
             "format": pf.format,
             "points": len(pf.points),
             "dropped_rows": int(pf.n_dropped),
-        }
+        },
+        "warnings": capture.current().summary(),
     }
     if args.drop_invalid and not args.quiet:
         print(f"{args.input}: dropped {pf.n_dropped} invalid rows", file=sys.stderr)
@@ -290,6 +299,9 @@ def _check_dims(spec, points, path: str, refs, refs_path: str | None) -> None:
         raise InputError(f"{path}: model '{spec.name}' expects {want} points, got {dim}-D")
     if not (points.max(axis=0) > points.min(axis=0)).any():
         raise InputError(f"{path}: all points coincide")
+    from mmcsa_sym.estimator import check_extent
+
+    check_extent(points, name=path)
     if refs is not None and refs.shape[1] != dim:
         raise InputError(
             f"{refs_path}: expected {dim}-D reference points like {path}, got {refs.shape[1]}-D"
@@ -303,6 +315,23 @@ def _check_out(out: str, overwrite: bool) -> None:
         raise InputError(f"{out}: exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise InputError(f"{out}: exists and is not empty; pass --overwrite")
+    # The files are staged beside the folder, which is created with its missing parents:
+    # the nearest existing ancestor of the parent must take a new folder.
+    base = Path(os.path.abspath(path)).parent
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"{out}: cannot be created: {base} is not a folder")
+    try:
+        probe = tempfile.mkdtemp(prefix=".mmcsa-probe-", dir=base)
+    except OSError as exc:
+        raise InputError(f"{out}: cannot be created in {base}: {exc.strerror or exc}") from None
+    os.rmdir(probe)
+
+
+#: A demo writes this file into its output folder: a later demo may replace what it finds
+#: there, and nothing else (any other non-empty folder still needs --overwrite).
+DEMO_MARKER = ".mmcsa-demo"
 
 
 def _check_cache() -> None:
@@ -315,27 +344,35 @@ def _check_cache() -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from mmcsa_sym import capture
     from mmcsa_sym.datasets import sphere_pair
     from mmcsa_sym.metrics import label_accuracy, target_error
     from mmcsa_sym.outputs import write_fit
 
-    _check_out(args.out, args.overwrite)
+    est = _estimator(args, args.model)
+    est._validate_params()
+    # A demo may replace its own earlier output (recognised by its marker file).
+    overwrite = args.overwrite or (Path(args.out) / DEMO_MARKER).is_file()
+    _check_out(args.out, overwrite)
+    _check_cache()
     data = sphere_pair(n=12000, noise_fraction=0.225, seed=0)
-    est = _estimator(args, args.model).fit(data.points)
+    est.fit(data.points)
     err = target_error(est.targets_, data, success=est.success_)
     correct = label_accuracy(est.labels_, data.side)
     extra = {
         "input": {"dataset": data.name, "params": data.params},
         "accuracy": {"err14": err, "labels_correct": correct},
+        "warnings": capture.current().summary(),
     }
     files = write_fit(
         est,
         args.out,
-        overwrite=args.overwrite,
+        overwrite=overwrite,
         preview=not args.no_preview,
         points=data.points,
         extra=extra,
     )
+    (Path(args.out) / DEMO_MARKER).write_text("written by mmcsa-sym demo; a rerun replaces it\n")
     if not args.quiet:
         print(
             f"demo: sphere pair, offset {data.offset:g}, noise {data.noise:g} "
@@ -368,7 +405,7 @@ def _cmd_models(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     from mmcsa_sym.reproduce import reproduce
 
-    reproduce(args.out, quick=args.quick, verbose=not args.quiet)
+    reproduce(args.out, quick=args.quick, verbose=not args.quiet, overwrite=args.overwrite)
     return 0
 
 
@@ -406,10 +443,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mmcsa-sym``; returns the exit status."""
     import signal
 
+    from mmcsa_sym import capture
+
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         args = build_parser().parse_args(argv)
-        return COMMANDS[args.command](args)
+        # Warnings are counted (summary.json), not printed: on exit 2 stderr holds one line.
+        with capture.captured() as counts:
+            status = COMMANDS[args.command](args)
+        if not getattr(args, "quiet", False):
+            for notice in counts.notices:
+                print(f"{PROG}: warning: {notice}", file=sys.stderr)
+        return status
     except InputError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2

@@ -19,11 +19,63 @@ from scipy.spatial import cKDTree
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.spec import ModelSpec, load_model
 
-__all__ = ["MMCSA", "SOLVERS"]
+__all__ = ["FAR_OUTLIER", "MMCSA", "SOLVERS", "check_extent"]
 
 #: Names accepted by ``solver=``.
 SOLVERS = ("ipopt", "batch")
 EXECUTORS = ("processes", "dask")
+
+
+#: A point farther from the cloud's median than this many times the median distance to
+#: it is a far outlier, and the cloud is refused (see :func:`check_extent`).
+FAR_OUTLIER = 1e6
+
+
+def check_extent(points: np.ndarray, name: str = "points") -> None:
+    """Refuse clouds that cannot be normalised: far outliers, or coordinates too large.
+
+    The stages work in coordinates centred and scaled to unit RMS radius. One point at
+    1e20 in a cloud of size 1 makes that radius 1e20 / sqrt(n): the cloud itself shrinks to
+    below the resolution of every tolerance, and squares of 1e300 overflow. Such points
+    are refused (not dropped): nothing in the cloud says whether they are noise or a
+    unit error, and dropping them silently would change the input.
+
+    Parameters
+    ----------
+    points : (n, d) float
+        Finite coordinates.
+    name : str
+        Named in the message (a file or a parameter).
+
+    Raises
+    ------
+    InputError
+        Points farther than :data:`FAR_OUTLIER` times the median distance from the
+        coordinate-wise median, or coordinates whose squares overflow.
+    """
+    center = np.median(points, axis=0)
+    # hypot: no overflow for coordinates up to the largest float.
+    dist = (
+        np.hypot.reduce(points - center, axis=1)
+        if points.shape[1] > 1
+        else np.abs(points[:, 0] - center[0])
+    )
+    if not np.isfinite(dist).all():
+        raise InputError(f"{name}: coordinates too large to difference (|x| up to "
+                         f"{np.abs(points).max():.3g}); rescale the points")  # fmt: skip
+    typical = float(np.median(dist))
+    if typical > 0:
+        far = np.flatnonzero(dist > FAR_OUTLIER * typical)
+        if far.size:
+            i = int(far[np.argmax(dist[far])])
+            raise InputError(
+                f"{name}: {far.size} far outlier(s), e.g. point {i} (0-based) at "
+                f"{dist[i]:.3g} from the median of the cloud, more than {FAR_OUTLIER:g} times "
+                f"its typical distance {typical:.3g}; remove them"
+            )
+    if not np.isfinite(np.sum((points - points.mean(axis=0)) ** 2)):
+        raise InputError(f"{name}: coordinates too large (|x| up to "
+                         f"{np.abs(points).max():.3g}); rescale the points")  # fmt: skip
 
 
 def _bad(name: str, value: Any, expected: str) -> InputError:
@@ -186,7 +238,6 @@ class MMCSA:
         from mmcsa_sym.selection import AUTO, check_selection
 
         auto = isinstance(self.model, str) and self.model == AUTO
-        spec = None if auto else load_model(self.model)
         if self.selection is not None and not auto:
             raise _bad("selection", self.selection, "None unless model='auto'")
         check_selection(self.selection)
@@ -218,7 +269,8 @@ class MMCSA:
             and self.executor not in EXECUTORS
         ):
             raise _bad("executor", self.executor, f"one of {list(EXECUTORS)}, a callable or None")
-        return spec
+        # The spec last: the parameters are checked before any file is read.
+        return None if auto else load_model(self.model)
 
     # -- fitting ---------------------------------------------------------------
 
@@ -258,6 +310,7 @@ class MMCSA:
             want = " or ".join(f"{d}-D" for d in lead.point_dims)
             raise InputError(f"points: model '{lead.name}' expects {want} points, got {dim}-D")
         timings: dict[str, float] = {}
+        check_extent(pts)
         # Work in coordinates centred and scaled to unit RMS radius, so that
         # tolerances inside the stages are relative and the result is
         # equivariant under translation and uniform scaling.

@@ -76,7 +76,7 @@ def check_folder(folder: Path, env_name: str) -> None:
     CacheFolderError
         The folder is writable by its group or by others (a shared ``/tmp``
         included, sticky bit or not: others can still create the entry's
-        names first), or belongs to another user.
+        names first), or belongs to another user than this one or root.
     """
     if os.name != "posix":  # pragma: no cover - no POSIX modes to check
         return
@@ -96,7 +96,7 @@ def check_folder(folder: Path, env_name: str) -> None:
             f"so a library planted there would be executed; set {env_name} to a private folder "
             "or chmod go-w it"
         )
-    if st.st_uid != os.getuid():
+    if st.st_uid not in (os.geteuid(), 0):  # root's folders are as trusted as root
         raise CacheFolderError(
             f"kernel cache {folder}: owned by another user (uid {st.st_uid}); "
             f"set {env_name} to a private folder"

@@ -287,7 +287,16 @@ def _empty(m: int, s: int, dim: int, steps: list[str]) -> LocalSolutions:
 
 def _solve_chunk_star(args: tuple) -> LocalSolutions:
     spec, chunk, kwargs = args
-    return solve_chunk(spec, chunk, **kwargs)
+    if not kwargs.get("count_warnings"):
+        return solve_chunk(spec, chunk, **kwargs)
+    kwargs = {k: v for k, v in kwargs.items() if k != "count_warnings"}
+    from mmcsa_sym import capture
+
+    # The driver counts warnings (mmcsa_sym.capture): so does this worker, for the driver.
+    with capture.captured() as counts:
+        out = solve_chunk(spec, chunk, **kwargs)
+    out.warnings = counts
+    return out
 
 
 def solve_local_models(
@@ -355,11 +364,16 @@ def solve_local_models(
         # Several chunks per worker keep the pool busy when chunks differ in cost.
         n_chunks = max(1, n_jobs) * 4 if map_chunks is None else max(1, min(m, 64))
         chunks = make_chunks(points, references, index, scale, n_chunks, normals)
-        args = [(spec, ch, kwargs) for ch in chunks]
+        from mmcsa_sym import capture
+
+        # count_warnings: only while the driver counts them (the command line does).
+        shipped = {**kwargs, "count_warnings": True} if capture.active() else kwargs
+        args = [(spec, ch, shipped) for ch in chunks]
         if map_chunks is None:
             map_chunks = _process_map(n_jobs)
         parts = []
         for part in map_chunks(_solve_chunk_star, args):
+            capture.merge(getattr(part, "warnings", None))
             parts.append(part)
             if bar:
                 bar.update(len(part.success))

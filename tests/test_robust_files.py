@@ -217,10 +217,14 @@ def test_file_that_cannot_be_read_permission(capsys):
         world.chmod(0o755)
         path = _write(world / "secret.xyz", "1 2 3\n4 5 6\n")
         path.chmod(0o000)
+        # An output folder 'nobody' may create: it is checked before the input (issue 12).
+        free = world / "free"
+        free.mkdir()
+        free.chmod(0o777)
         with _unprivileged():
-            msg = _fit_fails(path, world / "out", capsys)
+            msg = _fit_fails(path, free / "out", capsys)
         assert msg == f"{path}: cannot read: Permission denied"
-        assert not (world / "out").exists()
+        assert not (free / "out").exists()
     finally:
         shutil.rmtree(world)
 

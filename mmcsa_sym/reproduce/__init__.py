@@ -33,7 +33,7 @@ from mmcsa_sym.reproduce.experiments import (
 
 __all__ = ["reproduce", "run"]
 
-COMMAND = "mmcsa-sym reproduce --out {out}"
+COMMAND = "mmcsa-sym reproduce --out {out} --overwrite"
 
 
 def run(protocol: Protocol, *, verbose: bool = True) -> tuple[dict[str, Any], Runner]:
@@ -82,13 +82,18 @@ def run(protocol: Protocol, *, verbose: bool = True) -> tuple[dict[str, Any], Ru
     return results, runner
 
 
-def reproduce(out: str | Path, *, quick: bool = False, verbose: bool = True) -> dict[str, Any]:
+def reproduce(
+    out: str | Path, *, quick: bool = False, verbose: bool = True, overwrite: bool = False
+) -> dict[str, Any]:
     """Regenerate the reproduction report in `out`.
 
     Parameters
     ----------
     out : str or path
-        Report folder; created if missing. Files of an earlier run are replaced.
+        Report folder; created if missing.
+    overwrite : bool
+        Replace the files of an earlier report in ``out``. Otherwise a folder that is
+        not empty is refused, before anything is computed (as ``mmcsa-sym fit``).
     quick : bool
         The reduced protocol (under a minute): fewer points, references, seeds and sweep values.
     verbose : bool
@@ -99,14 +104,20 @@ def reproduce(out: str | Path, *, quick: bool = False, verbose: bool = True) -> 
     dict
         The results written to ``results.json``.
     """
+    from mmcsa_sym.errors import InputError
     from mmcsa_sym.io import staged_output
     from mmcsa_sym.reproduce import figures
     from mmcsa_sym.reproduce.report import render_readme
 
+    folder = Path(out)
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if folder.is_dir() and any(folder.iterdir()) and not overwrite:
+        raise InputError(f"{out}: exists and is not empty; pass --overwrite")
     protocol = QUICK if quick else FULL
     results, runner = run(protocol, verbose=verbose)
     t0 = time.perf_counter()
-    with staged_output(out, overwrite=True) as stage:
+    with staged_output(out, overwrite=overwrite) as stage:
         written: dict[str, str] = {}
         for exp in EXPERIMENTS:
             name = f"{exp.key}.png"
