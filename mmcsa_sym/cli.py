@@ -439,14 +439,29 @@ def _terminate(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
+_INTERRUPTED = f"{PROG}: interrupted; no partial output was written"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mmcsa-sym``; returns the exit status."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        # A signal while the run was being wound up (an error reported, the handler put
+        # back): the outputs are complete or untouched all the same. Without this, the
+        # KeyboardInterrupt of a SIGTERM would end the process as if by SIGINT (exit -2).
+        print(_INTERRUPTED, file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
     import signal
 
     from mmcsa_sym import capture
 
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    previous = None
     try:
+        previous = signal.signal(signal.SIGTERM, _terminate)
         args = build_parser().parse_args(argv)
         # Warnings are counted (summary.json), not printed: on exit 2 stderr holds one line.
         with capture.captured() as counts:
@@ -463,7 +478,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout = open(os.devnull, "w")  # silences the flush at exit
         return 0
     except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; no partial output was written", file=sys.stderr)
+        print(_INTERRUPTED, file=sys.stderr)
         return 130
     except Exception as exc:
         if os.environ.get("MMCSA_SYM_DEBUG"):
@@ -475,7 +490,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 1
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

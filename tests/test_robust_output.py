@@ -209,15 +209,49 @@ def test_real_asynchronous_signal(tmp_path, setup, sig):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # A test run in the background of a shell inherits SIGINT ignored: undo that.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     time.sleep(0.7 * runs["cloud2-seconds"])  # most of the time, during the local solves
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=300)
     # 0: done before the signal; 130: interrupted (or held until the files were moved);
-    # -sig: killed before main() installed its handlers.
+    # -sig: killed before main() installed its handlers or after it put them back. (A
+    # SIGTERM while main() was winding up used to end as -SIGINT: now 130, see cli.main.)
     assert proc.returncode in (0, 130, -sig), err
     after = _snapshot(out)
     if after != before:
         assert _comparable(after) == _comparable(runs["cloud2"])
         assert set(after) == OUTPUTS
+    _no_leftovers(tmp_path)
+
+
+# A SIGTERM at the last moment: while main() puts its handler back (exactly then, by a
+# patched signal.signal). Before issue 12 its KeyboardInterrupt escaped main() and the
+# process ended as if by SIGINT (exit -2), an outcome no test allowed.
+LATE_SIGNAL = r"""
+import os, signal, sys
+real = signal.signal
+def patched(sig, handler):
+    if sig == signal.SIGTERM and handler is signal.SIG_DFL:
+        os.kill(os.getpid(), signal.SIGTERM)  # the handler of main() runs now
+    return real(sig, handler)
+signal.signal = patched
+from mmcsa_sym.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_signal_while_main_winds_up_is_an_interruption(tmp_path, setup):
+    root, runs = setup
+    out = tmp_path / "out"
+    argv = ["fit", str(root / "cloud.npy"), "--model", "two-planes", "--out", str(out),
+            "--references", str(root / "refs.xyz"), "--quiet", "--no-preview"]  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-c", LATE_SIGNAL, *argv],
+        capture_output=True, text=True, cwd=REPO, env=_env(), timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
+    assert _comparable(_snapshot(out)) == _comparable(runs["cloud"])  # the run had finished
     _no_leftovers(tmp_path)
