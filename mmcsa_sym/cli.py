@@ -466,9 +466,10 @@ def _main(argv: Sequence[str] | None) -> int:
         # Warnings are counted (summary.json), not printed: on exit 2 stderr holds one line.
         with capture.captured() as counts:
             status = COMMANDS[args.command](args)
-        if not getattr(args, "quiet", False):
-            for notice in counts.notices:
-                print(f"{PROG}: warning: {notice}", file=sys.stderr)
+        # mmcsa_sym's own warnings (a rebuilt cache entry, no compiler) are not numeric
+        # noise: one line each, after the run, even with --quiet (which silences reports).
+        for notice in counts.notices:
+            print(f"{PROG}: warning: {notice}", file=sys.stderr)
         return status
     except InputError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

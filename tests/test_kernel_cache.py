@@ -253,3 +253,34 @@ def test_four_concurrent_processes_on_an_empty_cache(fresh_cache):
         lines[0][0]
     )
     assert not list(fresh_cache.glob(".build-*"))
+
+
+def test_fit_over_a_truncated_kernel_is_healed_with_one_warning(fresh_cache, tmp_path):
+    # The row of issue 12 as a user meets it: `mmcsa-sym fit` twice, the cache damaged between.
+    from mmcsa_sym.datasets import plane_pair
+
+    data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=5)
+    cloud = tmp_path / "cloud.npy"
+    np.save(cloud, data.points)
+    env = {**os.environ, compiled.CACHE_ENV: str(fresh_cache), "PYTHONPATH": str(REPO)}
+    env.pop(compiled.NO_COMPILE_ENV, None)
+
+    def fit(out: Path) -> subprocess.CompletedProcess:
+        return subprocess.run(
+            [sys.executable, "-m", "mmcsa_sym.cli", "fit", str(cloud), "--model", "two-planes",
+             "--out", str(out), "--no-preview", "--quiet"],
+            capture_output=True, text=True, env=env, cwd=REPO, timeout=600, check=False,
+        )  # fmt: skip
+
+    first = fit(tmp_path / "first")
+    assert first.returncode == 0 and first.stderr == "", first.stderr
+    (lib,) = fresh_cache.glob("two-planes-*" + kernel_cache.SUFFIX)
+    _truncate(lib)
+    second = fit(tmp_path / "second")  # before: Bus error, exit 135
+    assert second.returncode == 0, second.stderr
+    (line,) = second.stderr.splitlines()
+    assert line.startswith("mmcsa-sym: warning: mmcsa_sym: cached kernels ") and "rebuilt" in line
+    for name in ("targets.csv", "labels.csv"):
+        assert (tmp_path / "second" / name).read_text() == (tmp_path / "first" / name).read_text()
+    counts = json.loads((tmp_path / "second" / "summary.json").read_text())["warnings"]
+    assert counts["by_category"] == {"CacheWarning": 1}
