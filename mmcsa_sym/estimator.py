@@ -78,6 +78,18 @@ def check_extent(points: np.ndarray, name: str = "points") -> None:
                          f"{np.abs(points).max():.3g}); rescale the points")  # fmt: skip
 
 
+def _check_kernel_cache() -> None:
+    # An unsafe kernel cache is refused before the work, as the command line does;
+    # otherwise every local solve would fail with the same error.
+    import contextlib
+
+    from mmcsa_sym.compiled import check_cache, compile_enabled
+
+    if compile_enabled():
+        with contextlib.suppress(OSError):  # cannot be created: interpreted, warned later
+            check_cache()
+
+
 def _bad(name: str, value: Any, expected: str) -> InputError:
     # One wording for every parameter error, as scikit-learn does.
     return InputError(f"The '{name}' parameter of MMCSA must be {expected}. Got {value!r} instead.")
@@ -297,6 +309,7 @@ class MMCSA:
         from mmcsa_sym.symbolic import build_model
 
         spec = self._validate_params()
+        _check_kernel_cache()
         pts = validate_points(points, name="points")
         dim = pts.shape[1]
         candidates = None

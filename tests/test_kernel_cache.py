@@ -193,6 +193,11 @@ def test_a_cache_folder_others_can_write_is_refused(fresh_cache, tmp_path, mode)
     message = str(info.value)
     assert "MMCSA_SYM_CACHE" in message and "\n" not in message and str(fresh_cache) in message
     assert not list(fresh_cache.iterdir())  # nothing was built there
+    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.estimator import MMCSA
+
+    with pytest.raises(InputError, match="MMCSA_SYM_CACHE"):  # the library refuses it too
+        MMCSA("two-planes").fit(plane_pair(n=200, grid=1, seed=1).points)
     # The command line refuses it before reading any point.
     pts = tmp_path / "pts.xyz"
     pts.write_text("0 0 0\n")  # would be refused as too small, were it read
