@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import tempfile
 from dataclasses import dataclass
 
@@ -11,6 +12,12 @@ import pytest
 
 # Generated solvers compile into a cache folder of this test session, not the user's.
 os.environ.setdefault("MMCSA_SYM_CACHE", tempfile.mkdtemp(prefix="mmcsa-sym-test-cache-"))
+
+# Started in the background of a shell (`pytest &`, some CI runners), this process inherits
+# SIGINT ignored, and so would every CLI it starts: the interruption tests would then
+# measure nothing. Python's own handler again (children get the default at exec).
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 SEED = 20140719  # the paper's publication date; every test derives its RNG from it
 
