@@ -193,7 +193,7 @@ def test_a_cache_folder_others_can_write_is_refused(fresh_cache, tmp_path, mode)
     message = str(info.value)
     assert "MMCSA_SYM_CACHE" in message and "\n" not in message and str(fresh_cache) in message
     assert not list(fresh_cache.iterdir())  # nothing was built there
-    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.bench.datasets import plane_pair
     from mmcsa_sym.estimator import MMCSA
 
     with pytest.raises(InputError, match="MMCSA_SYM_CACHE"):  # the library refuses it too
@@ -262,7 +262,7 @@ def test_four_concurrent_processes_on_an_empty_cache(fresh_cache):
 
 def test_fit_over_a_truncated_kernel_is_healed_with_one_warning(fresh_cache, tmp_path):
     # The row of issue 12 as a user meets it: `mmcsa-sym fit` twice, the cache damaged between.
-    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.bench.datasets import plane_pair
 
     data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=5)
     cloud = tmp_path / "cloud.npy"

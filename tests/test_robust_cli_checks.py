@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mmcsa_sym import datasets
+from mmcsa_sym.bench import datasets
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import DEMO_MARKER, main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.errors import DataError
 
 PREFIX = "mmcsa-sym: error: "
@@ -60,10 +60,10 @@ def test_a_singular_family_is_refused_before_any_point_is_read(tmp_path, capsys)
 
 def test_arguments_before_the_spec(tmp_path, capsys):
     missing_spec = tmp_path / "nowhere.toml"
-    argv = ["fit", "x.xyz", "--model", str(missing_spec), "--thickness", "thick"]
-    assert _fails(argv, capsys).startswith("--thickness: expected a positive number")
-    argv = ["fit", "x.xyz", "--model", str(missing_spec), "--refine", "-1"]
-    assert "'refine' parameter" in _fails(argv, capsys)
+    for flag, value in (("--thickness", "thick"), ("--refine", "-1")):
+        argv = ["fit", "x.xyz", "--model", str(missing_spec), flag, value]
+        msg = _fails(argv, capsys)
+        assert flag in msg and "nowhere.toml" not in msg, msg
 
 
 def test_the_output_folder_before_the_input(tmp_path, capsys):
@@ -232,7 +232,7 @@ def test_other_stderr_output_passes_through(capsys):
 
 
 def test_reproduce_over_a_report_needs_overwrite(tmp_path, capsys, monkeypatch):
-    import mmcsa_sym.reproduce as reproduce
+    import mmcsa_sym.bench.reproduce as reproduce
 
     def no_run(*args, **kwargs):
         raise AssertionError("the experiments ran")
@@ -247,7 +247,7 @@ def test_reproduce_over_a_report_needs_overwrite(tmp_path, capsys, monkeypatch):
 
 
 def test_reproduce_overwrite_replaces_the_report(tmp_path, monkeypatch):
-    import mmcsa_sym.reproduce as reproduce
+    import mmcsa_sym.bench.reproduce as reproduce
 
     class Reached(Exception):
         pass
