@@ -1,35 +1,43 @@
-"""Time per local model: SciPy SLSQP (FD and exact gradients), IPOPT (interpreted, compiled), batch.
+"""Time per local model: the whole local stage, and SLSQP, IPOPT and Newton solves alone.
 
 Run:  python benchmarks/bench_local.py [--grid 16] [--k 200] [--repeats 3]
 
-One process, one core, the same neighbourhoods and the same starting points
-for every method. The data are the paper's noisy thin walls (noise 22.5 % of
-the offset, seed 1): the plane pair (two-planes) and the elliptic paraboloid
-pair (two-paraboloids), with grid x grid reference points on the middle
-surface. Each neighbourhood is a KD-tree ball around its reference point
-whose radius holds about k points on average; Gauss weights (4).
+One process, one core, the same neighbourhoods for every method. The data are
+the paper's noisy thin walls (noise 22.5 % of the offset, seed 1): the plane
+pair (two-planes) and the elliptic paraboloid pair (two-paraboloids), with
+grid x grid reference points on the middle surface. Each neighbourhood is a
+KD-tree ball around its reference point whose radius holds about k points on
+average; Gauss weights (4).
 
-Every method solves the normalised, rotated problem of
-:meth:`mmcsa_sym.solver.LocalSolver.prepare` from the initial guess of
-:func:`mmcsa_sym.initial.initial_guess` (computed once, timed separately) and
-its result goes through ``LocalSolver._result`` (target points). Methods:
+Solves alone: every method solves the normalised, rotated problem of
+:func:`mmcsa_sym.local.stage.prepare_neighbourhood` from the initial guess of
+:func:`mmcsa_sym.initial.initial_guess` (computed once, timed separately):
 
 slsqp-fd     ``scipy.optimize.minimize(method="SLSQP")`` on objective (3) and
              n.n = 1 written in numpy as in the paper (Sect. 3.3), gradients
-             by finite differences (SciPy's default);
+             by finite differences (SciPy's default): the baseline;
 slsqp-exact  the same with exact gradients of the CasADi objective;
 ipopt        the reused IPOPT solver, interpreted CasADi (``compiled=False``);
 ipopt-cc     the reused IPOPT solver on compiled kernels (``compiled=True``);
-batch        :mod:`mmcsa_sym.batch`: all reference points in one vectorised
-             Newton solve (time per model = total / number of models).
+ipopt-block  one block-diagonal IPOPT NLP per chunk of 256 models
+             (:mod:`mmcsa_sym.local.ipopt_block`), time per model = total / models;
+newton       the Newton backend (:mod:`mmcsa_sym.local.newton`) on all models at
+             once, time per model = total / models.
+
+The whole stage: :func:`mmcsa_sym.local.solve_local_models` on the same balls
+(weights, normalisation and checks, the batched initial guess, the solve, the
+assignment refit, the fallback chain, the target points): ``stage-newton``
+with the estimator's defaults (refine = 3), ``stage-newton-r0`` without the
+refit (the paper's method, like the baseline), ``stage-ipopt`` the reference
+backend with refine = 3. Its own profile (prepare, guess, solve, refit,
+targets) follows the table.
 
 Times are CPU time of the process (``time.process_time``), so that other load
 on the machine does not count. Per method: median and min-max time per local
-model (for the per-model methods: each model's best of ``repeats`` runs,
-spread over the models; for the batch: the spread over repeats), the ratio of
-the median to slsqp-fd, the err (14) of the target points, their largest
-distance to IPOPT's, and the ratio to slsqp-fd once the initial guess (the
-same for every method) is counted in.
+model (per-model methods: each model's best of ``repeats`` runs, spread over
+the models; batched ones: the spread over repeats), the ratio of the median to
+slsqp-fd, the err (14) of the target points, and their largest distance to
+IPOPT's (the stage rows against stage-ipopt).
 """
 
 from __future__ import annotations
@@ -42,6 +50,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from itertools import permutations  # noqa: E402
 
 import casadi as ca  # noqa: E402
@@ -49,12 +58,14 @@ import numpy as np  # noqa: E402
 from scipy.optimize import minimize  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from mmcsa_sym import batch  # noqa: E402
-from mmcsa_sym.compiled import model_kernels  # noqa: E402
 from mmcsa_sym.datasets import elliptic_paraboloid_pair, plane_pair  # noqa: E402
-from mmcsa_sym.initial import initial_guess  # noqa: E402
+from mmcsa_sym.initial import InitialGuess, initial_guess  # noqa: E402
+from mmcsa_sym.local import LocalProblem, LocalSolver, padded_size, solve_local_models  # noqa: E402
+from mmcsa_sym.local.ipopt import ipopt_backend  # noqa: E402
+from mmcsa_sym.local.kernels import model_kernels  # noqa: E402
+from mmcsa_sym.local.newton import newton_backend  # noqa: E402
+from mmcsa_sym.local.stage import _offsets_table  # noqa: E402
 from mmcsa_sym.neighbourhoods import gauss_weights  # noqa: E402
-from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver, padded_size  # noqa: E402
 
 #: CPU time of this process: other load on the machine does not count.
 _clock = time.process_time
@@ -114,33 +125,62 @@ def neighbourhoods(name: str, grid: int, k: int):
     return data, refs, [np.asarray(b) for b in balls]
 
 
+@dataclass
+class Prepared:
+    """One normalised neighbourhood and its initial guess."""
+
+    q: np.ndarray
+    w: np.ndarray
+    length: float
+    guess: InitialGuess
+    origin: np.ndarray
+
+
+@dataclass
+class Result:
+    targets: np.ndarray
+    success: bool
+
+
 def prepare(local: LocalSolver, data, refs, balls):
     problems, t_guess = [], []
     for ref, ball in zip(refs, balls, strict=True):
         nb = data.points[ball]
         w = gauss_weights(nb, ref)
-        q, wn, length, origin, basis = local.prepare(ref, nb, w)
+        q, wn, length, origin, _ = local.prepare(ref, nb, w)
         t0 = _clock()
         guess = initial_guess(local.model, q, wn, length=length, scheme=INIT)
         t_guess.append(_clock() - t0)
-        problems.append(
-            batch._Prepared(
-                index=len(problems), q=q, w=wn, length=length, guess=guess, origin=origin,
-                basis=basis,
-            )
-        )  # fmt: skip
+        problems.append(Prepared(q=q, w=wn, length=length, guess=guess, origin=origin))
     return problems, np.array(t_guess)
+
+
+def as_problem(local: LocalSolver, problems) -> LocalProblem:
+    """All prepared neighbourhoods as one padded LocalProblem."""
+    size = max(len(p.q) for p in problems)
+    m, d = len(problems), local.model.dim
+    q = np.zeros((m, size, d))
+    w = np.zeros((m, size))
+    for j, p in enumerate(problems):
+        q[j, : len(p.q)] = p.q @ p.guess.rotation.T
+        w[j, : len(p.w)] = p.w
+    return LocalProblem(
+        model=local.model, q=q, w=w, length=np.array([p.length for p in problems]),
+        x0=np.stack([p.guess.x0 for p in problems]),
+        count=np.array([len(p.q) for p in problems]), options={"compiled": True},
+    )  # fmt: skip
 
 
 # -- methods ----------------------------------------------------------------------
 
 
-def _finish(local, x, fun, nit, ok, p):
-    status = 0 if ok else 3
-    return local._result(
-        x, fun, nit, status, STATUS_MESSAGES[status], p.length, p.guess.rotation, p.origin,
-        p.basis,
-    )  # fmt: skip
+def _finish(local, x, fun, nit, ok, p) -> Result:
+    """Target points of a solution x of the rotated problem (as the stage makes them)."""
+    d = local.model.dim
+    n = p.guess.rotation.T @ (x[:d] / np.linalg.norm(x[:d]))
+    offsets = _offsets_table(local.model, x[None], np.array([p.length]))[0]
+    heights = (x[d] + offsets) * p.length
+    return Result(targets=p.origin + heights[:, None] * n[None, :], success=bool(ok))
 
 
 def slsqp_fd(local, p, model_name):
@@ -201,7 +241,21 @@ def slsqp_exact(local, p, gradient: ExactGradient):
 
 
 def ipopt(local, p):
-    return local.solve_normalised(p.q, p.w, p.length, p.guess, origin=p.origin, basis=p.basis)
+    prob = as_problem(local, [p])
+    prob.options = {"compiled": local.compiled}
+    res = ipopt_backend(prob)
+    return _finish(local, res.x[0], res.fun[0], res.nit[0], res.success[0], p)
+
+
+def batched(local, problems, backend, block: int = 256):
+    """Results of a batched backend on chunks of ``block`` models."""
+    out = []
+    for start in range(0, len(problems), block):
+        part = problems[start : start + block]
+        res = backend(as_problem(local, part))
+        out += [_finish(local, res.x[j], res.fun[j], res.nit[j], res.success[j], p)
+                for j, p in enumerate(part)]  # fmt: skip
+    return out
 
 
 # -- measures ---------------------------------------------------------------------
@@ -237,7 +291,7 @@ def per_model_times(solve, problems, repeats):
     return best, results
 
 
-def run(name: str, grid: int, k: int, repeats: int) -> None:
+def run(name: str, grid: int, k: int, repeats: int, block_ipopt: bool) -> None:
     data, refs, balls = neighbourhoods(name, grid, k)
     sizes = np.array([len(b) for b in balls])
     interp = LocalSolver(name, compiled=False)
@@ -245,7 +299,7 @@ def run(name: str, grid: int, k: int, repeats: int) -> None:
     problems, t_guess = prepare(interp, data, refs, balls)
     # Build every solver and compiled library outside the timings.
     t0 = _clock()
-    kern = model_kernels(name)
+    model_kernels(name)
     t_lib = _clock() - t0
     for size in sorted({padded_size(len(p.q)) for p in problems}):
         interp.nlp(size)
@@ -267,42 +321,66 @@ def run(name: str, grid: int, k: int, repeats: int) -> None:
     times, results = {}, {}
     for label, solve in methods.items():
         times[label], results[label] = per_model_times(solve, problems, repeats)
-    per_run = []
-    for _ in range(repeats):
-        t0 = _clock()
-        out = batch._solve_prepared(fast, kern, problems, batch.DEFAULT_TOL, batch.MAX_ITER)
-        per_run.append((_clock() - t0) / len(problems))
-    times["batch"] = np.array(per_run)
-    handed = [i for i, r in enumerate(out) if r is None]
-    # What the batch hands back is solved by IPOPT, as solver="batch" does.
-    results["batch"] = [r if r is not None else ipopt(fast, problems[i]) for i, r in enumerate(out)]
+    backends = {"newton": newton_backend}
+    if block_ipopt:
+        from mmcsa_sym.local.ipopt_block import ipopt_block_backend
+
+        batched(fast, problems[:4], ipopt_block_backend)  # build the NLP outside the timings
+        backends["ipopt-block"] = ipopt_block_backend
+    for label, backend in backends.items():
+        per_run = []
+        for _ in range(repeats):
+            t0 = _clock()
+            out = batched(fast, problems, backend)
+            per_run.append((_clock() - t0) / len(problems))
+        times[label], results[label] = np.array(per_run), out
+    # The whole stage on the same balls.
+    radius = np.array([np.max(np.linalg.norm(data.points[b] - r, axis=1))
+                       for r, b in zip(refs, balls, strict=True)])  # fmt: skip
+    stages = {"stage-newton": ("newton", 3), "stage-newton-r0": ("newton", 0),
+              "stage-ipopt": ("ipopt", 3)}  # fmt: skip
+    profiles = {}
+    for label, (solver, refine) in stages.items():
+        solve_local_models(name, data.points, refs, balls, radius, solver=solver, refine=refine)
+        per_run = []
+        for _ in range(repeats):
+            t0 = _clock()
+            sol = solve_local_models(
+                name, data.points, refs, balls, radius, solver=solver, refine=refine
+            )
+            per_run.append((_clock() - t0) / len(refs))
+        times[label] = np.array(per_run)
+        results[label] = [Result(t, ok) for t, ok in zip(sol.targets, sol.success, strict=True)]
+        profiles[label] = {key: v / len(refs) for key, v in sol.timings.items()}
 
     ok = np.array([all(results[m][i].success for m in results) for i in range(len(problems))])
-    reference = np.array([r.targets for r in results["ipopt"]])
     base = np.median(times["slsqp-fd"])
     print(
         f"\n{name}: {len(problems)} reference points, k = {int(np.median(sizes))} "
         f"(min {sizes.min()}, max {sizes.max()}); solved by all: {ok.sum()}; "
-        f"initial guess {np.median(t_guess) * 1e3:.2f} ms/model (not in the times below); "
-        f"kernel library {t_lib:.2f} s"
+        f"per-model initial guess {np.median(t_guess) * 1e3:.2f} ms/model (not in the solve "
+        f"times); kernel library {t_lib:.2f} s"
     )
     print(
-        f"{'method':12s} {'median ms':>10s} {'min-max ms':>16s} {'vs slsqp-fd':>12s} "
-        f"{'err (14)':>12s} {'max |T - T_ipopt|':>18s} {'failed':>7s} {'incl. guess':>12s}"
+        f"{'method':16s} {'median ms':>10s} {'min-max ms':>16s} {'vs slsqp-fd':>12s} "
+        f"{'err (14)':>12s} {'max |T - T_ref|':>16s} {'failed':>7s}"
     )
-    guess = np.median(t_guess)
     for label in times:
         t = times[label] * 1e3
         targets = np.array([r.targets for r in results[label]])
+        ref_label = "stage-ipopt" if label.startswith("stage") else "ipopt"
+        reference = np.array([r.targets for r in results[ref_label]])
         diff = max(set_distance(targets[i], reference[i]) for i in np.flatnonzero(ok))
         failed = sum(not r.success for r in results[label])
-        extra = f"  ({len(handed)} handed to IPOPT)" if label == "batch" else ""
         print(
-            f"{label:12s} {np.median(t):10.3f} {t.min():7.3f}-{t.max():<8.3f} "
+            f"{label:16s} {np.median(t):10.3f} {t.min():7.3f}-{t.max():<8.3f} "
             f"{base / np.median(times[label]):11.1f}x {target_err(data, targets[ok]):12.4e} "
-            f"{diff:18.1e} {failed:7d} {(guess + base) / (guess + np.median(times[label])):11.1f}x"
-            f"{extra}"
+            f"{diff:16.1e} {failed:7d}"
         )
+    print("stage profile, ms per model (last repeat):")
+    for label, prof in profiles.items():
+        parts = "  ".join(f"{key} {v * 1e3:.3f}" for key, v in prof.items())
+        print(f"  {label:16s} {parts}")
 
 
 def main() -> None:
@@ -317,11 +395,12 @@ def main() -> None:
         choices=["cluster", "paper"],
         help="initial guess of every method (default: the library's)",
     )
+    ap.add_argument("--no-block", action="store_true", help="leave out ipopt-block")
     args = ap.parse_args()
     global INIT
     INIT = args.init
     for name in args.models:
-        run(name, args.grid, args.k, args.repeats)
+        run(name, args.grid, args.k, args.repeats, not args.no_block)
 
 
 if __name__ == "__main__":

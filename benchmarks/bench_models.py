@@ -18,8 +18,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.datasets import bspline_curves, elliptic_paraboloid_pair, four_curves
+from mmcsa_sym.local import LocalSolver
 from mmcsa_sym.neighbourhoods import gauss_weights
-from mmcsa_sym.solver import LocalSolver
 from mmcsa_sym.spec import builtin_model_names, load_model
 
 

@@ -44,8 +44,7 @@ def one(solver: str, m: int, k: int, refine: int) -> dict:
     from scipy.spatial import cKDTree
 
     from mmcsa_sym.datasets import plane_pair
-    from mmcsa_sym.local import solve_local_models
-    from mmcsa_sym.solver import LocalSolver, padded_size
+    from mmcsa_sym.local import LocalSolver, padded_size, solve_local_models
 
     grid = round(np.sqrt(m))
     # Enough points for k neighbours well inside the square at every size.

@@ -8,12 +8,11 @@
 
 from __future__ import annotations
 
+from mmcsa_sym._version import __version__
 from mmcsa_sym.errors import DataError, InputError, MMCSAError, SpecError
 from mmcsa_sym.estimator import MMCSA
 from mmcsa_sym.io import read_points
 from mmcsa_sym.spec import ModelSpec, builtin_model_names, load_model
-
-__version__ = "0.1.0"
 
 __all__ = [
     "MMCSA",
@@ -22,6 +21,7 @@ __all__ = [
     "MMCSAError",
     "ModelSpec",
     "SpecError",
+    "__version__",
     "builtin_model_names",
     "load_model",
     "read_points",

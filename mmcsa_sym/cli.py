@@ -48,8 +48,8 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--solver",
         default="batch",
-        choices=["batch", "ipopt"],
-        help="local solver: batched Newton with IPOPT fallback (default), or IPOPT per model",
+        help="local solver backend: batch (default; batched Newton with IPOPT fallback, also "
+        "called newton), ipopt (IPOPT per model), or a registered backend's name",
     )
     p.add_argument(
         "--workers",
@@ -189,6 +189,11 @@ def _estimator(args: argparse.Namespace, model: str):
         executor = dask_map(args.scheduler, n_workers=args.workers)
     elif args.scheduler:
         raise InputError("--scheduler: only meaningful with --executor dask")
+    from mmcsa_sym.local.registry import backend_names
+
+    if args.solver not in backend_names():
+        names = ", ".join(backend_names())
+        raise InputError(f"--solver: expected one of {names}, got {args.solver!r}")
     selection = _selection_options(args, model)
     return MMCSA(
         model,
@@ -361,7 +366,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_compile(args: argparse.Namespace) -> int:
-    from mmcsa_sym.compiled import precompile
+    from mmcsa_sym.local.kernels import precompile
 
     sizes = None
     if args.sizes:

@@ -3,7 +3,7 @@
 :func:`dask_map` returns the executor hook ``map_chunks(fn, args)`` of
 :func:`mmcsa_sym.local.solve_local_models`: one dask task per chunk of
 reference points, results yielded in chunk order. A chunk carries only the
-points its own neighbourhoods need (:func:`mmcsa_sym.local.make_chunks`), so
+points its own neighbourhoods need (:func:`mmcsa_sym.local.stage.make_chunks`), so
 nothing is scattered and neither the whole cloud nor a KD-tree travels with
 a task. Every worker keeps its IPOPT solvers in memory between tasks and its
 compiled kernels in its own on-disk cache (``$MMCSA_SYM_CACHE``), so a
@@ -155,11 +155,11 @@ def _environment() -> dict[str, Any]:
     import casadi
     import numpy
 
-    import mmcsa_sym
-    from mmcsa_sym.compiled import compile_enabled, find_compiler
+    from mmcsa_sym import _version
+    from mmcsa_sym.local.kernels import compile_enabled, find_compiler
 
     return {
-        "mmcsa_sym": str(mmcsa_sym.__version__),
+        "mmcsa_sym": str(_version.__version__),
         "casadi": casadi.__version__,
         "numpy": numpy.__version__,
         # Compiled kernels and interpreted CasADi agree to ~1e-9, not bit for bit.

@@ -21,8 +21,9 @@ from mmcsa_sym.spec import ModelSpec, load_model
 
 __all__ = ["MMCSA", "SOLVERS"]
 
-#: Names accepted by ``solver=``.
-SOLVERS = ("ipopt", "batch")
+#: Built-in names accepted by ``solver=`` (also: names registered with
+#: :func:`mmcsa_sym.local.register_backend`, and backend callables).
+SOLVERS = ("batch", "newton", "ipopt")
 EXECUTORS = ("processes", "dask")
 
 
@@ -44,17 +45,19 @@ class MMCSA:
         Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
     weight : {"gauss", "inverse-square"}, default "gauss"
         Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
-    solver : {"batch", "ipopt"}, default "batch"
-        Local solver backend. "ipopt" runs one reused IPOPT solve per reference
-        point; "batch" solves the same NLPs (same KKT conditions, same tolerance)
-        by a vectorised Newton method over all reference points of a chunk and
-        hands every model it cannot vouch for to IPOPT (:mod:`mmcsa_sym.batch`).
+    solver : {"batch", "newton", "ipopt"} or callable, default "batch"
+        Local solver backend (:mod:`mmcsa_sym.local.registry`). "ipopt" runs one
+        reused IPOPT solve per reference point; "newton" (alias "batch") solves
+        the same NLPs (same KKT conditions, same tolerance) by a vectorised
+        Newton method over all reference points of a chunk and hands every
+        model it cannot vouch for to IPOPT (:mod:`mmcsa_sym.local.newton`). A
+        registered name or a backend callable is accepted too.
     init : {"cluster", "paper"}, default "cluster"
         Initial guess scheme (see :mod:`mmcsa_sym.initial`).
     refine : int, default 3
         Rounds of assignment refit after each product solve, which remove the
         product objective's bias under noise (see
-        :meth:`mmcsa_sym.solver.LocalSolver._refine`). 0 runs the paper's method as is.
+        :mod:`mmcsa_sym.local.stage`). 0 runs the paper's method as is.
     spacing : float, optional
         Spacing of automatic reference points (world units). Default: from
         the estimated thickness (see :func:`mmcsa_sym.references.auto_references`).
@@ -80,7 +83,7 @@ class MMCSA:
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
-        The candidates are solved by the IPOPT local solver whatever ``solver``.
+        The candidates are solved by the same backend as a fixed model (``solver``).
 
     Attributes
     ----------
@@ -101,7 +104,7 @@ class MMCSA:
         Unit normals, oriented consistently over the cloud.
     success_ : (m,) bool
     status_ : (m,) int
-        See :data:`mmcsa_sym.solver.STATUS_MESSAGES`.
+        See :data:`mmcsa_sym.local.problem.STATUS_MESSAGES`.
     messages_ : list of str
         Per reference point: the fallback step that succeeded, or why all failed.
     labels_ : (n,) int
@@ -194,8 +197,12 @@ class MMCSA:
             raise _bad("radius_factor", self.radius_factor, "a positive number")
         if self.weight not in WEIGHTS:
             raise _bad("weight", self.weight, f"one of {sorted(WEIGHTS)}")
-        if self.solver not in SOLVERS:
-            raise _bad("solver", self.solver, f"one of {list(SOLVERS)}")
+        from mmcsa_sym.local.registry import backend_names, get_backend
+
+        try:
+            get_backend(self.solver)
+        except ValueError:
+            raise _bad("solver", self.solver, f"one of {backend_names()} or a callable") from None
         if self.init not in INIT_SCHEMES:
             raise _bad("init", self.init, f"one of {list(INIT_SCHEMES)}")
         if not (
@@ -361,6 +368,7 @@ class MMCSA:
                 refine=self.refine,
                 fallback=self.fallback,
                 nlpsol_opts=self.nlpsol_opts,
+                solver=self.solver,
                 normals=hints,
                 score_weights=opts["score_weights"],
                 n_pool=opts["n_pool"],
@@ -442,7 +450,7 @@ class MMCSA:
 
     def summary(self) -> dict[str, Any]:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""
-        from mmcsa_sym.solver import STATUS_MESSAGES
+        from mmcsa_sym.local.problem import STATUS_MESSAGES
 
         params = self.get_params()
         params["model"] = self.spec_.name

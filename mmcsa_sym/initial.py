@@ -21,10 +21,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import sympy
 
 from mmcsa_sym.symbolic import SymbolicModel, frame_vectors
 
-__all__ = ["INIT_SCHEMES", "InitialGuess", "initial_guess", "normal_rotation", "weighted_plane"]
+__all__ = [
+    "INIT_SCHEMES",
+    "InitialGuess",
+    "initial_guess",
+    "initial_guesses",
+    "normal_rotation",
+    "weighted_plane",
+]
 
 INIT_SCHEMES = ("cluster", "paper")
 
@@ -392,3 +400,306 @@ def initial_guess(
                 best = start
         x0 = best[0]
     return InitialGuess(rotation=rot, x0=x0)
+
+
+# ----------------------------------------------------------------------------- many at once
+# The "cluster" guess of m neighbourhoods at once, on zero-padded (m, K, ...) arrays: the
+# same steps as :func:`initial_guess`, each vectorised over the neighbourhoods (points of
+# zero weight, the padding among them, change nothing). Batched small solves replace
+# lstsq, so a guess agrees with :func:`initial_guess` to rounding, not bit for bit.
+
+
+def _ksum(a: np.ndarray) -> np.ndarray:
+    """Sum over axis 1 (the points) in point order.
+
+    A running sum, so that neither the padding (exact zeros at the end) nor how
+    many neighbourhoods are batched together changes a single bit of a result.
+    """
+    return np.cumsum(a, axis=1)[:, -1]
+
+
+def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b[j].T`` for every row j: a (m, K, d), b (m, e, d) -> (m, K, e), terms in order."""
+    out = a[:, :, None, 0] * b[:, None, :, 0]
+    for i in range(1, a.shape[2]):
+        out = out + a[:, :, None, i] * b[:, None, :, i]
+    return out
+
+
+def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 0.0) -> np.ndarray:
+    """Weighted least squares of m problems: design (m, K, p), y (m, K), w (m, K) -> (m, p)."""
+    p = design.shape[-1]
+    wd = design * w[:, :, None]
+    a = _ksum(wd[:, :, :, None] * design[:, :, None, :])
+    if ridge:
+        a = a + ridge * np.eye(p)
+    b = _ksum(wd * y[:, :, None])
+    try:
+        return np.linalg.solve(a, b[:, :, None])[:, :, 0]
+    except np.linalg.LinAlgError:
+        # Some problem is singular: the least-norm solution, as lstsq gives.
+        pairs = zip(a, b, strict=True)
+        return np.stack([np.linalg.lstsq(ai, bi, rcond=None)[0] for ai, bi in pairs])
+
+
+def _kmeans_1d_batch(values, w, s: int, n_iter: int = 50) -> np.ndarray:
+    """:func:`_weighted_kmeans_1d` of m rows: values, w (m, K) -> sorted centres (m, s)."""
+    m, size = values.shape
+    wsum = _ksum(w)
+    if s == 1:
+        mean = _ksum(w * values) / np.where(wsum > 0, wsum, 1.0)
+        return np.where(wsum > 0, mean, 0.0)[:, None]
+    # Zero weights (the padding) sort last: they move no real point's cumulative weight.
+    order = np.argsort(np.where(w > 0, values, np.inf), axis=1, kind="stable")
+    vs = np.take_along_axis(values, order, axis=1)
+    cw = np.cumsum(np.take_along_axis(w, order, axis=1), axis=1)
+    cw = cw / np.where(cw[:, -1:] > 0, cw[:, -1:], 1.0)
+    # np.interp((j + 0.5) / s, cw, vs) of every row.
+    t = (np.arange(s) + 0.5) / s
+    hi = np.minimum(np.sum(cw[:, :, None] < t[None, None, :], axis=1), size - 1)  # (m, s)
+    lo = np.maximum(hi - 1, 0)
+    c_lo, c_hi = np.take_along_axis(cw, lo, 1), np.take_along_axis(cw, hi, 1)
+    v_lo, v_hi = np.take_along_axis(vs, lo, 1), np.take_along_axis(vs, hi, 1)
+    gap = c_hi - c_lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(gap > 0, (t[None, :] - c_lo) / gap, 1.0)
+    centres = np.where(hi == 0, v_hi, v_lo + np.clip(frac, 0.0, 1.0) * (v_hi - v_lo))
+    active = np.ones(m, dtype=bool)
+    for _ in range(n_iter):
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            break
+        c = centres[rows]
+        assign = np.argmin(np.abs(values[rows, :, None] - c[:, None, :]), axis=2)
+        onehot = (assign[:, :, None] == np.arange(s)) * w[rows, :, None]
+        tot = _ksum(onehot)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            new = np.where(tot > 0, _ksum(onehot * values[rows, :, None]) / tot, c)
+        done = np.all(np.abs(new - c) <= 1e-14, axis=1)
+        centres[rows[~done]] = new[~done]
+        active[rows[done]] = False
+    return np.sort(centres, axis=1)
+
+
+def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) -> np.ndarray:
+    """:func:`_cluster_sheets` of m rows (k-planes), (m, K) int assignments."""
+    m, _, p = design.shape
+    assign = init.copy()
+    coef = np.zeros((m, s, p))
+    active = np.ones(m, dtype=bool)
+    small = np.zeros(m, dtype=bool)
+    for _ in range(n_iter):
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            break
+        a = assign[rows]
+        member = a[:, :, None] == np.arange(s)  # (r, K, s)
+        too_small = np.any(np.sum(member & (w[rows, :, None] > 0), axis=1) < p, axis=1)
+        small[rows[too_small]] = True
+        active[rows[too_small]] = False
+        keep = ~too_small
+        rows, a, member = rows[keep], a[keep], member[keep]
+        if rows.size == 0:
+            break
+        for c in range(s):
+            coef[rows, c] = _wls_batch(design[rows], heights[rows], w[rows] * member[:, :, c])
+        fit = _contract(design[rows], coef[rows])
+        new = np.argmin(np.abs(heights[rows, :, None] - fit), axis=2)
+        same = np.all((new == a) | (w[rows] == 0), axis=1)
+        assign[rows[~same]] = new[~same]
+        active[rows[same]] = False
+    rank = np.empty((m, s), dtype=np.int64)
+    np.put_along_axis(rank, np.argsort(coef[:, :, 0], axis=1, kind="stable"),
+                      np.broadcast_to(np.arange(s), (m, s)), axis=1)  # fmt: skip
+    out = np.take_along_axis(rank, assign, axis=1)
+    out[small] = init[small]  # a cluster too small to fit: keep the 1-D split
+    return out
+
+
+_LINEAR: dict[str, bool] = {}
+
+
+def linear_in_parameters(model: SymbolicModel) -> bool:
+    """Whether every component's graph is linear in its parameters (all built-in families)."""
+    key = model.spec.digest
+    if key not in _LINEAR:
+        _LINEAR[key] = all(
+            sympy.diff(g, a, b) == 0
+            for g, ps in zip(model.graphs, model.params, strict=True)
+            for a in ps
+            for b in ps
+        )
+    return _LINEAR[key]
+
+
+def initial_guesses(
+    model: SymbolicModel,
+    q: np.ndarray,
+    w: np.ndarray,
+    *,
+    side: int = 1,
+    length: np.ndarray,
+    normals: np.ndarray | None = None,
+    kernels,
+    ridge: float = 1e-8,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The "cluster" guess of :func:`initial_guess` for m neighbourhoods at once.
+
+    The per-family least squares run on the model's residual kernels: for a family
+    linear in its parameters (:func:`linear_in_parameters`, required) the graph is
+    g(c) = g(c; 0) + J(c) theta, and J's columns are differences of residuals at
+    theta = 0 and theta = e_k; the objective of each start is the kernels' own.
+
+    Parameters
+    ----------
+    model : SymbolicModel
+    q : (m, K, d) float
+        Normalised neighbour coordinates, zero-padded.
+    w : (m, K) float
+        Weights (0 on the padding).
+    side : {1, -1}
+    length : (m,) float
+    normals : (m, d) float, optional
+        Normal hints; rows of NaN have none.
+    kernels : mmcsa_sym.local.kernels.Kernels
+        The model's kernels (residuals and objective (3) summed in C).
+    ridge : float
+        Tikhonov term of each least-squares fit, as :func:`_fit_component`.
+
+    Returns
+    -------
+    rotation : (m, d, d) float
+    x0 : (m, n_variables) float
+    """
+    m, size, d = q.shape
+    s = model.s
+    wsum = _ksum(w)
+    wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
+    centroid = _ksum(wn[:, :, None] * q)
+    dq = q - centroid[:, None, :]
+    cov = _ksum((dq * wn[:, :, None])[:, :, :, None] * dq[:, :, None, :])
+    _, vecs = np.linalg.eigh(cov)
+    axes = vecs[:, :, ::-1].transpose(0, 2, 1).copy()
+    if normals is not None:
+        has = np.all(np.isfinite(normals), axis=1)
+        if np.any(has):
+            axes[has] = _frames_with_normals(axes[has], normals[has])
+    rot = axes
+    normal = rot[:, -1]
+    key = -np.einsum("md,md->m", centroid, normal)
+    tie = np.abs(key) <= 1e-12
+    key[tie] = normal[tie, np.argmax(np.abs(normal[tie]), axis=1)] if np.any(tie) else key[tie]
+    rot[key < 0, -1] *= -1.0
+    rot[np.linalg.det(rot) < 0, 0] *= -1.0
+    qr = _contract(q, rot)
+    e_d = np.eye(d)[-1]
+    frame_e = np.array(frame_vectors(e_d))  # (nc, d)
+    heights = qr[:, :, -1]
+    coords = _contract(qr, np.broadcast_to(frame_e, (m, *frame_e.shape)))
+    design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
+    sol = _wls_batch(design, heights, w)
+    resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
+    centres = _kmeans_1d_batch(np.where(w > 0, resid, 0.0), w, s)
+    assign = np.argmin(np.abs(resid[:, :, None] - centres[:, None, :]), axis=2)
+    if s > 1:
+        assign = _cluster_sheets_batch(design, heights, w, assign, s)
+    if side < 0:
+        assign = s - 1 - assign
+    members = assign[:, :, None] == np.arange(s)  # (m, K, s)
+    empty = _ksum(members * w[:, :, None]) <= 0
+    members = members | empty[:, None, :]
+    best_x = np.zeros((m, model.n_variables))
+    best_f = np.full(m, np.inf)
+    families = len({c.expr for c in model.spec.components})
+    if families == 1:
+        orders = [np.arange(s)]
+    elif s <= 4:
+        from itertools import permutations
+
+        orders = [np.array(p) for p in permutations(range(s))]
+    else:
+        raise NotImplementedError("initial_guesses: mixed families with s > 4")
+    anchor = model.spec.anchor
+    for order in orders:
+        m_a = members[:, :, order[anchor]]
+        sol_c = _wls_batch(design, heights, w * m_a)
+        n_init = e_d[None, :] - _contract(sol_c[:, None, 1:], frame_e.T[None])[:, 0]
+        norm = np.linalg.norm(n_init, axis=1)
+        x0 = np.zeros((m, model.n_variables))
+        x0[:, :d] = n_init / norm[:, None]
+        x0[:, d] = sol_c[:, 0] / norm
+        r0 = _residuals_padded(kernels, x0, qr, length)  # (m, K, s) at theta = 0
+        jac = [np.zeros((m, size, sl.stop - sl.start)) for sl in model.param_slices]
+        for k in range(max((sl.stop - sl.start for sl in model.param_slices), default=0)):
+            xk = x0.copy()
+            for sl in model.param_slices:
+                if sl.start + k < sl.stop:
+                    xk[:, sl.start + k] = 1.0
+            rk = _residuals_padded(kernels, xk, qr, length)
+            for j, sl in enumerate(model.param_slices):
+                if sl.start + k < sl.stop:
+                    jac[j][:, :, k] = r0[:, :, j] - rk[:, :, j]  # g(e_k) - g(0)
+        for j, sl in enumerate(model.param_slices):
+            p = sl.stop - sl.start
+            if p == 0:
+                continue
+            wj = w * members[:, :, order[j]]
+            wjac = jac[j] * wj[:, :, None]
+            a = _ksum(wjac[:, :, :, None] * jac[j][:, :, None, :]) + ridge * np.eye(p)
+            # The fit of g(c; theta) to the heights h - xi0: J theta ~ r at theta = 0.
+            b = _ksum(wjac * r0[:, :, j, None])
+            x0[:, sl] = _ridge_solve(a, b, ridge)
+        lo = np.arange(m, dtype=np.int64) * size
+        f = kernels.value(lo, lo + size, x0, qr.reshape(m * size, d), w.reshape(-1), length)
+        better = f < best_f
+        best_x[better] = x0[better]
+        best_f[better] = f[better]
+    return rot, best_x
+
+
+def _ridge_solve(a: np.ndarray, b: np.ndarray, ridge: float, n_iter: int = 8) -> np.ndarray:
+    """Solve (a - ridge I) theta = b, a (m, p, p) including the ridge, by refinement.
+
+    The Gauss-Newton steps of :func:`_fit_component` from theta = 0: the first is
+    ridge-regularised, the next ones remove the ridge's bias.
+    """
+    p = a.shape[-1]
+    plain = a - ridge * np.eye(p)
+    theta = np.zeros(b.shape)
+    rows = np.arange(len(b))
+    for _ in range(n_iter):
+        rhs = b[rows] - _contract(theta[rows, None, :], plain[rows])[:, 0]
+        step = np.linalg.solve(a[rows], rhs[:, :, None])[:, :, 0]
+        theta[rows] += step
+        rows = rows[np.max(np.abs(step), axis=1) >= 1e-12]  # each row stops on its own
+        if rows.size == 0:
+            break
+    return theta
+
+
+def _residuals_padded(kernels, x, qr, length) -> np.ndarray:
+    """Residuals (m, K, s) of every padded point of every row (the kernels' C loop)."""
+    m, size, d = qr.shape
+    lo = np.arange(m, dtype=np.int64) * size
+    r = kernels.residuals(lo, lo + size, x, qr.reshape(m * size, d), length)
+    return r.reshape(m, size, -1)
+
+
+def _frames_with_normals(axes: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """:func:`_frame_with_normal` of m rows: axes (m, d, d), normals (m, d)."""
+    m, d, _ = axes.shape
+    nrm = normals / np.linalg.norm(normals, axis=1)[:, None]
+    tang = np.zeros((m, d - 1, d))
+    count = np.zeros(m, dtype=np.int64)
+    for i in range(d):
+        a = axes[:, i].copy()
+        for t in range(d - 1):
+            has = count > t
+            a -= np.where(has, np.einsum("md,md->m", a, tang[:, t]), 0.0)[:, None] * tang[:, t]
+        a -= np.einsum("md,md->m", a, nrm)[:, None] * nrm
+        size = np.linalg.norm(a, axis=1)
+        ok = (size > 1e-8) & (count < d - 1)
+        rows = np.flatnonzero(ok)
+        tang[rows, count[rows]] = a[rows] / size[rows, None]
+        count[rows] += 1
+    return np.concatenate([tang, nrm[:, None, :]], axis=1)

@@ -21,8 +21,9 @@ With the defaults that is 11 candidates (4 + 4 + 3). The anchored component is t
 
 Criterion (:func:`mixture_bic`)
 -------------------------------
-A candidate is solved exactly as a fixed model would be (:class:`~mmcsa_sym.solver.LocalSolver`
-with the same weights, refinement, normal hint and fallback chain), so where it is chosen its
+A candidate is solved exactly as a fixed model would be
+(:func:`mmcsa_sym.local.stage.solve_chunk` with the same backend, weights, refinement, normal
+hint and fallback chain), so where it is chosen its
 targets are those of the fixed-model fit. Its solved geometry gives the residual r_il of
 neighbour i to component l along the normal (normalised by the neighbourhood radius L). The
 heights of the points are modelled as a mixture of one Gaussian per sheet and a uniform
@@ -100,7 +101,7 @@ references of the nearest level (see :func:`label_by_level`).
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -426,18 +427,6 @@ class CandidateSolutions:
         )
 
 
-def _residuals(local, q: np.ndarray, rotation: np.ndarray, x: np.ndarray, length: float):
-    """(k, s) residuals of the neighbours to every solved component (normalised units)."""
-    from mmcsa_sym.solver import padded_size
-
-    k, d = q.shape
-    size = padded_size(k)
-    qr = np.zeros((size, d))
-    qr[:k] = q @ rotation.T
-    p = np.concatenate([qr.ravel(order="F"), np.zeros(size), [length]])
-    return np.asarray(local.residual_function(size)(x, p))[:k]
-
-
 def select_chunk(
     candidates: Sequence[ModelSpec],
     chunk,
@@ -447,100 +436,79 @@ def select_chunk(
     refine: int = 0,
     fallback: bool = True,
     nlpsol_opts: dict | None = None,
+    solver: str | Callable = "newton",
     score_weights: str = "ball",
     progress: Callable[[int], None] | None = None,
 ) -> CandidateSolutions:
     """Solve and score every candidate at the reference points of one chunk.
 
+    Each candidate is solved by :func:`mmcsa_sym.local.stage.solve_chunk`, the
+    path of a fixed model (a fixed model is a selection with one candidate):
+    same backend, fallback chain and refit.
+
     Parameters
     ----------
     candidates : sequence of ModelSpec
     chunk : mmcsa_sym.local.Chunk
-    weight, init, refine, fallback, nlpsol_opts
-        As for :func:`mmcsa_sym.local.solve_chunk`: each candidate is solved exactly as a fixed
-        model would be.
+    weight, init, refine, fallback, nlpsol_opts, solver
+        As for :func:`mmcsa_sym.local.stage.solve_chunk`.
     score_weights : {"ball", "fit"}
         Point weights of the likelihood (module docstring).
     progress : callable, optional
-        Called with 1 after each reference point.
+        Called with the number of reference points done.
 
     Returns
     -------
     CandidateSolutions
     """
-    from mmcsa_sym.initial import initial_guess
-    from mmcsa_sym.local import fallback_steps
+    from mmcsa_sym.local.stage import solve_chunk
     from mmcsa_sym.neighbourhoods import WEIGHTS
-    from mmcsa_sym.solver import LocalSolver
 
     if score_weights not in SCORE_WEIGHTS:
         raise InputError(
             f"score_weights: expected one of {', '.join(SCORE_WEIGHTS)}, got {score_weights!r}"
         )
-    solvers = [
-        LocalSolver(c, nlpsol_opts=nlpsol_opts, init=init, refine=refine) for c in candidates
-    ]
-    n_params = [n_free_parameters(c) for c in candidates]
-    steps = fallback_steps(weight, fallback)
     m = len(chunk.references)
     dim = chunk.references.shape[1]
     s_max = max(c.s for c in candidates)
     out = CandidateSolutions.empty(m, len(candidates), s_max, dim)
-    for i in range(m):
-        x_ref = chunk.references[i]
-        nb = chunk.points[chunk.index[i]]
-        hint = None if chunk.normals is None else chunk.normals[i]
-        scale = chunk.scale[i]
-        weights = {wname: WEIGHTS[wname](nb, x_ref) for _, wname, _ in steps}
-        w_score = weights[weight] if score_weights == "fit" else np.ones(len(nb))
-        for c, local in enumerate(solvers):
-            reasons = []
-            for j, (name, wname, side) in enumerate(steps):
-                w = weights[wname]
-                # The guess is made here rather than inside solve() to keep its rotation:
-                # the residuals are evaluated in the solver's rotated frame.
-                q, wq, length, _, basis = local.prepare(x_ref, nb, w, scale)
-                guess = None
-                if np.count_nonzero(wq > 0) >= local.model.n_variables and length > 0:
-                    guess = initial_guess(
-                        local.model, q, wq, scheme=init, side=side, length=length,
-                        normal=None if basis is not None else hint,
-                    )
-                res = local.solve(x_ref, nb, w, scale=scale, guess=guess, side=side,
-                                  normal_hint=hint)
-                if res.success or j == len(steps) - 1 or res.status == 5:
-                    out.status[i, c] = res.status
-                    out.nit[i, c] = res.nit
-                    out.fun[i, c] = res.fun
-                    out.normals[i, c] = res.normal
-                    out.origins[i, c] = res.origin
-                if res.success:
-                    out.success[i, c] = True
-                    out.step[i, c] = j
-                    out.targets[i, c, : local.model.s] = res.targets
-                    r = _residuals(local, q, guess.rotation, res.x, length)
-                    fit = mixture_bic(r, w_score, n_params[c])
-                    out.bic[i, c] = fit.bic
-                    out.sigma[i, c] = fit.sigma
-                    out.degenerate[i, c] = bool(fit.degenerate)
-                    out.messages[i][c] = name + (f"; {fit.degenerate}" if fit.degenerate else "")
-                    break
-                reasons.append(f"{name}: {res.message}")
-                if res.status == 5:
-                    break  # no weighting can add the missing neighbours
-            if not out.success[i, c]:
-                out.messages[i][c] = "; ".join(reasons)
-        if progress is not None:
-            progress(1)
+    w_score = [
+        WEIGHTS[weight](chunk.points[ix], x) if score_weights == "fit" else np.ones(len(ix))
+        for ix, x in zip(chunk.index, chunk.references, strict=True)
+    ]
+    for c, cand in enumerate(candidates):
+        sol = solve_chunk(
+            cand, chunk, weight=weight, init=init, refine=refine, fallback=fallback,
+            nlpsol_opts=nlpsol_opts, solver=solver, keep_residuals=True,
+        )  # fmt: skip
+        n_params = n_free_parameters(cand)
+        out.status[:, c] = sol.status
+        out.nit[:, c] = sol.nit
+        out.fun[:, c] = sol.fun
+        out.normals[:, c] = sol.normals
+        out.origins[:, c] = sol.origins
+        out.success[:, c] = sol.success
+        out.step[:, c] = sol.step
+        out.targets[:, c, : cand.s] = sol.targets
+        for i in range(m):
+            out.messages[i][c] = sol.messages[i]
+            if not sol.success[i]:
+                continue
+            fit = mixture_bic(sol.residuals[i], w_score[i], n_params)
+            out.bic[i, c] = fit.bic
+            out.sigma[i, c] = fit.sigma
+            out.degenerate[i, c] = bool(fit.degenerate)
+            if fit.degenerate:
+                out.messages[i][c] += f"; {fit.degenerate}"
+    if progress is not None:
+        progress(m)
     return out
 
 
-def _select_chunk_star(args: tuple) -> CandidateSolutions:
-    candidates, chunk, kwargs = args
-    return select_chunk(candidates, chunk, **kwargs)
+def _select_chunk_kw(chunk, *, candidates, progress=None, **kwargs) -> CandidateSolutions:
+    return select_chunk(candidates, chunk, progress=progress, **kwargs)
 
 
-# ----------------------------------------------------------------------------- pooling
 def pool_scores(
     references: np.ndarray,
     scores: np.ndarray,
@@ -776,6 +744,7 @@ def select_models(
     refine: int = 0,
     fallback: bool = True,
     nlpsol_opts: dict | None = None,
+    solver: str | Callable = "newton",
     normals: np.ndarray | None = None,
     score_weights: str = "ball",
     n_pool: int = DEFAULT_POOL,
@@ -796,7 +765,7 @@ def select_models(
         Neighbours of each reference point into ``points``.
     scale : (m,) float
         Neighbourhood radii.
-    weight, init, refine, fallback, nlpsol_opts, normals
+    weight, init, refine, fallback, nlpsol_opts, solver, normals
         As for :func:`mmcsa_sym.local.solve_local_models`.
     score_weights : {"ball", "fit"}
         Point weights of the likelihood (module docstring).
@@ -810,17 +779,19 @@ def select_models(
     -------
     Selection
     """
-    from mmcsa_sym.local import fallback_steps, make_chunks
+    from mmcsa_sym.local.stage import fallback_steps, map_chunks_of
 
     candidates = list(candidates)
     if not candidates:
         raise InputError("candidates: expected at least one candidate model")
     kwargs = {
+        "candidates": candidates,
         "weight": weight,
         "init": init,
         "refine": refine,
         "fallback": fallback,
         "nlpsol_opts": nlpsol_opts,
+        "solver": solver,
         "score_weights": score_weights,
     }
     m = len(references)
@@ -834,23 +805,11 @@ def select_models(
 
             bar = tqdm(total=m, unit="point", desc="model selection", leave=False)
         try:
-            if map_chunks is None and n_jobs == 1:
-                chunk = make_chunks(points, references, index, scale, 1, normals)[0]
-                sol = select_chunk(
-                    candidates, chunk, progress=bar.update if bar else None, **kwargs
-                )
-            else:
-                # Several chunks per worker keep the pool busy when chunks differ in cost.
-                n_chunks = max(1, n_jobs) * 4 if map_chunks is None else max(1, min(m, 64))
-                chunks = make_chunks(points, references, index, scale, n_chunks, normals)
-                args = [(candidates, ch, kwargs) for ch in chunks]
-                mapper = map_chunks if map_chunks is not None else _process_map(n_jobs)
-                parts = []
-                for part in mapper(_select_chunk_star, args):
-                    parts.append(part)
-                    if bar:
-                        bar.update(len(part.bic))
-                sol = CandidateSolutions.concatenate(parts)
+            parts = map_chunks_of(
+                _select_chunk_kw, points, references, index, scale, kwargs, normals=normals,
+                n_jobs=n_jobs, map_chunks=map_chunks, progress=bar.update if bar else None,
+            )  # fmt: skip
+            sol = parts[0] if len(parts) == 1 else CandidateSolutions.concatenate(parts)
         finally:
             if bar:
                 bar.close()
@@ -871,18 +830,6 @@ def select_models(
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
     return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
-
-
-def _process_map(n_jobs: int) -> Callable[[Callable, Iterable], Iterable]:
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    def run(fn: Callable, args: Iterable) -> Iterable:
-        # spawn: CasADi and IPOPT keep native state that is not fork-safe (as in local.py).
-        with ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("spawn")) as pool:
-            yield from pool.map(fn, args)
-
-    return run
 
 
 # ----------------------------------------------------------------------------- options

@@ -3,18 +3,26 @@
 from __future__ import annotations
 
 import itertools
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from conftest import FAMILIES, exact_neighbourhood, match_targets
 from scipy.spatial import cKDTree
 
-from mmcsa_sym import batch
-from mmcsa_sym.compiled import Kernels, model_kernels
 from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.initial import initial_guess
-from mmcsa_sym.local import make_chunks, solve_chunk, solve_local_models
-from mmcsa_sym.solver import LocalSolver
+from mmcsa_sym.local import (
+    LocalProblem,
+    LocalSolver,
+    Status,
+    make_chunks,
+    solve_chunk,
+    solve_local_models,
+    solve_rows,
+)
+from mmcsa_sym.local import newton as batch
+from mmcsa_sym.local.kernels import Kernels, model_kernels
 from mmcsa_sym.spec import builtin_model_names
 
 
@@ -32,14 +40,23 @@ def _cases(rng, families, n, noise, **kwargs):
     return out
 
 
-def _batch(local, cases, **kwargs):
-    return batch.solve_batch(
-        local,
+def _batch(local, cases, **options):
+    """The Newton backend alone (no IPOPT for what it defers): one result per case or None."""
+    res = solve_rows(
+        local.model,
         np.array([nb.reference for nb in cases]),
         [nb.points for nb in cases],
         [nb.weights for nb in cases],
-        **kwargs,
+        refine=local.refine,
+        solver="newton",
+        reference=None,
+        options={"compiled": local.compiled, **options},
     )
+    fields = ("x", "fun", "nit", "status", "normal", "offsets", "targets", "success")
+    return [
+        SimpleNamespace(**{f: getattr(res, f)[j] for f in fields}) if res.success[j] else None
+        for j in range(len(cases))
+    ]
 
 
 def test_every_builtin_model_is_covered():
@@ -146,21 +163,21 @@ def _chunk(rng, name, n, noise):
     return make_chunks(points, refs, index, scale, 1)[0]
 
 
-def test_references_the_batch_gives_up_on_are_solved_by_ipopt(rng, monkeypatch):
+def test_references_the_batch_gives_up_on_are_solved_by_ipopt(rng):
     chunk = _chunk(rng, "two-paraboloids", 5, 1e-4)
     expected = solve_chunk("two-paraboloids", chunk, solver="ipopt")
     handed_back = []
-    original = batch.solve_batch
 
-    def one_step(*args, **kwargs):
+    def one_step(problem: LocalProblem):
         # One Newton step cannot reach tol from the initial guess on noisy data.
-        out = original(*args, **{**kwargs, "max_iter": 1})
-        handed_back.extend(i for i, r in enumerate(out) if r is None)
+        problem.options = {**problem.options, "max_iter": 1}
+        out = batch.newton_backend(problem)
+        handed_back.extend(np.flatnonzero(out.status == Status.DEFERRED).tolist())
         return out
 
-    monkeypatch.setattr(batch, "solve_batch", one_step)
-    got = solve_chunk("two-paraboloids", chunk, solver="batch")
-    assert handed_back == list(range(len(chunk.references)))
+    got = solve_chunk("two-paraboloids", chunk, solver=one_step)
+    # Every well-posed reference point (the last has too few neighbours) was deferred.
+    assert handed_back == list(range(len(chunk.references) - 1))
     np.testing.assert_array_equal(got.success, expected.success)
     np.testing.assert_array_equal(got.status, expected.status)
     np.testing.assert_array_equal(got.targets, expected.targets)  # the IPOPT path itself
@@ -177,7 +194,7 @@ def test_batch_chunk_matches_ipopt_chunk(rng):
     np.testing.assert_allclose(b.targets[a.success], a.targets[a.success], rtol=0, atol=1e-7)
     assert a.messages == b.messages
     with pytest.raises(ValueError, match="unknown solver"):
-        solve_chunk("plane-paraboloid", chunk, solver="newton")
+        solve_chunk("plane-paraboloid", chunk, solver="no-such-solver")
 
 
 def test_batch_results_do_not_depend_on_grouping(rng):

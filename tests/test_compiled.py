@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from conftest import exact_neighbourhood, match_targets
 
-import mmcsa_sym.solver as solver_module
-from mmcsa_sym import compiled
+import mmcsa_sym.local.ipopt as solver_module
 from mmcsa_sym.cli import main
-from mmcsa_sym.solver import LocalSolver
+from mmcsa_sym.local import LocalSolver
+from mmcsa_sym.local import kernels as compiled
 from mmcsa_sym.symbolic import build_model
 
 REPO = Path(__file__).resolve().parent.parent
@@ -61,8 +61,8 @@ def test_second_run_of_a_model_compiles_nothing(fresh_cache, rng):
     # A new process finds the library on disk: it solves without compiling.
     code = """
         import numpy as np
-        from mmcsa_sym import compiled
-        from mmcsa_sym.solver import LocalSolver
+        from mmcsa_sym.local import kernels as compiled
+        from mmcsa_sym.local import LocalSolver
         rng = np.random.default_rng(0)
         t = rng.uniform(-1, 1, 80)
         pts = np.column_stack([t, np.where(np.arange(80) % 2, 0.3, 0.0)])
@@ -78,7 +78,7 @@ def test_concurrent_processes_compile_a_model_once(fresh_cache):
     code = """
         import os, sys, time
         from pathlib import Path
-        from mmcsa_sym import compiled
+        from mmcsa_sym.local import kernels as compiled
         from mmcsa_sym.symbolic import build_model
         build_model("mpa-curve")
         barrier = Path(sys.argv[1])

@@ -206,7 +206,7 @@ def test_interrupt_and_early_stop_close_the_client_not_the_cluster(monkeypatch, 
 
 def test_workers_with_another_version_are_refused(monkeypatch, scheduler):
     real = mmcsa_sym.__version__
-    monkeypatch.setattr(mmcsa_sym, "__version__", real + ".other")
+    monkeypatch.setattr(mmcsa_sym._version, "__version__", real + ".other")
     with pytest.raises(InputError, match=rf"dask worker tcp://\S+: mmcsa_sym is version {real};"):
         list(dask_map(scheduler)(abs, [-1]))
 

@@ -16,14 +16,14 @@ from conftest import SEED, random_rotation
 from hypothesis import Phase, example, given, settings
 from hypothesis import strategies as st
 
-import mmcsa_sym.solver as solver_module
+import mmcsa_sym.local.stage as solver_module
 from mmcsa_sym import MMCSA
 from mmcsa_sym.datasets import plane_pair, sine_curves, single_sheet, sphere_pair
 from mmcsa_sym.errors import DataError, InputError
 from mmcsa_sym.fitting import SheetFitError
 from mmcsa_sym.io import write_json
+from mmcsa_sym.local import STATUS_MESSAGES, SUCCESS_STATUSES, LocalSolver
 from mmcsa_sym.neighbourhoods import gauss_weights
-from mmcsa_sym.solver import STATUS_MESSAGES, SUCCESS_STATUSES, LocalSolver
 
 
 def fit(model: str, points, references=None, **kw) -> MMCSA:
@@ -223,19 +223,31 @@ def test_reference_exactly_on_a_sheet(tmp_path):
     np.testing.assert_allclose(np.sort(est.targets_[..., 2]), [[0.02, 0.04]] * 5, atol=1e-12)
 
 
+def _spy_guesses(monkeypatch) -> list:
+    """Record n0 (the row of the guess's rotation that maps n0 to e3) of every guess made."""
+    seen = []
+    one, many = solver_module.initial_guess, solver_module.initial_guesses
+
+    def spy_one(*args, **kwargs):
+        guess = one(*args, **kwargs)
+        seen.append(guess.rotation[-1].copy())
+        return guess
+
+    def spy_many(*args, **kwargs):
+        rot, x0 = many(*args, **kwargs)
+        seen.extend(r[-1].copy() for r in rot)
+        return rot, x0
+
+    monkeypatch.setattr(solver_module, "initial_guess", spy_one)
+    monkeypatch.setattr(solver_module, "initial_guesses", spy_many)
+    return seen
+
+
 def test_initial_normal_pointing_down(tmp_path, monkeypatch):
     # References on the lower of two clean planes: their neighbourhoods' centroid lies above
     # them, so the initial normal n0 points down (n3 = -1, the pole of u(n), v(n) in the
     # paper's parametrisation). The solver's rotated frame must not care.
-    seen = []
-    real = solver_module.initial_guess
-
-    def spy(*args, **kwargs):
-        guess = real(*args, **kwargs)
-        seen.append(guess.rotation[-1].copy())  # the row that maps n0 to e3 is n0
-        return guess
-
-    monkeypatch.setattr(solver_module, "initial_guess", spy)
+    seen = _spy_guesses(monkeypatch)
     data = plane_pair(n=1500, noise_fraction=0.0, seed=4, grid=3)
     refs = data.references.copy()
     refs[:, 2] = 0.02
@@ -253,13 +265,9 @@ def test_initial_normal_exactly_minus_e3(monkeypatch):
     x = np.array([0.1, -0.1, 0.02])
     nb = data.points[np.linalg.norm(data.points - x, axis=1) < 0.06]
     local = LocalSolver("two-planes")
-    seen = []
-    real = solver_module.initial_guess
-    monkeypatch.setattr(
-        solver_module, "initial_guess", lambda *a, **k: seen.append(real(*a, **k)) or seen[-1]
-    )
+    seen = _spy_guesses(monkeypatch)
     res = local.solve(x, nb, gauss_weights(nb, x), normal_hint=np.array([0.0, 0.0, -1.0]))
-    np.testing.assert_array_equal(seen[0].rotation[-1], [0.0, 0.0, -1.0])
+    np.testing.assert_array_equal(seen[0], [0.0, 0.0, -1.0])
     assert res.success
     np.testing.assert_allclose(np.sort(res.targets[:, 2]), [0.02, 0.04], atol=1e-12)
     np.testing.assert_allclose(np.abs(res.normal), [0.0, 0.0, 1.0], atol=1e-12)

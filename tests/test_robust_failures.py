@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,9 +17,9 @@ import pytest
 from mmcsa_sym import MMCSA
 from mmcsa_sym.cli import main
 from mmcsa_sym.datasets import plane_pair
-from mmcsa_sym.neighbourhoods import gauss_weights, inverse_square_weights
+from mmcsa_sym.local import STATUS_MESSAGES, Status, registry
+from mmcsa_sym.local.ipopt import ipopt_backend
 from mmcsa_sym.outputs import write_fit
-from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver
 
 STEPS = ["gauss", "inverse-square", "gauss, other side"]
 
@@ -31,44 +30,35 @@ def data():
 
 
 class ForcedSolve:
-    """Replaces LocalSolver.solve: step j of reference i fails when j < fail[i].
+    """A backend (IPOPT underneath): step j of reference i fails when j < fail[i].
 
-    References are numbered in the order their first solve comes (one process, in order).
-    Every call is recorded as (reference, weight name, side).
+    Registered as solver "forced" for the test; every product solve of a reference point is
+    recorded (the refit's solves are not counted).
     """
 
     def __init__(self, fail: dict[int, int], raise_at: int | None = None) -> None:
         self.fail = fail
         self.raise_at = raise_at
-        self.refs: list[tuple] = []
-        self.calls: list[tuple[int, str, int]] = []
-        self.real = LocalSolver.solve
+        self.calls: list[int] = []
+        self.__name__ = "forced"
 
     def install(self, monkeypatch) -> None:
-        forced = self
+        monkeypatch.setitem(registry._BACKENDS, "forced", self)
 
-        def solve(solver, reference, neighbours, weights, **kw):
-            return forced(solver, reference, neighbours, weights, **kw)
-
-        monkeypatch.setattr(LocalSolver, "solve", solve)
-
-    def __call__(self, solver, reference, neighbours, weights, **kw):
-        key = tuple(np.asarray(reference).tolist())
-        if key not in self.refs:
-            self.refs.append(key)
-        i = self.refs.index(key)
-        gauss = np.allclose(weights, gauss_weights(neighbours, reference), rtol=1e-12, atol=0)
-        inverse = np.allclose(
-            weights, inverse_square_weights(neighbours, reference), rtol=1e-12, atol=0
-        )
-        assert gauss != inverse
-        step = sum(1 for c in self.calls if c[0] == i)
-        self.calls.append((i, "gauss" if gauss else "inverse-square", kw.get("side", 1)))
-        if i == self.raise_at:
-            raise RuntimeError("Error in Function::call for 'solver'\n  boom: forced by the test")
-        res = self.real(solver, reference, neighbours, weights, **kw)
-        if step < self.fail.get(i, 0):
-            return replace(res, success=False, status=3, message="IPOPT failed: forced")
+    def __call__(self, problem):
+        res = ipopt_backend(problem)
+        if problem.objective != "product":
+            return res
+        for j, i in enumerate(problem.index.tolist()):
+            step = self.calls.count(i)
+            self.calls.append(i)
+            if i == self.raise_at:
+                message = "Error in Function::call for 'solver'\n  boom: forced by the test"
+                raise RuntimeError(message)
+            if step < self.fail.get(i, 0):
+                res.success[j] = False
+                res.status[j] = Status.SOLVER_FAILED
+                res.message[j] = "IPOPT failed: forced"
         return res
 
 
@@ -78,11 +68,9 @@ def _run_cli(tmp_path, data, capsys, *extra):
     refs = tmp_path / "refs.xyz"
     np.savetxt(refs, data.references)
     out = tmp_path / "out"
-    # The IPOPT path: the batch solver runs the first step for all reference points
-    # at once and then hands its failures to this same chain.
     code = main(["fit", str(src), "--model", "two-planes", "--out", str(out), "--quiet",
                  "--no-preview", "--references", str(refs),
-                 "--solver", "ipopt", *extra])  # fmt: skip
+                 "--solver", "forced", *extra])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     return out, json.loads((out / "summary.json").read_text())
 
@@ -99,14 +87,8 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
     forced.install(monkeypatch)
     out, summary = _run_cli(tmp_path, data, capsys)
     m = len(data.references)
-    # The chain runs in the issue's order, and stops at the first success.
-    assert [c[1:] for c in forced.calls if c[0] == 2] == [
-        ("gauss", 1),
-        ("inverse-square", 1),
-        ("gauss", -1),
-    ]
-    assert [c[1:] for c in forced.calls if c[0] == 0] == [("gauss", 1), ("inverse-square", 1)]
-    assert all(len([c for c in forced.calls if c[0] == i]) == 1 for i in range(3, m))
+    # The chain stops at the first success (its order: the failure message below).
+    assert [forced.calls.count(i) for i in range(m)] == [2, 3, 3] + [1] * (m - 3)
     steps = [r["step"] for r in summary["references"]]
     assert steps == ["inverse-square", "gauss, other side", None] + ["gauss"] * (m - 3)
     assert [r["reference"] for r in summary["references"]] == list(range(m))
@@ -136,26 +118,23 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
 def test_fallback_can_be_switched_off(data, monkeypatch):
     forced = ForcedSolve({0: 1})
     forced.install(monkeypatch)
-    est = MMCSA("two-planes", solver="ipopt", fallback=False, fit_sheets=False).fit(
+    est = MMCSA("two-planes", solver="forced", fallback=False, fit_sheets=False).fit(
         data.points, references=data.references
     )
     assert est.fallback_steps_ == ["gauss"]
     assert not est.success_[0] and est.success_[1:].all()
     assert est.messages_[0] == "gauss: IPOPT failed: forced"
-    assert len([c for c in forced.calls if c[0] == 0]) == 1
+    assert forced.calls.count(0) == 1
 
 
 def test_inverse_square_first_skips_that_step(data, monkeypatch):
     forced = ForcedSolve({0: 3})
     forced.install(monkeypatch)
-    est = MMCSA("two-planes", solver="ipopt", weight="inverse-square", fit_sheets=False).fit(
+    est = MMCSA("two-planes", solver="forced", weight="inverse-square", fit_sheets=False).fit(
         data.points, references=data.references
     )
     assert est.fallback_steps_ == ["inverse-square", "inverse-square, other side"]
-    assert [c[1:] for c in forced.calls if c[0] == 0] == [
-        ("inverse-square", 1),
-        ("inverse-square", -1),
-    ]
+    assert forced.calls.count(0) == 2
     assert est.messages_[0] == (
         "inverse-square: IPOPT failed: forced; inverse-square, other side: IPOPT failed: forced"
     )

@@ -43,7 +43,7 @@ def shoot_at(n):
         os.kill(os.getpid(), sig)
 
 if moment == "solve":
-    from mmcsa_sym.solver import LocalSolver
+    from mmcsa_sym.local import LocalSolver
     real_solve = LocalSolver.solve
     def solve(self, *args, **kwargs):
         shoot_at(3)

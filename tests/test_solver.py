@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import FAMILIES, exact_neighbourhood, match_targets, random_rotation
 
-from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver, padded_size
+from mmcsa_sym.local import STATUS_MESSAGES, LocalSolver, padded_size
 from mmcsa_sym.spec import builtin_model_names, load_model
 
 

@@ -8,7 +8,7 @@ import pytest
 import sympy
 
 from mmcsa_sym.errors import SpecError
-from mmcsa_sym.solver import LocalSolver
+from mmcsa_sym.local import LocalSolver
 from mmcsa_sym.spec import builtin_model_names, load_model
 from mmcsa_sym.symbolic import build_model, frame_vectors, sympy_to_casadi
 

@@ -10,7 +10,7 @@ Lagrangian is a Newton step on the sphere: with the least-squares multiplier
 lambda = -(n . grad_n f) / 2, the step solves the KKT system in the tangent
 space of n.n = 1 (the reduced Hessian Z^T (H + 2 lambda I_n) Z), and the
 iterate returns to the sphere by normalising n (a retraction). Per-point
-kernels with their exact Hessians (:mod:`mmcsa_sym.compiled`) are summed for
+kernels with their exact Hessians (:mod:`mmcsa_sym.local.kernels`) are summed for
 all models by one C call; the small dense linear algebra is batched numpy.
 
 Globalisation: where the reduced Hessian is not positive definite it is
@@ -24,27 +24,23 @@ sharpens x in flat directions. A converged point must also be a strict local
 minimum (positive definite reduced Hessian).
 
 Anything the batch cannot vouch for (no convergence in ``max_iter``
-iterations, a failed line search, a saddle, a failed check of
-:meth:`LocalSolver._result`) is returned as None, and the caller solves that
-reference point with IPOPT. Initial guesses, the assignment refit and the
-results are those of :meth:`mmcsa_sym.solver.LocalSolver.solve`.
+iterations, a failed line search, a saddle) is answered with
+:attr:`~mmcsa_sym.local.problem.Status.DEFERRED`, and the stage solves that
+row with IPOPT.
 """
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from mmcsa_sym.compiled import Kernels, model_kernels
-from mmcsa_sym.initial import InitialGuess
-from mmcsa_sym.solver import STATUS_MESSAGES, LocalResult, LocalSolver
+from mmcsa_sym.local.kernels import Kernels, model_kernels
+from mmcsa_sym.local.problem import STATUS_MESSAGES, LocalProblem, ProblemResult, Status
 
-__all__ = ["DEFAULT_TOL", "MAX_ITER", "NewtonResult", "newton_sphere", "solve_batch"]
+__all__ = ["DEFAULT_TOL", "MAX_ITER", "NewtonResult", "newton_backend", "newton_sphere"]
 
-#: IPOPT's ``tol`` of :data:`mmcsa_sym.solver.DEFAULT_IPOPT_OPTIONS`.
+#: IPOPT's ``tol`` of :data:`mmcsa_sym.local.problem.DEFAULT_IPOPT_OPTIONS`.
 DEFAULT_TOL = 1e-12
 #: Newton iterations before a model is handed to IPOPT.
 MAX_ITER = 50
@@ -303,223 +299,35 @@ def _line_search(kernels, lo, hi, q, w, length, x, f, slope, step, d, objective)
     return out, accepted
 
 
-@dataclass
-class _Prepared:
-    """What LocalSolver.solve hands to solve_normalised for one reference point."""
+def newton_backend(problem: LocalProblem) -> ProblemResult:
+    """Solve every row of ``problem`` with the batched Newton method.
 
-    index: int  # position in the caller's list
-    q: np.ndarray  # (k, d) normalised, not rotated
-    w: np.ndarray
-    length: float
-    guess: InitialGuess
-    origin: np.ndarray
-    basis: np.ndarray | None
-
-
-class _Capture:
-    """Stands in for LocalSolver.solve_normalised.
-
-    :meth:`LocalSolver.solve` runs unchanged (normalisation, the checks that
-    end a solve early, the initial guess, the normal-hint check); only the
-    solve itself is replaced: the first pass records its inputs, the second
-    returns the batch's result.
+    Options read from ``problem.options``: ``"compiled"`` (kernels), ``"tol"``
+    (default :data:`DEFAULT_TOL`), ``"max_iter"`` (default :data:`MAX_ITER`),
+    ``"block"`` (rows per vectorised solve, bounds the memory; default 256).
+    A row that does not converge to a strict local minimum is
+    :attr:`Status.DEFERRED`.
     """
-
-    def __init__(self, local: LocalSolver) -> None:
-        self.local = local
-        self.seen: dict | None = None
-        self.result: LocalResult | None = None
-
-    def __call__(self, q, w, length, guess, *, origin, basis=None) -> LocalResult:
-        if self.result is not None:
-            return self.result
-        self.seen = {"q": q, "w": w, "length": length, "guess": guess, "origin": origin,
-                     "basis": basis}  # fmt: skip
-        return self.local._failure(3, origin, basis, "batched")
-
-
-def solve_batch(
-    local: LocalSolver,
-    references: np.ndarray,
-    neighbours: Sequence[np.ndarray],
-    weights: Sequence[np.ndarray],
-    *,
-    scales: Sequence[float] | None = None,
-    side: int = 1,
-    normal_hints: np.ndarray | None = None,
-    init: str | None = None,
-    kernels: Kernels | None = None,
-    tol: float = DEFAULT_TOL,
-    max_iter: int = MAX_ITER,
-    block: int = 256,
-) -> list[LocalResult | None]:
-    """Solve the local models of many reference points with the batched Newton method.
-
-    Each reference point goes through :meth:`LocalSolver.solve` as with IPOPT
-    (same normalisation, checks, initial guess and normal-hint check); only the
-    numerical solve is batched.
-
-    Parameters
-    ----------
-    local : LocalSolver
-        Supplies the model, the initialisation scheme, ``refine`` and the results.
-    references : (m, D) float
-    neighbours : sequence of m (k_i, D) float
-    weights : sequence of m (k_i,) float
-    scales : (m,) float, optional
-        L of each neighbourhood (default: its radius), as in :meth:`LocalSolver.solve`.
-    side : {1, -1}
-    normal_hints : (m, D) float, optional
-    init : {"cluster", "paper"}, optional
-    kernels : Kernels, optional
-        Default: the model's, compiled when ``local.compiled``.
-    tol, max_iter : see :func:`newton_sphere`
-    block : int
-        Reference points per vectorised solve (bounds the memory).
-
-    Returns
-    -------
-    list of LocalResult or None
-        One per reference point; None where the batch does not vouch for a
-        solution and the caller must run :meth:`LocalSolver.solve` (also where
-        that ends early, e.g. too few neighbours). Every returned result is a
-        success.
-    """
-    if kernels is None:
-        kernels = model_kernels(local.model, compiled=local.compiled)
-    m = len(references)
-    out: list[LocalResult | None] = [None] * m
-    probe = copy.copy(local)  # its solve_normalised is swapped; ``local`` stays untouched
-    for start in range(0, m, block):
-        items = range(start, min(m, start + block))
-
-        def run(i: int, capture: _Capture, guess: InitialGuess | None = None) -> LocalResult:
-            probe.solve_normalised = capture
-            return probe.solve(
-                references[i], neighbours[i], weights[i],
-                scale=None if scales is None else scales[i], guess=guess, init=init,
-                side=side, normal_hint=None if normal_hints is None else normal_hints[i],
-            )  # fmt: skip
-
-        prepared = []
-        for i in items:
-            capture = _Capture(local)
-            try:
-                run(i, capture)
-            except Exception:
-                # Left to the caller's IPOPT path, which reports it for this
-                # reference point alone.
-                continue
-            if capture.seen is not None:  # else LocalSolver.solve ended early
-                prepared.append(_Prepared(index=i, **capture.seen))
-        solved = _solve_prepared(local, kernels, prepared, tol, max_iter)
-        for item, res in zip(prepared, solved, strict=True):
-            if res is None:
-                continue
-            capture = _Capture(local)
-            capture.result = res
-            final = run(item.index, capture, guess=item.guess)
-            out[item.index] = final if final.success else None
-    return out
-
-
-def _solve_prepared(local, kernels, prepared, tol, max_iter) -> list[LocalResult | None]:
-    if not prepared:
-        return []
-    counts = np.array([len(p.q) for p in prepared], dtype=np.int64)
-    hi = np.cumsum(counts)
-    lo = hi - counts
-    q = np.concatenate([p.q @ p.guess.rotation.T for p in prepared])
-    w = np.concatenate([p.w for p in prepared])
-    length = np.array([p.length for p in prepared])
-    x0 = np.stack([np.asarray(p.guess.x0, dtype=float) for p in prepared])
-    prod = newton_sphere(kernels, lo, hi, q, w, length, x0, tol=tol, max_iter=max_iter)
-    x, nit, ok = prod.x, prod.nit.copy(), prod.converged.copy()
-    if local.refine and local.model.s > 1:
-        x, extra, ok = _refine(local, kernels, lo, hi, q, w, length, x, ok, tol, max_iter)
-        nit += extra
-    results: list[LocalResult | None] = []
-    # LocalSolver._result builds every result; only the offsets g_l(0) it
-    # needs are evaluated for all models at once (the same CasADi function).
-    offsets = _ModelWithOffsets(local.model, x, length)
-    builder = copy.copy(local)
-    builder.model = offsets
-    for j, p in enumerate(prepared):
-        if not ok[j]:
-            results.append(None)
-            continue
-        offsets.row = j
-        res = builder._result(
-            x[j], float(prod.fun[j]), int(nit[j]), 0, STATUS_MESSAGES[0], p.length,
-            p.guess.rotation, p.origin, p.basis,
-        )  # fmt: skip
-        results.append(res if res.success else None)
-    return results
-
-
-class _ModelWithOffsets:
-    """A SymbolicModel whose ``target_offsets`` were evaluated for m solutions at once.
-
-    One mapped call of the model's offsets function replaces m calls of it
-    (each costs about as much as a Newton iteration of the batch in call
-    overhead); every other attribute is the model's.
-    """
-
-    def __init__(self, model, x: np.ndarray, length: np.ndarray) -> None:
-        self._model = model
-        self.row = 0
-        self._x = x
-        self._length = length
-        fn = model._offsets.map(len(x))
-        self._table = np.asarray(fn(x.T, length[None, :])).reshape(model.s, len(x)).T
-
-    def target_offsets(self, x: np.ndarray, length: float = 1.0) -> np.ndarray:
-        j = self.row
-        if np.array_equal(x, self._x[j]) and length == self._length[j]:
-            return self._table[j].copy()
-        return self._model.target_offsets(x, length)  # not one of the batch's solutions
-
-    def __getattr__(self, name: str):
-        return getattr(self._model, name)
-
-
-def _refine(local, kernels, lo, hi, q, w, length, x, ok, tol, max_iter):
-    """LocalSolver._refine for all models: refit each component to its nearest points.
-
-    A model whose refit the batch cannot solve is marked not ok (IPOPT redoes it).
-    """
-    s = local.model.s
-    x = x.copy()
-    ok = ok.copy()
-    extra = np.zeros(len(lo), dtype=np.int64)
-    previous = np.full(len(q), -1, dtype=np.int64)
-    active = np.flatnonzero(ok)
-    owner_all = np.repeat(np.arange(len(lo)), hi - lo)
-    for rnd in range(local.refine):
-        if active.size == 0:
-            break
-        r = kernels.residuals(lo[active], hi[active], x[active], q, length[active])
-        rows = np.concatenate([np.arange(lo[j], hi[j]) for j in active])
-        assign = np.argmin(np.abs(r), axis=1)
-        if rnd > 0:
-            changed = np.zeros(len(lo), dtype=bool)
-            np.logical_or.at(changed, owner_all[rows], assign != previous[rows])
-            active = active[changed[active]]
-            keep = changed[owner_all[rows]]
-            rows, assign = rows[keep], assign[keep]
-            if active.size == 0:
-                break
-        wz = np.zeros((len(q), s))
-        wz[rows, assign] = w[rows]
+    opts = problem.options
+    kernels = opts.get("kernels") or model_kernels(problem.model, compiled=opts.get("compiled"))
+    tol = float(opts.get("tol", DEFAULT_TOL))
+    max_iter = int(opts.get("max_iter", MAX_ITER))
+    block = int(opts.get("block", 256))
+    out = ProblemResult.empty(problem.m, problem.model.n_variables)
+    for start in range(0, problem.m, block):
+        rows = np.arange(start, min(problem.m, start + block))
+        sub = problem.rows(rows)
+        lo, hi, q, w = sub.flat()
         res = newton_sphere(
-            kernels, lo[active], hi[active], q, wz, length[active], x[active],
-            objective="refit", tol=tol, max_iter=max_iter,
+            kernels, lo, hi, q, w, sub.length, sub.x0,
+            objective=sub.objective, tol=tol, max_iter=max_iter,
         )  # fmt: skip
-        extra[active] += res.nit
-        failed = active[~res.converged]
-        ok[failed] = False  # IPOPT solves these again from the start
-        good = res.converged
-        x[active[good]] = res.x[good]
-        previous[rows] = assign
-        active = active[good]
-    return x, extra, ok
+        ok = res.converged
+        out.x[rows] = res.x
+        out.fun[rows] = res.fun
+        out.nit[rows] = res.nit
+        out.success[rows] = ok
+        out.status[rows] = np.where(ok, int(Status.CONVERGED), int(Status.DEFERRED))
+        for r, good in zip(rows, ok, strict=True):
+            out.message[r] = STATUS_MESSAGES[Status.CONVERGED if good else Status.DEFERRED]
+    return out

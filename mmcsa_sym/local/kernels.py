@@ -12,10 +12,10 @@ kernels over the points:
   supplied to IPOPT;
 * :class:`Kernels` sums the kernels over the points of many models at once
   (a C loop called through ctypes), for the batched solver of
-  :mod:`mmcsa_sym.batch`. Its derivatives go through small per-point
+  :mod:`mmcsa_sym.local.newton`. Its derivatives go through small per-point
   moments and a per-model assembly (see "The accumulated kernels" below),
   which halves the arithmetic per point. The assignment refit of
-  :meth:`mmcsa_sym.solver.LocalSolver._refine` has kernels of its own.
+  (:mod:`mmcsa_sym.local.stage`) has kernels of its own.
 
 Why kernels and not ``nlpsol(...).generate_dependencies()``: the generated
 code of a whole NLP unrolls every point, so its size grows with K, and gcc
@@ -55,6 +55,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mmcsa_sym.local.problem import DEFAULT_IPOPT_OPTIONS, padded_size
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import (
     LENGTH,
@@ -209,7 +210,7 @@ class _KernelDefs:
 
 
 #: The objectives with kernels: (3), and the assignment refit of
-#: :meth:`mmcsa_sym.solver.LocalSolver.refit_problem` (one weight per component).
+#: :func:`mmcsa_sym.local.ipopt.nlp_problem` (refit) (one weight per component).
 OBJECTIVES = ("product", "refit")
 
 _DEFS: dict[str, _KernelDefs] = {}
@@ -916,7 +917,7 @@ def compiled_nlpsol(
     """IPOPT solver of a padded neighbourhood of ``size`` points on the compiled kernels.
 
     The problem and its parameter layout are those of
-    :meth:`mmcsa_sym.solver.LocalSolver.problem`: ``p = [vec(q) (column-major,
+    :func:`mmcsa_sym.local.ipopt.nlp_problem`: ``p = [vec(q) (column-major,
     size x d), w (size), L]``. Returns None when no compiled library is
     available (the caller then builds the interpreted solver).
     """
@@ -981,8 +982,6 @@ def precompile(
     str
         e.g. ``"two-planes: compiled in 1.1 s -> /path.so"`` or ``"... cached -> ..."``.
     """
-    from mmcsa_sym.solver import DEFAULT_IPOPT_OPTIONS, padded_size
-
     size_list = sorted({padded_size(int(k)) for k in sizes}) if sizes is not None else []
     for item in models:
         spec = load_model(item)
