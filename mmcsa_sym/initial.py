@@ -415,6 +415,10 @@ def _ksum(a: np.ndarray) -> np.ndarray:
     A running sum, so that neither the padding (exact zeros at the end) nor how
     many neighbourhoods are batched together changes a single bit of a result.
     """
+    if a.ndim >= 3 and a[0, 0].size >= 2:
+        # Axis 1 is not the innermost: numpy adds its slices one after the other (the
+        # pairwise summation, whose grouping depends on the length, is for the inner axis).
+        return np.ascontiguousarray(a).sum(axis=1)
     return np.cumsum(a, axis=1)[:, -1]
 
 

@@ -30,7 +30,9 @@ def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
     rows = []
     for i in range(m):
         for j in range(s):
-            row = [i, j, *est.targets_[i, j].tolist(), bool(est.success_[i])]
+            # A NaN row (a sheet beyond the model chosen there) is not a success.
+            ok = bool(est.success_[i]) and bool(np.all(np.isfinite(est.targets_[i, j])))
+            row = [i, j, *est.targets_[i, j].tolist(), ok]
             rows.append([*row, models[i]] if models else row)
     return header, rows
 

@@ -822,6 +822,9 @@ def select_models(
     choice = (
         choose(pooled, eligible, levels, pooled_levels) if m else np.zeros(0, dtype=np.int64)
     )
+    if m:
+        choice = enforce_support(references, choice, levels, pooled, eligible, pooled_levels,
+                                 n_pool=n_pool)  # fmt: skip
     options = {
         "candidates": [c.name for c in candidates],
         "score_weights": score_weights,
@@ -830,6 +833,90 @@ def select_models(
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
     return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
+
+
+def support_graph(references: np.ndarray, n_pool: int = DEFAULT_POOL):
+    """The reference graph: each reference point joined to its ``n_pool - 1`` nearest others.
+
+    Returns
+    -------
+    scipy.sparse matrix (m, m), symmetric
+    """
+    from scipy.sparse import coo_matrix
+
+    refs = np.asarray(references, dtype=float)
+    m = len(refs)
+    k = int(min(max(2, n_pool), m))
+    if m < 2:
+        return coo_matrix((m, m)).tocsr()
+    _, nb = cKDTree(refs).query(refs, k=k)
+    rows = np.repeat(np.arange(m), k - 1)
+    adj = coo_matrix((np.ones(len(rows)), (rows, nb[:, 1:].ravel())), shape=(m, m)).tocsr()
+    return adj + adj.T
+
+
+def enforce_support(
+    references: np.ndarray,
+    choice: np.ndarray,
+    levels: np.ndarray,
+    pooled: np.ndarray,
+    eligible: np.ndarray,
+    pooled_levels: np.ndarray,
+    *,
+    n_pool: int = DEFAULT_POOL,
+) -> np.ndarray:
+    """Remove sheets without support: a sheet needs a connected region of ``n_pool`` references.
+
+    For every level s above the lowest, from the top down: the reference points that chose s
+    or more sheets are split into connected regions of :func:`support_graph`; in a region of
+    fewer than ``n_pool`` of them, every point takes its best eligible choice with fewer
+    sheets (:func:`choose` restricted to the lower levels).
+
+    Why ``n_pool``: a choice is made from scores pooled over a point's ``n_pool`` nearest
+    reference points. A region smaller than that cannot hold a single point whose pooling
+    neighbourhood agrees with it; its sheet is the flicker pooling is meant to remove, left
+    over where a few noisy scores outweigh the rest (e.g. at a corner of the cloud, where
+    the neighbourhood is a half ball). The minimum in points is the mixture's
+    (``MIN_POINTS`` effective points per component, :func:`mixture_bic`): a fit that has
+    fewer on a sheet is degenerate and not eligible in the first place.
+
+    Parameters
+    ----------
+    references : (m, D) float
+    choice : (m,) int
+        Chosen candidate of every point (:func:`choose`).
+    levels : (C,) int
+        s of every candidate.
+    pooled, eligible : (m, C)
+    pooled_levels : (m, L) float
+        Pooled level scores, columns in increasing s.
+    n_pool : int
+
+    Returns
+    -------
+    (m,) int
+        The choice, with unsupported sheets removed.
+    """
+    from scipy.sparse.csgraph import connected_components
+
+    choice = np.asarray(choice).copy()
+    levels = np.asarray(levels)
+    values = np.unique(levels)
+    minimum = int(min(max(1, n_pool), len(choice)))
+    adj = support_graph(references, n_pool).tocsr()
+    for top in values[::-1][:-1]:
+        above = np.flatnonzero(levels[choice] >= top)
+        if above.size == 0:
+            continue
+        _, lab = connected_components(adj[above][:, above], directed=False)
+        weak = above[np.bincount(lab)[lab] < minimum]
+        if weak.size == 0:
+            continue
+        lower = levels < top
+        pool = np.where(lower[None, :], pooled[weak], np.inf)
+        lv = np.where((values < top)[None, :], pooled_levels[weak], np.inf)
+        choice[weak] = choose(pool, eligible[weak] & lower[None, :], levels, lv)
+    return choice
 
 
 # ----------------------------------------------------------------------------- options

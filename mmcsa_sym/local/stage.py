@@ -495,7 +495,7 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels):
 
 def _tick(timings: dict | None, key: str, t0: float) -> float:
     """Add the time since t0 to ``timings[key]``; returns now."""
-    now = time.perf_counter()
+    now = time.process_time()
     if timings is not None:
         timings[key] = timings.get(key, 0.0) + now - t0
     return now
@@ -504,7 +504,7 @@ def _tick(timings: dict | None, key: str, t0: float) -> float:
 def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, options, keep, index,
                     timings=None):  # fmt: skip
     """Solve prepared rows with one backend; see :func:`solve_rows`."""
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     qs, ws, length, origin, basis = prep
     m = len(qs)
     dim = origin.shape[1]
@@ -707,7 +707,7 @@ def solve_rows(
     out = RowResults.empty(m, model, dim)
     if keep_residuals:
         out.residuals = [None] * m
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     qs, ws, lengths, origins, bases, live = [], [], [], [], [], []
     use_hints = normal_hints is not None
     for j in range(m):
@@ -931,7 +931,7 @@ def solve_chunk(
     for j, (name, wname, side) in enumerate(steps):
         if pending.size == 0:
             break
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         nbs = [chunk.points[chunk.index[i]] for i in pending]
         refs = chunk.references[pending]
         ws = [WEIGHTS[wname](nb, x) for nb, x in zip(nbs, refs, strict=True)]
