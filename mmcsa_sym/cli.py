@@ -53,9 +53,12 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--workers",
+        "--n-jobs",
+        dest="workers",
         type=_positive_int,
         default=1,
-        help="worker processes for the local solves (results do not depend on it)",
+        help="worker processes for the local solves, as MMCSA(n_jobs=) (results do not "
+        "depend on it)",
     )
     p.add_argument(
         "--weight",

@@ -86,6 +86,12 @@ same s is next best). Ties go to the simpler candidate (the order of :func:`cand
 A point with no eligible candidate takes the best pooled one anyway and is a failure
 (``success=False``), as for a fixed model.
 
+Support (:func:`enforce_support`): a sheet must be carried by a connected region of at least
+``n_pool`` reference points (connected on the graph of each point's ``n_pool`` nearest). Smaller
+regions cannot hold a single point whose pooling neighbourhood agrees with its choice; they take
+their best eligible choice with fewer sheets, from the top level down. With pooling this removes
+the sheets once invented at single reference points and at corners of a cloud.
+
 Cost: every candidate is solved at every reference point, so a fit with the 11 default
 candidates costs about 11 fixed-model fits (less for the simpler ones).
 

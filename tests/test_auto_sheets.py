@@ -1,0 +1,109 @@
+"""model="auto" chooses the number of sheets and invents none (issue 11).
+
+Every cloud is built here, with automatic reference points (the setting in which sheets used to
+be invented at single references and corners). Every result must also respect the documented
+minimum support: each level's reference points form connected regions of at least ``n_pool``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import connected_components
+
+from mmcsa_sym import MMCSA, datasets
+from mmcsa_sym.selection import DEFAULT_POOL, support_graph
+
+SEED = 11
+
+
+def _check_support(est) -> None:
+    adj = support_graph(est.references_, DEFAULT_POOL).tocsr()
+    for level in range(2, int(est.n_sheets_.max()) + 1):
+        above = np.flatnonzero(est.n_sheets_ >= level)
+        if above.size == 0:
+            continue
+        _, lab = connected_components(adj[above][:, above], directed=False)
+        assert np.bincount(lab).min() >= DEFAULT_POOL, level
+
+
+def _auto(points, **kwargs):
+    est = MMCSA("auto", fit_sheets=False, **kwargs).fit(points)
+    _check_support(est)
+    return est
+
+
+def test_a_single_noisy_plane_is_one_sheet():
+    rng = np.random.default_rng(SEED)
+    xy = rng.uniform(-0.5, 0.5, (1500, 2))
+    pts = np.column_stack([xy, rng.normal(0.0, 0.02, len(xy))])
+    est = _auto(pts)
+    assert est.success_.mean() > 0.95
+    assert set(est.n_sheets_[est.success_].tolist()) == {1}
+
+
+def test_a_clean_plane_pair_is_two_sheets_everywhere():
+    ds = datasets.plane_pair(n=3000, noise_fraction=0.0, seed=SEED)
+    est = _auto(ds.points)
+    assert est.success_.mean() > 0.95
+    assert set(est.n_sheets_[est.success_].tolist()) == {2}
+    # No one-point sheets in the outputs: every column of targets holds a whole sheet.
+    assert est.targets_.shape[1] == 2
+
+
+def test_three_layers_are_three_sheets():
+    ds = datasets.three_layers(n=3000, seed=SEED)
+    est = _auto(ds.points)
+    ok = est.success_
+    assert ok.mean() > 0.9
+    assert np.mean(est.n_sheets_[ok] == 3) > 0.9 and est.n_sheets_.max() == 3
+
+
+def test_four_parabolas_are_four_curves():
+    ds = datasets.four_curves(n=400, seed=SEED)
+    est = _auto(ds.points)
+    ok = est.success_
+    assert ok.mean() > 0.8
+    assert np.mean(est.n_sheets_[ok] == 4) > 0.8 and est.n_sheets_.max() == 4
+
+
+def _wall(rng, n_thin: int = 1500, t: float = 0.04):
+    """A two-sided wall z = 0 (3x denser) and z = t over [0, 1]^2, folded over at x = 1.
+
+    Plus a foot ring: a short third layer z = 2t over an annulus. Returns points and the true
+    side of each point (0: z = 0 side, 1: z = t side, 2: the ring).
+    """
+    a = np.column_stack([rng.uniform(0, 1, (3 * n_thin, 2)), np.zeros(3 * n_thin)])
+    b = np.column_stack([rng.uniform(0, 1, (n_thin, 2)), np.full(n_thin, t)])
+    theta = rng.uniform(0, np.pi, n_thin // 4)
+    rim = np.column_stack([1 + 0.5 * t * np.sin(theta), rng.uniform(0, 1, len(theta)),
+                           0.5 * t - 0.5 * t * np.cos(theta)])  # fmt: skip
+    rim_side = (theta > np.pi / 2).astype(int)
+    r = np.sqrt(rng.uniform(0.08**2, 0.14**2, 300))
+    phi = rng.uniform(0, 2 * np.pi, len(r))
+    ring = np.column_stack([0.35 + r * np.cos(phi), 0.5 + r * np.sin(phi), np.full(len(r), 2 * t)])
+    pts = np.vstack([a, b, rim, ring])
+    side = np.concatenate([np.zeros(len(a)), np.ones(len(b)), rim_side, np.full(len(ring), 2)])
+    pts = pts + rng.normal(0.0, 0.1 * t, pts.shape)
+    return pts, side.astype(int)
+
+
+@pytest.mark.slow
+def test_a_two_sided_wall_with_uneven_sides_a_foot_ring_and_a_rim():
+    rng = np.random.default_rng(SEED)
+    pts, side = _wall(rng)
+    est = _auto(pts)
+    ok = est.success_
+    assert ok.mean() > 0.9
+    ns = est.n_sheets_[ok]
+    assert np.mean(ns == 2) > 0.8 and ns.max() <= 3
+    # A third sheet only at the foot ring.
+    third = est.references_[ok][ns == 3]
+    if len(third):
+        assert np.max(np.linalg.norm(third[:, :2] - [0.35, 0.5], axis=1)) < 0.35
+    # The wall's points on the right side (labels match the sides up to the order of sheets).
+    wall = side < 2
+    lab = est.labels_[wall]
+    truth = side[wall]
+    right = max(np.mean(lab == truth), np.mean(lab == 1 - truth))
+    assert right >= 0.97, right
