@@ -361,11 +361,16 @@ def test_auto_gives_the_fixed_models_targets():
     # model), the chosen candidate's solution is the fixed-model solution, bit for bit.
     ds = datasets.plane_pair(n=1500, noise_fraction=0.225, grid=4, seed=SEED + 6)
     auto = _fit(ds, ds.references, selection={"s_max": 2, "families": ["plane"]})
-    # Candidates are solved by IPOPT (LocalSolver), so the fixed model is too.
-    fixed = MMCSA("two-planes", solver="ipopt").fit(ds.points, ds.references)
+    # Candidates are solved by the fixed model's path and backend (the default, Newton).
+    fixed = MMCSA("two-planes").fit(ds.points, ds.references)
     assert auto.models_ == ["2-planes"] * len(ds.references)
     np.testing.assert_array_equal(auto.targets_, fixed.targets_)
     np.testing.assert_array_equal(auto.labels_, fixed.labels_)
+    # With IPOPT for both, too.
+    auto = _fit(ds, ds.references, selection={"s_max": 2, "families": ["plane"]},
+                solver="ipopt")  # fmt: skip
+    fixed = MMCSA("two-planes", solver="ipopt").fit(ds.points, ds.references)
+    np.testing.assert_array_equal(auto.targets_, fixed.targets_)
 
 
 def test_cli_auto_writes_model_column_and_choices(tmp_path):
