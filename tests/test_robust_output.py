@@ -27,7 +27,7 @@ REPO = Path(__file__).resolve().parent.parent
 OUTPUTS = {"targets.csv", "labels.csv", "sheet-0.ply", "sheet-1.ply", "summary.json"}
 
 # Runs ``mmcsa-sym`` after arranging for the process to signal itself at one moment:
-#   solve  - at the 3rd local solve;
+#   solve  - at the first call of the local solver backend;
 #   write  - when the 3rd output file is about to be written (2 are staged);
 #   commit - at the first file moved from the staging folder into --out;
 #   none   - never.
@@ -43,12 +43,12 @@ def shoot_at(n):
         os.kill(os.getpid(), sig)
 
 if moment == "solve":
-    from mmcsa_sym.local import LocalSolver
-    real_solve = LocalSolver.solve
-    def solve(self, *args, **kwargs):
-        shoot_at(3)
-        return real_solve(self, *args, **kwargs)
-    LocalSolver.solve = solve
+    import mmcsa_sym.local.stage as stage
+    real_call = stage._call_backend
+    def call(*args, **kwargs):
+        shoot_at(1)  # the local solves of a chunk are batched into few calls
+        return real_call(*args, **kwargs)
+    stage._call_backend = call
 elif moment == "write":
     import mmcsa_sym.outputs as outputs
     for name in ("write_csv", "write_ply", "write_json"):
