@@ -58,7 +58,7 @@ import numpy as np  # noqa: E402
 from scipy.optimize import minimize  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from mmcsa_sym.datasets import elliptic_paraboloid_pair, plane_pair  # noqa: E402
+from mmcsa_sym.bench.datasets import elliptic_paraboloid_pair, plane_pair  # noqa: E402
 from mmcsa_sym.initial import InitialGuess, initial_guess  # noqa: E402
 from mmcsa_sym.local import LocalProblem, LocalSolver, padded_size, solve_local_models  # noqa: E402
 from mmcsa_sym.local.ipopt import ipopt_backend  # noqa: E402

@@ -43,7 +43,7 @@ def one(solver: str, m: int, k: int, refine: int) -> dict:
     """One configuration, in this process."""
     from scipy.spatial import cKDTree
 
-    from mmcsa_sym.datasets import plane_pair
+    from mmcsa_sym.bench.datasets import plane_pair
     from mmcsa_sym.local import LocalSolver, padded_size, solve_local_models
 
     grid = round(np.sqrt(m))

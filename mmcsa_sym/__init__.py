@@ -9,7 +9,14 @@
 from __future__ import annotations
 
 from mmcsa_sym._version import __version__
-from mmcsa_sym.errors import DataError, InputError, MMCSAError, SpecError
+from mmcsa_sym.errors import (
+    DataError,
+    FitError,
+    InputError,
+    MMCSAError,
+    NotFittedError,
+    SpecError,
+)
 from mmcsa_sym.estimator import MMCSA
 from mmcsa_sym.io import read_points
 from mmcsa_sym.spec import ModelSpec, builtin_model_names, load_model
@@ -17,9 +24,11 @@ from mmcsa_sym.spec import ModelSpec, builtin_model_names, load_model
 __all__ = [
     "MMCSA",
     "DataError",
+    "FitError",
     "InputError",
     "MMCSAError",
     "ModelSpec",
+    "NotFittedError",
     "SpecError",
     "__version__",
     "builtin_model_names",

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 from scipy.sparse.csgraph import connected_components
 
-from mmcsa_sym import MMCSA, datasets
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench import datasets
 from mmcsa_sym.selection import DEFAULT_POOL, support_graph
 
 SEED = 11

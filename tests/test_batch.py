@@ -10,7 +10,7 @@ import pytest
 from conftest import FAMILIES, exact_neighbourhood, match_targets
 from scipy.spatial import cKDTree
 
-from mmcsa_sym.datasets import plane_pair
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.initial import initial_guess
 from mmcsa_sym.local import (
     LocalProblem,

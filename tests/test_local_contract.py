@@ -11,8 +11,8 @@ import pytest
 from scipy.optimize import minimize
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.local import (
     STATUS_MESSAGES,

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
-from mmcsa_sym.datasets import plane_pair
 from mmcsa_sym.local import STATUS_MESSAGES, Status, registry
 from mmcsa_sym.local.ipopt import ipopt_backend
 from mmcsa_sym.outputs import write_fit
