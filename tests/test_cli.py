@@ -6,6 +6,7 @@ import csv
 import json
 
 import numpy as np
+import plyfile
 import pytest
 
 from mmcsa_sym.bench.datasets import plane_pair, sine_curves
@@ -56,7 +57,7 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
     )
     assert code == 0, capsys.readouterr().err
     header, rows = _read_csv(out / "targets.csv")
-    assert header == ["reference", "sheet", "x", "y", "z", "success"]
+    assert header == ["reference", "sheet", "x", "y", "z", "success", "thickness", "std"]
     m = len(plane_data.references)
     assert len(rows) == 2 * m
     targets = np.array([[float(v) for v in r[2:5]] for r in rows]).reshape(m, 2, 3)
@@ -70,8 +71,16 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
     labels = np.array([int(r[1]) for r in lrows])
     assert np.mean(labels == plane_data.side) > 0.97
     for j in range(2):
-        sheet = read_points(out / f"sheet-{j}.ply")
-        np.testing.assert_allclose(sheet, targets[:, j], rtol=0, atol=1e-12)
+        # A triangle mesh of the plane z = 0.02 j ... (sheet 0 lowest), denser than the targets.
+        ply = plyfile.PlyData.read(str(out / f"sheet-{j}.ply"))
+        vertex = ply["vertex"]
+        assert {"x", "y", "z", "nx", "ny", "nz", "thickness", "std"} <= {
+            p.name for p in vertex.properties}
+        assert vertex.count > 4 * m and ply["face"].count > 4 * m
+        z = np.asarray(vertex["z"])
+        assert np.median(np.abs(z - np.median(targets[:, j, 2]))) < 0.1 * plane_data.offset
+        side = read_points(out / f"points-{j}.ply")
+        assert len(side) == np.count_nonzero(labels == j)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["model"]["name"] == "two-planes"
     assert summary["counts"]["references"] == m and summary["counts"]["failed"] == 0
@@ -80,6 +89,7 @@ def test_fit_every_format(tmp_path, plane_data, ext, capsys):
         "neighbourhoods",
         "local_solve",
         "sheets",
+        "meshes",
         "fitting",
     }
 
@@ -112,9 +122,11 @@ def test_fit_2d_with_automatic_references_and_preview(tmp_path, capsys):
         == 0
     )
     header, _rows = _read_csv(out / "targets.csv")
-    assert header == ["reference", "sheet", "x", "y", "success"]
-    assert (out / "sheet-0.csv").exists() and (out / "sheet-1.csv").exists()
+    assert header == ["reference", "sheet", "x", "y", "success", "thickness", "std"]
+    for j in (0, 1):
+        assert (out / f"sheet-{j}.csv").exists() and (out / f"points-{j}.csv").exists()
     assert (out / "preview.png").stat().st_size > 1000
+    assert (out / "thickness.png").stat().st_size > 1000
     assert not list(tmp_path.glob(".o*"))  # no staging folder left behind
 
 

@@ -20,10 +20,10 @@ import mmcsa_sym.local.stage as solver_module
 from mmcsa_sym import MMCSA
 from mmcsa_sym.bench.datasets import plane_pair, sine_curves, single_sheet, sphere_pair
 from mmcsa_sym.errors import DataError, InputError
-from mmcsa_sym.fitting import SheetFitError
 from mmcsa_sym.io import write_json
 from mmcsa_sym.local import STATUS_MESSAGES, SUCCESS_STATUSES, LocalSolver
 from mmcsa_sym.neighbourhoods import gauss_weights
+from mmcsa_sym.sheet import Sheet
 
 
 def fit(model: str, points, references=None, **kw) -> MMCSA:
@@ -70,8 +70,8 @@ def test_fewer_points_than_unknowns(tmp_path):
         # The chain stops at once: no weighting adds neighbours.
         assert msg == f"gauss: {STATUS_MESSAGES[5]}: 5 weighted neighbours for 7 unknowns"
     assert (est.labels_ == -1).all()
-    assert all(isinstance(sh, SheetFitError) for sh in est.sheets_)
-    assert all(text.startswith("error: sheet ") for text in summary["sheets"])
+    assert all(isinstance(sh, Sheet) and not sh.patches for sh in est.sheets_)
+    assert all(sh["fit_error"].startswith("sheet ") for sh in summary["sheets"])
 
     curve = sine_curves(n=300, seed=1).points[:3]
     est = fit("two-lines", curve)
@@ -90,7 +90,9 @@ def test_k_larger_than_n(tmp_path):
     assert (est.n_neighbours_ == 12).all()
     assert est.success_.all()
     # Clean planes z = 0.02 and z = 0.04: the targets lie on them.
-    np.testing.assert_allclose(est.targets_[:, :, 2], [[0.02, 0.04]] * len(est.status_), atol=1e-9)
+    # (Sheet 0 of a flat wall is fixed by the cloud's own moments: either plane may be first.)
+    np.testing.assert_allclose(np.sort(est.targets_[:, :, 2], axis=1),
+                               [[0.02, 0.04]] * len(est.status_), atol=1e-9)
 
     curve = sine_curves(n=300, seed=1).points[:12]
     est = fit("two-lines", curve, fit_sheets=False)
@@ -104,11 +106,12 @@ def test_single_reference_point(tmp_path):
     est = fit("two-planes", data.points, ref)
     summary = check_clear(est, tmp_path, len(data.points))
     assert est.targets_.shape == (1, 2, 3) and est.success_.all()
-    assert abs(est.targets_[0, 0, 2] - 0.02) < 0.1 * data.offset
-    assert abs(est.targets_[0, 1, 2] - 0.04) < 0.1 * data.offset
+    low, high = np.sort(est.targets_[0, :, 2])  # a flat wall's sheet 0: the cloud's moments
+    assert abs(low - 0.02) < 0.1 * data.offset
+    assert abs(high - 0.04) < 0.1 * data.offset
     # One target per sheet cannot make a B-spline: said in the summary, not raised.
-    assert summary["sheets"] == [
-        f"error: sheet {j}: a degree-3 surface needs at least 16 distinct points, got 1"
+    assert [sh["fit_error"] for sh in summary["sheets"]] == [
+        f"sheet {j}: a degree-3 surface needs at least 16 distinct points, got 1"
         for j in range(2)
     ]
     with pytest.raises(DataError, match=r"a single point must be passed as shape \(1, d\)"):
@@ -171,7 +174,7 @@ def test_duplicated_points(tmp_path):
     assert np.abs(est.targets_ - base.targets_).max() < 0.1 * data.noise
     copies = est.labels_.reshape(-1, 3)
     assert (copies == copies[:, :1]).all()  # identical points, identical labels
-    assert np.mean(copies[:, 0] == data.side) > 0.97
+    assert max(np.mean(copies[:, 0] == data.side), np.mean(copies[:, 0] == 1 - data.side)) > 0.97
 
 
 def test_cluster_of_identical_points(tmp_path):
@@ -200,6 +203,7 @@ def test_huge_coordinates_thin_wall(tmp_path):
     back = (big.targets_ - shift) / scale
     assert np.abs(back - base.targets_).max() < 1e-5 * data.offset
     np.testing.assert_array_equal(big.labels_, base.labels_)
+    np.testing.assert_allclose(big.slab_width_ / scale, base.slab_width_, rtol=1e-5)
     np.testing.assert_allclose(big.thickness_ / scale, base.thickness_, rtol=1e-5)
     np.testing.assert_allclose(big.normals_, base.normals_, atol=1e-5)
 

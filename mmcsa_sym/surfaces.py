@@ -1,0 +1,259 @@
+"""The surface stage: from labelled points and ordered targets to sheets, thickness and errors.
+
+points, labels, oriented normals, ordered targets
+    ─► jets of every sheet at every reference point (:mod:`mmcsa_sym.jets`)
+    ─► standard error of every target, wall thickness at every reference point and its error
+    ─► middle mesh (:mod:`mmcsa_sym.meshing`) ─► one mesh per sheet (:mod:`mmcsa_sym.sheet`)
+    ─► B-spline patches where a sheet is a height field (:mod:`mmcsa_sym.fitting`)
+
+Standard errors
+---------------
+The target of sheet j at X_i is the height of sheet j on the normal line of X_i. After the
+assignment refit the local solve is, for each component, a weighted least-squares fit of its
+family to the points nearest to it; so the covariance of that height is the one of the intercept
+of the same fit, with the family's polynomial degree (1 for lines and planes, 2 for parabolas,
+paraboloids and custom families, for which a quadratic is the local second-order model), the
+solve's weights and the points labelled j in the ball (:func:`~mmcsa_sym.jets.wls_intercepts`).
+Thickness
+---------
+The thickness is the distance between adjacent sheets on the normal line, |T_{j+1} − T_j|. It
+is estimated by one joint fit of all sheets in the ball with an intercept and a slope per sheet
+and one shared curvature (:func:`~mmcsa_sym.jets.fit_wall_thickness`): the sides of a thin
+wall are parallel to second order, so the curvature's error cancels from the difference of the
+intercepts. On a bowl whose wall thickens from d to 1.7 d (3× uneven density, noise 0.15 d)
+this gave an RMS relative error of 1.4 % where the difference of the targets gave 2.4 % (and
+M3C2 on the same split, 1.8 %). Where the joint fit cannot be made (too few points of a sheet),
+the difference of the targets is used, with the root sum of squares of their errors.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.jets import SheetJets, fit_jets, fit_wall_thickness
+from mmcsa_sym.meshing import grid_spacing, mesh_middle
+from mmcsa_sym.sheet import Sheet, build_sheets
+from mmcsa_sym.spec import ModelSpec
+
+__all__ = [
+    "SurfaceStage",
+    "default_spacing",
+    "family_degree",
+    "jet_labels",
+    "sheet_surfaces",
+]
+
+_DEGREE = {"line": 1, "plane": 1, "parabola": 2, "paraboloid": 2}
+
+
+def family_degree(spec: ModelSpec | None) -> int:
+    """Polynomial degree of the model's families (2 for custom families or ``model="auto"``)."""
+    if spec is None:
+        return 2
+    return max(_DEGREE.get(c.family, 2) for c in spec.components)
+
+
+@dataclass
+class SurfaceStage:
+    """What the surface stage computed, in the estimator's normalised coordinates.
+
+    Attributes
+    ----------
+    jets : SheetJets
+    labels : (n,) int
+        Sheet of every point from the jets (−1 undecided).
+    target_std : (m, s) float
+        Standard error of every target along its normal.
+    thickness : (m, s - 1) float
+        Distance between adjacent sheets on the normal line of every reference point.
+    thickness_std : (m, s - 1) float
+    spacing : float
+        Vertex spacing of the meshes.
+    sheets : list of Sheet
+        In world units.
+    """
+
+    jets: SheetJets
+    labels: np.ndarray
+    target_std: np.ndarray
+    thickness: np.ndarray
+    thickness_std: np.ndarray
+    spacing: float
+    sheets: list[Sheet]
+
+
+def default_spacing(thickness: np.ndarray, slab: np.ndarray) -> float:
+    """Half the median wall thickness; half the median slab width where there is no wall."""
+    t = thickness[np.isfinite(thickness) & (thickness > 0)]
+    if t.size:
+        return 0.5 * float(np.median(t))
+    return 0.5 * float(np.median(slab))
+
+
+def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: np.ndarray, *,
+               margin: float = 0.02, max_offset: float = np.inf) -> np.ndarray:
+    """Label every point by the sheet whose blended jet passes nearest to it.
+
+    A point is undecided (−1) where the two nearest sheets are within ``margin`` of each other
+    relatively (D2 − D1 < margin·D2), the rule of :func:`~mmcsa_sym.sheets.label_points`,
+    where no jet is near, and where the nearest sheet is farther than ``max_offset`` (an
+    outlier). A jet describes its sheet inside its reference point's ball only, so a point in
+    no ball keeps its earlier label.
+
+    Parameters
+    ----------
+    jets : SheetJets
+    points : (n, d) float
+    labels : (n,) int
+        The earlier labels.
+    radius : (m,) float
+        Ball radius of every reference point.
+    margin : float
+    max_offset : float
+
+    Returns
+    -------
+    (n,) int
+    """
+    tree, ok = jets._tree()
+    if len(ok) == 0:
+        return np.array(labels, copy=True)
+    dist_ref, near = tree.query(points)
+    inside = dist_ref <= np.asarray(radius)[ok][near]
+    out = np.array(labels, copy=True)
+    if not inside.any():
+        return out
+    new = _nearest_sheet(jets, points[inside], margin, max_offset)
+    out[inside] = new
+    return out
+
+
+def _nearest_sheet(jets: SheetJets, points: np.ndarray, margin: float,
+                   max_offset: float) -> np.ndarray:
+    off = np.abs(jets.blend(points, full=False)["offset"])
+    have = np.isfinite(off)
+    dist = np.where(have, off, np.inf)
+    out = np.argmin(dist, axis=1)
+    if dist.shape[1] > 1:
+        two = np.partition(dist, 1, axis=1)[:, :2]
+        with np.errstate(invalid="ignore"):
+            out[two[:, 1] - two[:, 0] < margin * two[:, 1]] = -1
+    out[~have.any(axis=1) | (dist.min(axis=1) > max_offset)] = -1
+    return out
+
+
+def sheet_surfaces(
+    points: np.ndarray,
+    labels: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    index: np.ndarray,
+    weights: np.ndarray,
+    slab: np.ndarray,
+    radius: np.ndarray,
+    *,
+    kind: str,
+    degree: int,
+    spacing: float | None,
+    center: np.ndarray,
+    scale: float,
+    tree: cKDTree | None = None,
+    mesh: bool = True,
+    relabel: int = 2,
+) -> SurfaceStage:
+    """Run the surface stage.
+
+    Parameters
+    ----------
+    points : (n, d) float
+        Normalised input points.
+    labels : (n,) int
+    references : (m, d) float
+    normals : (m, d) float
+        Oriented unit normals.
+    targets : (m, s, d) float
+        Ordered targets (normalised).
+    index, weights : (m, kmax)
+        Neighbourhoods and the solve's weights.
+    slab : (m,) float
+        Width of the noisy slab at each reference point (for the default spacing without a wall).
+    radius : (m,) float
+        Radius of every neighbourhood.
+    kind : {"surface", "curve"}
+    degree : int
+        The model families' degree (:func:`family_degree`).
+    spacing : float, optional
+        Vertex spacing (normalised); default :func:`default_spacing`.
+    center, scale :
+        World = normalised · scale + center.
+    tree : cKDTree, optional
+        Tree of ``points``.
+    mesh : bool
+        Build the meshes (else the sheets carry empty meshes).
+    relabel : int
+        Rounds of "label every point by the nearest blended jet, refit the jets"
+        (:func:`jet_labels`).
+
+    Returns
+    -------
+    SurfaceStage
+    """
+    s, d = targets.shape[1:]
+    # Space curves are solved in a local plane each; surface jets do not describe them, so they
+    # keep their labels, get B-spline meshes (estimator) and no standard errors.
+    space_curve = kind == "curve" and d == 3
+    relabel = 0 if space_curve else relabel
+    jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
+    ok_t = np.isfinite(targets).all(axis=2)
+    level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
+    level[~ok_t] = np.nan
+    thickness = np.diff(level, axis=1)
+    wall = float(np.nanmedian(thickness)) if np.isfinite(thickness).any() else 0.0
+    for _ in range(relabel):
+        # The jets follow each sheet's curvature between the reference points, which the
+        # targets alone do not: labels from them, then jets from those labels. Farther than
+        # half a wall plus 4 σ from every sheet is an outlier.
+        sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
+        labels = jet_labels(jets, points, labels, radius, max_offset=0.5 * wall + 4.0 * sigma)
+        jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
+    tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
+                                             weights, s, radius, degree=degree)
+    target_std = np.where(ok_t & (not space_curve), tjets.height_std, np.nan)
+    if not space_curve:
+        joint, joint_std = fit_wall_thickness(points, labels, references, normals, index,
+                                              weights, s)
+        # The joint fit is the estimate; where it cannot be made, the targets' difference.
+        use = np.isfinite(joint) & np.isfinite(thickness)
+        thickness = np.where(use, joint, thickness)
+        thickness_std = np.where(use, joint_std, np.hypot(target_std[:, 1:], target_std[:, :-1]))
+    else:
+        thickness_std = np.full_like(thickness, np.nan)
+    h = default_spacing(thickness, slab) if spacing is None else float(spacing)
+    h = grid_spacing(points, h)
+    sheets: list[Sheet]
+    if mesh and not space_curve:
+        tree = cKDTree(points) if tree is None else tree
+        sample = points[:: max(1, len(points) // 20000)]
+        gap = float(np.median(tree.query(sample, k=2)[0][:, 1])) if len(points) > 1 else 0.0
+        wall = np.nanmedian(thickness) if np.isfinite(thickness).any() else 0.0
+        # A grid cube is kept when an input point is this near: from the middle surface the
+        # nearest point is about half a wall away, plus a cube diagonal and the point gaps.
+        tau = 0.5 * wall + 2.0 * h + 2.0 * gap
+        middle = mesh_middle(jets, points, h, tau=tau, tree=tree)
+    else:
+        from mmcsa_sym.meshing import MiddleMesh
+
+        width = 2 if (kind == "curve") else 3
+        middle = MiddleMesh(np.zeros((0, d)), np.zeros((0, width), dtype=np.int64))
+    sheets = build_sheets(jets, middle, kind, targets * scale + center, center=center,
+                          scale=scale, points=points, labels=labels, spacing=h,
+                          thickness=(thickness, thickness_std))
+    if space_curve:
+        for sh in sheets:
+            sh._jets = None
+    return SurfaceStage(jets=jets, labels=labels, target_std=target_std, thickness=thickness,
+                        thickness_std=thickness_std, spacing=h, sheets=sheets)
