@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+from mmcsa_sym._version import __version__
 from mmcsa_sym.errors import (
     DataError,
     FitError,
@@ -20,8 +21,6 @@ from mmcsa_sym.estimator import MMCSA
 from mmcsa_sym.io import read_points
 from mmcsa_sym.spec import ModelSpec, builtin_model_names, load_model
 
-__version__ = "0.1.0"
-
 __all__ = [
     "MMCSA",
     "DataError",
@@ -31,6 +30,7 @@ __all__ = [
     "ModelSpec",
     "NotFittedError",
     "SpecError",
+    "__version__",
     "builtin_model_names",
     "load_model",
     "read_points",

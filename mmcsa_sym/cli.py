@@ -272,7 +272,7 @@ DEMO_MARKER = ".mmcsa-demo"
 
 def _check_cache() -> None:
     # A kernel cache that others can write to is refused (exit 2) before any work.
-    from mmcsa_sym.compiled import check_cache, compile_enabled
+    from mmcsa_sym.local.kernels import check_cache, compile_enabled
 
     if compile_enabled():
         with contextlib.suppress(OSError):  # cannot be created: interpreted, warned later
@@ -346,7 +346,7 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 
 def _cmd_compile(args: argparse.Namespace) -> int:
-    from mmcsa_sym.compiled import precompile
+    from mmcsa_sym.local.kernels import precompile
 
     sizes = None
     if args.sizes:

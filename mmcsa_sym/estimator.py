@@ -23,8 +23,9 @@ from mmcsa_sym.spec import ModelSpec, load_model
 
 __all__ = ["FAR_OUTLIER", "MMCSA", "SOLVERS", "check_extent"]
 
-#: Names accepted by ``solver=`` (the options of its row in :data:`mmcsa_sym.params.PARAMETERS`).
-SOLVERS = PARAMS["solver"].constraints[0].options
+#: Built-in names accepted by ``solver=`` (the registry of :mod:`mmcsa_sym.local.registry`
+#: adds registered names; a backend callable is accepted too).
+SOLVERS = ("batch", "newton", "ipopt", "ipopt-block")
 EXECUTORS = PARAMS["executor"].constraints[0].options
 
 # Set by fit; reading one before raises NotFittedError (see __getattr__).
@@ -113,7 +114,7 @@ def _check_kernel_cache() -> None:
     # otherwise every local solve would fail with the same error.
     import contextlib
 
-    from mmcsa_sym.compiled import check_cache, compile_enabled
+    from mmcsa_sym.local.kernels import check_cache, compile_enabled
 
     if compile_enabled():
         with contextlib.suppress(OSError):  # cannot be created: interpreted, warned later
@@ -154,17 +155,19 @@ class MMCSA:
         Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
     weight : {"gauss", "inverse-square"}, default "gauss"
         Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
-    solver : {"batch", "ipopt"}, default "batch"
+    solver : {"batch", "newton", "ipopt", "ipopt-block"}, a registered name or a callable, \
+default "batch"
         Local solver backend. "ipopt" runs one reused IPOPT solve per reference
         point; "batch" solves the same NLPs (same KKT conditions, same tolerance)
         by a vectorised Newton method over all reference points of a chunk and
-        hands every model it cannot vouch for to IPOPT (:mod:`mmcsa_sym.batch`).
+        hands every model it cannot vouch for to IPOPT (:mod:`mmcsa_sym.local.newton`;
+        "newton" is the same backend, see :mod:`mmcsa_sym.local.registry`).
     init : {"cluster", "paper"}, default "cluster"
         Initial guess scheme (see :mod:`mmcsa_sym.initial`).
     refine : int, default 3
         Rounds of assignment refit after each product solve, which remove the
         product objective's bias under noise (see
-        :meth:`mmcsa_sym.solver.LocalSolver._refine`). 0 runs the paper's method as is.
+        :mod:`mmcsa_sym.local.stage`). 0 runs the paper's method as is.
     max_neighbours : int >= 16 or None, default 1024
         Largest neighbourhood of a local model; a larger one is subsampled.
     spacing : float, optional
@@ -199,7 +202,7 @@ class MMCSA:
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
-        The candidates are solved by the IPOPT local solver whatever ``solver``.
+        The candidates are solved by the same backend as a fixed model (``solver``).
     mesh_spacing : float, optional
         Vertex spacing of the sheet meshes (world units). Default: half the
         median wall thickness.
@@ -229,7 +232,7 @@ class MMCSA:
         Whether the local model at each reference point converged and passed
         the checks (its status is 0 or 1).
     status_ : (m,) int
-        See :data:`mmcsa_sym.solver.STATUS_MESSAGES`.
+        See :data:`mmcsa_sym.local.problem.STATUS_MESSAGES`.
     nit_ : (m,) int
         Solver iterations of the step that decided each local model.
     messages_ : list of str
@@ -520,7 +523,7 @@ class MMCSA:
         hints = None
         if lead.local_dim == dim:
             # Normals seen at twice the radius: at the border of the cloud, B_x is
-            # a half ball whose own plane fit can follow the border (solver.py).
+            # a half ball whose own plane fit can follow the border (local/problem.py).
             hints, _ = local_frames(pn, refs, 2.0 * nb.radius, tree=tree, dim_manifold=dim_manifold)
         timings["neighbourhoods"] = time.perf_counter() - t0
 
@@ -560,6 +563,7 @@ class MMCSA:
                 refine=self.refine,
                 fallback=self.fallback,
                 nlpsol_opts=self.nlpsol_opts,
+                solver=self.solver,
                 normals=hints,
                 score_weights=opts["score_weights"],
                 n_pool=opts["n_pool"],
@@ -722,7 +726,7 @@ class MMCSA:
 
     def summary(self) -> dict[str, Any]:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""
-        from mmcsa_sym.solver import STATUS_MESSAGES
+        from mmcsa_sym.local.problem import STATUS_MESSAGES
 
         self._check_fitted()
         params = self.get_params(deep=False)

@@ -30,6 +30,7 @@ from mmcsa_sym.errors import InputError
 __all__ = [
     "PARAMETERS",
     "PARAMS",
+    "Backends",
     "Interval",
     "Param",
     "StrOptions",
@@ -93,6 +94,22 @@ class StrOptions:
 
     def __str__(self) -> str:
         return "one of " + ", ".join(repr(o) for o in self.options)
+
+
+class Backends(StrOptions):
+    """The names of the local-solver backends, read from :mod:`mmcsa_sym.local.registry`.
+
+    Read when checked, so that a backend registered at run time is accepted.
+    """
+
+    def __init__(self) -> None:  # no fixed options
+        pass
+
+    @property
+    def options(self) -> tuple[str, ...]:  # type: ignore[override]
+        from mmcsa_sym.local.registry import backend_names
+
+        return tuple(backend_names())
 
 
 @dataclass(frozen=True)
@@ -164,8 +181,10 @@ PARAMETERS: tuple[Param, ...] = (
     Param(
         "solver",
         "batch",
-        (StrOptions(("batch", "ipopt")),),
-        "local solver: batched Newton with IPOPT fallback, or IPOPT per model",
+        (Backends(), callable),
+        "local solver backend: batched Newton with IPOPT fallback (batch, also called newton), "
+        "IPOPT per model (ipopt), one block-diagonal IPOPT NLP per chunk (ipopt-block), or a "
+        "registered backend; from Python also a backend callable",
         _flag("solver"),
     ),
     Param(

@@ -14,10 +14,11 @@ import numpy as np
 import pytest
 from conftest import exact_neighbourhood
 
-import mmcsa_sym.solver as solver_module
-from mmcsa_sym import compiled, kernel_cache
+import mmcsa_sym.local.ipopt as solver_module
+import mmcsa_sym.local.kernels as compiled
+from mmcsa_sym import kernel_cache
 from mmcsa_sym.errors import InputError
-from mmcsa_sym.solver import LocalSolver
+from mmcsa_sym.local import LocalSolver
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -37,8 +38,8 @@ def fresh_cache(tmp_path, monkeypatch):
 _SOLVE = """
     import json, warnings
     import numpy as np
-    from mmcsa_sym import compiled
-    from mmcsa_sym.solver import LocalSolver
+    from mmcsa_sym.local import kernels as compiled
+    from mmcsa_sym.local import LocalSolver
     warnings.simplefilter("always")
     with warnings.catch_warnings(record=True) as caught:
         t = np.linspace(-1, 1, 80)
@@ -222,7 +223,7 @@ def test_four_concurrent_processes_on_an_empty_cache(fresh_cache):
     code = """
         import os, sys, time
         from pathlib import Path
-        from mmcsa_sym import compiled
+        from mmcsa_sym.local import kernels as compiled
         from mmcsa_sym.symbolic import build_model
         build_model("two-lines")
         barrier = Path(sys.argv[1])

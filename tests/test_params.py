@@ -30,7 +30,10 @@ def test_string_options_are_the_registries():
 
     assert set(PARAMS["weight"].constraints[0].options) == set(WEIGHTS)
     assert set(PARAMS["init"].constraints[0].options) == set(INIT_SCHEMES)
-    assert set(SOLVERS) == {"batch", "ipopt"} and set(EXECUTORS) == {"processes", "dask"}
+    from mmcsa_sym.local.registry import backend_names
+
+    assert set(SOLVERS) == set(backend_names()) and set(EXECUTORS) == {"processes", "dask"}
+    assert set(PARAMS["solver"].constraints[0].options) == set(backend_names())
 
 
 def test_the_defaults_are_valid():

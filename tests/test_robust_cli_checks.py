@@ -291,27 +291,27 @@ def test_a_demo_does_not_replace_other_files(tmp_path, capsys, small_demo):
     assert (out / "results.txt").read_text() == "precious\n"
 
 
-def test_warnings_of_worker_processes_travel_back(monkeypatch):
-    # What a worker process runs (local._solve_chunk_star), here in this process.
-    from mmcsa_sym import capture
-    from mmcsa_sym.local import _solve_chunk_star, make_chunks
-    from mmcsa_sym.solver import LocalSolver
-
-    real = LocalSolver.solve
-
-    def solve(self, *args, **kwargs):
+def _warn_per_reference(chunk, **kwargs):
+    for _ in range(len(chunk.references)):
         warnings.warn("invalid value encountered in divide", RuntimeWarning, stacklevel=1)
-        return real(self, *args, **kwargs)
+    return len(chunk.references)
 
-    monkeypatch.setattr(LocalSolver, "solve", solve)
+
+def test_warnings_of_worker_processes_travel_back():
+    # What a worker process runs (local.stage._apply), here in this process.
+    from mmcsa_sym import capture
+    from mmcsa_sym.local.stage import _apply, make_chunks
+
     data = plane_pair(n=200, noise_fraction=0.1, grid=2, seed=5)
     refs = data.references[:2]
     index = [np.arange(len(data.points))] * 2
     (chunk,) = make_chunks(data.points, refs, index, np.ones(2), 1)
-    part = _solve_chunk_star(("two-planes", chunk, {"count_warnings": True}))
-    assert part.warnings.by_category["RuntimeWarning"] >= 2  # at least one per reference
-    with capture.captured() as counts:
-        capture.merge(part.warnings)
-    assert counts.by_category == part.warnings.by_category
-    plain = _solve_chunk_star(("two-planes", chunk, {}))  # no capture asked for: none made
-    assert not hasattr(plain, "warnings")
+    out, counts = _apply((_warn_per_reference, chunk, {}, True))
+    assert out == 2 and counts.by_category["RuntimeWarning"] == 2  # one per reference
+    with capture.captured() as merged:
+        capture.merge(counts)
+    assert merged.by_category == counts.by_category
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        out, none = _apply((_warn_per_reference, chunk, {}, False))  # no capture asked for
+    assert out == 2 and none is None

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mmcsa_sym.estimator import MMCSA
-from mmcsa_sym.solver import STATUS_MESSAGES, LocalSolver
+from mmcsa_sym.local import STATUS_MESSAGES, LocalSolver
 
 
 def _two_planes(rng, n: int, on_second: int) -> np.ndarray:
