@@ -427,6 +427,20 @@ class BSplineSurface:
         Gauss-Newton steps, staying inside the parameter box.
         """
         points = np.asarray(points, dtype=float)
+        return np.linalg.norm(self.nearest(points, iterations) - points, axis=1)
+
+    def nearest(self, points: np.ndarray, iterations: int = 4) -> np.ndarray:
+        """Foot points (p, 3) on the supported part of the surface of points (p, 3).
+
+        See :meth:`distance`; ``self.plane_coordinates(nearest)`` gives their (a, b).
+        """
+        return self._world(*self._foot(np.asarray(points, dtype=float), iterations))
+
+    def plane_coordinates(self, points: np.ndarray) -> np.ndarray:
+        """Plane coordinates (a, b) of points (p, 3), (p, 2)."""
+        return ((np.asarray(points, dtype=float) - self.origin) @ self.frame[:2].T)
+
+    def _foot(self, points: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
         q = (points - self.origin) @ self.frame.T
         uv, tree = self._dense
         a, b = self._plane(*uv[tree.query(points)[1]].T)
@@ -443,7 +457,7 @@ class BSplineSurface:
             step = np.linalg.solve(JtJ, np.einsum("pki,pk->pi", J, r)[..., None])[..., 0]
             ab = np.clip(ab - step, lo, hi)
             a, b = ab[:, 0], ab[:, 1]
-        return np.linalg.norm(self._world(a, b) - points, axis=1)
+        return a, b
 
 
 def fit_surface(
@@ -451,6 +465,8 @@ def fit_surface(
     *,
     smoothing: float | None = None,
     degree: int = 3,
+    normal: np.ndarray | None = None,
+    knot_spacing: float | None = None,
 ) -> BSplineSurface:
     """Fit a height-field B-spline surface over the points' best-fit plane.
 
@@ -462,11 +478,19 @@ def fit_surface(
         FITPACK smoothing factor s. Default: the rule in the module docstring.
     degree : int
         Spline degree in both directions (3: bicubic).
+    normal : (3,) float, optional
+        Plane normal to use instead of the best-fit one, kept with its sign (an atlas chart
+        passes the mean of its oriented sheet normals).
 
     Returns
     -------
     BSplineSurface
-        Its plane normal ``frame[2]`` has a positive coordinate along its largest-magnitude axis.
+        Its plane normal ``frame[2]`` is ``normal`` normalised, or else the best-fit normal with a
+        positive coordinate along its largest-magnitude axis.
+    knot_spacing : float, optional
+        Smallest mean knot spacing FITPACK may reach in the plane. Near-interpolation of clean
+        samples otherwise places knots closer than the samples and the spline ripples between
+        them; an atlas chart passes twice its mesh spacing.
 
     Raises
     ------
@@ -484,22 +508,45 @@ def fit_surface(
     _, sv, vt = np.linalg.svd(pts - origin, full_matrices=False)
     if sv[1] <= 1e-9 * sv[0]:
         raise SheetFitError("the points lie on a line; they do not span a surface")
-    normal = vt[2] * (-1.0 if vt[2][np.argmax(np.abs(vt[2]))] < 0 else 1.0)
-    e_u = vt[0]
+    if normal is None:
+        normal = vt[2] * (-1.0 if vt[2][np.argmax(np.abs(vt[2]))] < 0 else 1.0)
+        e_u = vt[0]
+    else:
+        normal = np.asarray(normal, dtype=float)
+        normal = normal / np.linalg.norm(normal)
+        flat = pts - origin - np.outer((pts - origin) @ normal, normal)
+        e_u = np.linalg.svd(flat, full_matrices=False)[2][0]
+        e_u = e_u - (e_u @ normal) * normal
+        e_u /= np.linalg.norm(e_u)
     frame = np.stack([e_u, np.cross(normal, e_u), normal])
     q = (pts - origin) @ frame.T
     _check_height_field(pts, q, normal)
 
     s = p * _surface_scatter(q) if smoothing is None else float(smoothing)
     bounds = np.array([q[:, 0].min(), q[:, 0].max(), q[:, 1].min(), q[:, 1].max()])
-    tck, _, ier, msg = bisplrep(q[:, 0], q[:, 1], q[:, 2], kx=degree, ky=degree, s=s,
-                                xb=bounds[0], xe=bounds[1], yb=bounds[2], ye=bounds[3],
-                                full_output=1, quiet=1)
-    if ier >= 10:
-        raise SheetFitError(f"the surface spline fit failed: {' '.join(str(msg).split())}")
-    tx, ty, c, kx, ky = tck
-    spline = NdBSpline((tx, ty), np.asarray(c).reshape(len(tx) - kx - 1, len(ty) - ky - 1),
-                       (kx, ky))
+    size = np.ptp(q, axis=0).max()
+    nest = {}
+    if knot_spacing is not None:
+        nest = {f"n{ax}est": 2 * (degree + 1) + int((bounds[2 * i + 1] - bounds[2 * i])
+                                                    // knot_spacing)
+                for i, ax in enumerate("xy")}
+    for _ in range(6):
+        tck, fp, ier, msg = bisplrep(q[:, 0], q[:, 1], q[:, 2], kx=degree, ky=degree, s=s,
+                                     xb=bounds[0], xe=bounds[1], yb=bounds[2], ye=bounds[3],
+                                     full_output=1, quiet=1, **nest)
+        if ier >= 10:
+            raise SheetFitError(f"the surface spline fit failed: {' '.join(str(msg).split())}")
+        tx, ty, c, kx, ky = tck
+        spline = NdBSpline((tx, ty), np.asarray(c).reshape(len(tx) - kx - 1, len(ty) - ky - 1),
+                           (kx, ky))
+        # With s near 0 FITPACK can stop on "s too small" (ier 2..5) and, for ier 2, hand back a
+        # spline far from its own reported residual; then ask for a little more smoothing.
+        if ier <= 1:
+            break
+        sse = float(np.sum((q[:, 2] - spline(q[:, :2])) ** 2))
+        if sse <= 10.0 * max(fp, s) + p * (1e-9 * size) ** 2:
+            break
+        s = max(100.0 * s, p * (1e-7 * size) ** 2)
     return BSplineSurface(origin=origin, frame=frame, bounds=bounds, spline=spline,
                           support=_support_mask(q[:, :2], bounds))
 

@@ -1,0 +1,564 @@
+"""An atlas of B-spline patches for a sheet of any shape (closed, tubular, folded over).
+
+A sheet that is a height field over its best-fit plane is one patch, exactly as
+:func:`mmcsa_sym.fitting.fit_surface` fits it today (normals within 80° of the plane normal). Any
+other sheet is cut into overlapping charts on its triangle mesh, each a height field over its own
+plane, and :func:`~mmcsa_sym.fitting.fit_surface` fits every chart (same smoothing rule).
+
+Chart tilt bound (45°)
+    FITPACK minimises squared *height* residuals with the smoothing factor s = p·σ̂², σ̂² one noise
+    variance for the whole chart. Noise σ across the sheet is σ / cos θ in height where the sheet
+    is tilted by θ from the plane, so a single s is right for every point of the chart only if
+    cos θ varies little over it. Bounding the height-noise variance ratio 1 / cos² θ by 2 gives
+    θ ≤ 45°; it also keeps the plane spacing of the samples at least 1/√2 of their spacing on
+    the sheet, so the knots stay evenly loaded, and far inside the 80° at which
+    :func:`fitting._check_height_field` calls a sheet folded.
+
+Charts
+    Region growing on the mesh graph: the first seed is the vertex nearest the centroid, every
+    later one the uncovered vertex farthest (along the mesh) from all chart cores. A core is the
+    connected set around its seed whose normals are within θ_c of the core's mean normal (three
+    mean-shift rounds); the chart adds the vertices within ``overlap`` mesh spacings of the core
+    whose normals are still within 45°. θ_c = 45° − Δ, Δ the turn of the normal across the overlap
+    band at the 95th percentile of the sheet's curvature (between 2° and 22.5°), so the band fits
+    inside the bound. The cores cover every vertex; the bands are where neighbours overlap.
+    A chart that still fails the height-field test is grown again with 0.7 θ_c.
+
+Reported figures (each :class:`SurfacePatch`)
+    ``tilt`` (largest angle of a chart normal to the plane normal), ``target_deviation`` and
+    ``mesh_deviation`` (largest distance of the chart's target points and mesh vertices to the
+    patch), and ``overlap_gap``: the largest distance from a patch, at the mesh vertices it shares
+    with a neighbour, to that neighbour.
+
+Curves (:func:`fit_curve_atlas`) are one arc-length B-spline along the ordered polyline,
+periodic where it closes, with the smoothing rule of :func:`mmcsa_sym.fitting.fit_curve`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.errors import InputError
+from mmcsa_sym.fitting import (
+    BSplineCurve,
+    BSplineSurface,
+    SheetFitError,
+    _curve_scatter,
+    _fit_parametric,
+    _polyline_position,
+    fit_surface,
+)
+
+__all__ = [
+    "CHART_TILT_DEG",
+    "CurvePatch",
+    "SurfacePatch",
+    "atlas_distance",
+    "atlas_project",
+    "fit_curve_atlas",
+    "fit_surface_atlas",
+]
+
+# Largest angle between a chart's normals and its plane normal (see the module docstring).
+CHART_TILT_DEG = 45.0
+# Width of the band shared by neighbouring charts, in mesh spacings.
+_OVERLAP = 2.0
+# Mean-shift rounds that centre a chart's normal on its core.
+_ROUNDS = 3
+
+
+@dataclass(frozen=True, eq=False)
+class SurfacePatch:
+    """One B-spline patch of a sheet: a height field over its own plane.
+
+    Attributes
+    ----------
+    surface : BSplineSurface
+        The spline; ``surface.frame[2]`` points the way of the sheet's oriented normals.
+    vertices : (c,) int
+        Mesh vertices of the chart (core and overlap band).
+    core : (k,) int
+        Mesh vertices this chart is responsible for; the cores of a sheet cover every vertex.
+    tilt : float
+        Largest angle, in degrees, between a chart normal and ``surface.frame[2]``.
+    target_deviation : float
+        Largest distance of the chart's target points to the patch (NaN without targets).
+    mesh_deviation : float
+        Largest distance of the chart's mesh vertices to the patch.
+    overlap_gap : float
+        Largest distance from this patch to a neighbouring one on the vertices they share
+        (NaN for a patch with no neighbour).
+    """
+
+    surface: BSplineSurface
+    vertices: np.ndarray
+    core: np.ndarray
+    tilt: float
+    target_deviation: float
+    mesh_deviation: float
+    overlap_gap: float = float("nan")
+
+    kind = "surface"
+
+    @property
+    def size(self) -> float:
+        """Diagonal of the box of the patch's plane coordinates (the patch size)."""
+        b = self.surface.bounds
+        return float(np.hypot(b[1] - b[0], b[3] - b[2]))
+
+    def evaluate(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Points at normalised parameters u, v (q,) in [0, 1], (q, 3)."""
+        return self.surface(u, v)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Closest points (q, 3) on the supported part of the patch."""
+        return self.surface.nearest(_as_points(points, 3))
+
+    def distance(self, points: np.ndarray, signed: bool = False) -> np.ndarray:
+        """Distance (q,) of points (q, 3) to the patch; signed: positive along the normal."""
+        points = _as_points(points, 3)
+        gap = points - self.project(points)
+        d = np.linalg.norm(gap, axis=1)
+        return d * np.where(gap @ self.surface.frame[2] < 0, -1.0, 1.0) if signed else d
+
+
+@dataclass(frozen=True, eq=False)
+class CurvePatch:
+    """An arc-length B-spline curve of a sheet that is a curve.
+
+    Attributes
+    ----------
+    curve : BSplineCurve
+        The spline, parameter u in [0, 1] proportional to arc length along the polyline.
+    target_deviation, mesh_deviation : float
+        Largest distance of the target points (NaN without) and of the polyline vertices.
+    """
+
+    curve: BSplineCurve
+    target_deviation: float
+    mesh_deviation: float
+
+    kind = "curve"
+
+    @property
+    def closed(self) -> bool:
+        """Periodic curve."""
+        return self.curve.closed
+
+    @property
+    def size(self) -> float:
+        """Diagonal of the bounding box of the control points."""
+        return float(np.linalg.norm(np.ptp(self.curve.spline.c, axis=0)))
+
+    def evaluate(self, u: np.ndarray) -> np.ndarray:
+        """Points at parameters u (q,) in [0, 1], (q, d)."""
+        return self.curve(u)
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Closest points (q, d) on the curve."""
+        return self.curve(self.curve.project(_as_points(points, self.curve.dim)))
+
+    def distance(self, points: np.ndarray, signed: bool = False) -> np.ndarray:
+        """Distance (q,) of points (q, d) to the curve; signed (plane curves only): positive on
+        the left of the direction of travel."""
+        points = _as_points(points, self.curve.dim)
+        u = self.curve.project(points)
+        gap = points - self.curve(u)
+        d = np.linalg.norm(gap, axis=1)
+        if not signed or self.curve.dim != 2:
+            return d
+        tangent = self.curve.spline.derivative(1)(np.mod(u, 1.0) if self.closed else u)
+        side = tangent[:, 0] * gap[:, 1] - tangent[:, 1] * gap[:, 0]
+        return d * np.where(side < 0, -1.0, 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# Surfaces
+# --------------------------------------------------------------------------------------------
+
+
+def fit_surface_atlas(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    normals: np.ndarray,
+    *,
+    targets: np.ndarray | None = None,
+    smoothing: float | None = None,
+    degree: int = 3,
+    max_tilt: float = CHART_TILT_DEG,
+    overlap: float = _OVERLAP,
+) -> list[SurfacePatch]:
+    """Cover a triangulated sheet with overlapping height-field B-spline patches.
+
+    Parameters
+    ----------
+    vertices : (p, 3) float
+        Mesh vertices of the sheet.
+    faces : (f, 3) int
+        Triangles (vertex indices).
+    normals : (p, 3) float
+        Oriented unit normals at the vertices.
+    targets : (m, 3) float, optional
+        The sheet's target points; each chart is fitted to the targets nearest its vertices
+        (to its vertices when it has too few of them, or without targets).
+    smoothing : float, optional
+        FITPACK smoothing factor per patch; default: the rule of :mod:`mmcsa_sym.fitting`.
+    degree : int
+        Spline degree.
+    max_tilt : float
+        Largest angle in degrees between a chart normal and its plane normal.
+    overlap : float
+        Width of the band neighbouring charts share, in mesh spacings.
+
+    Returns
+    -------
+    list of SurfacePatch
+        One patch when the whole sheet is a height field, else one per chart.
+
+    Raises
+    ------
+    InputError
+        Arrays of the wrong shape, or not finite.
+    SheetFitError
+        A chart too small to carry a spline of this degree.
+    """
+    vertices, faces, normals, targets = _check_mesh(vertices, faces, normals, targets)
+    fit_pts = targets if targets is not None and len(targets) else vertices
+    owner = cKDTree(vertices).query(targets)[1] if targets is not None else None
+
+    # A height field stays one patch, judged by today's rule.
+    centre = vertices.mean(axis=0)
+    normal = np.linalg.svd(vertices - centre, full_matrices=False)[2][2]
+    normal = normal if normals.sum(axis=0) @ normal >= 0 else -normal
+    whole = np.arange(len(vertices))
+    try:
+        surface = fit_surface(fit_pts, smoothing=smoothing, degree=degree, normal=normal)
+    except SheetFitError as err:
+        if "folds over" not in str(err):
+            raise
+    else:
+        return [_patch(surface, whole, whole, vertices, normals, targets, owner)]
+
+    graph = _mesh_graph(vertices, faces)
+    spacing = float(np.median(graph.data))
+    band = overlap * spacing
+    # Normal turn across the band, at the 95th percentile of the curvature along mesh edges.
+    e = graph.tocoo()
+    turn = np.arccos(np.clip(np.einsum("ij,ij->i", normals[e.row], normals[e.col]), -1, 1))
+    kappa = np.percentile(turn / np.maximum(e.data, np.finfo(float).tiny), 95)
+    margin = np.clip(np.degrees(kappa * band), 2.0, max_tilt / 2)
+
+    covered = np.zeros(len(vertices), dtype=bool)
+    far = np.full(len(vertices), np.inf)
+    charts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    seed = int(np.argmin(np.linalg.norm(vertices - centre, axis=1)))
+    while True:
+        core, chart, normal = _grow(graph, normals, seed, max_tilt - margin, max_tilt, band)
+        for _ in range(4):
+            try:
+                surface = _fit_chart(chart, normal, vertices, fit_pts, owner, smoothing, degree,
+                                     graph, normals, kappa)
+                break
+            except SheetFitError as err:
+                if "folds over" not in str(err):
+                    raise
+                core, chart, normal = _grow(graph, normals, seed,
+                                            0.7 * np.degrees(np.arccos(_core_cos(normals, core,
+                                                                                 normal))),
+                                            max_tilt, band)
+        else:
+            raise SheetFitError(f"a chart around mesh vertex {seed} folds over even when small")
+        charts.append((core, chart, surface))
+        covered[core] = True
+        if covered.all():
+            break
+        far = np.minimum(far, dijkstra(graph, indices=core, min_only=True))
+        # A part of the mesh not connected to any core starts its own chart.
+        far_uncovered = np.where(covered, -1.0, np.where(np.isinf(far), np.inf, far))
+        seed = int(np.argmax(far_uncovered))
+
+    patches = [_patch(s, ch, co, vertices, normals, targets, owner) for co, ch, s in charts]
+    return _overlap_gaps(patches, vertices)
+
+
+def _grow(graph: csr_matrix, normals: np.ndarray, seed: int, core_deg: float, max_deg: float,
+          band: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Core, chart (core + band) and plane normal of the chart around ``seed``."""
+    cos_core = np.cos(np.radians(core_deg))
+    normal = normals[seed]
+    core = np.array([seed])
+    for _ in range(_ROUNDS):
+        comp = _component(graph, normals @ normal >= cos_core, seed)
+        if comp.size == 0:
+            break
+        core = comp
+        mean = normals[core].sum(axis=0)
+        normal = mean / np.linalg.norm(mean)
+    reach = dijkstra(graph, indices=core, min_only=True, limit=band)
+    ok = np.isfinite(reach) & (normals @ normal >= np.cos(np.radians(max_deg)))
+    ok[core] = True
+    chart = _component(graph, ok, seed)
+    return core, chart, normal
+
+
+def _core_cos(normals: np.ndarray, core: np.ndarray, normal: np.ndarray) -> float:
+    return float(np.clip((normals[core] @ normal).min(), -1.0, 1.0))
+
+
+def _component(graph: csr_matrix, mask: np.ndarray, seed: int) -> np.ndarray:
+    """Vertices of the connected component of ``seed`` in the subgraph on ``mask``."""
+    if not mask[seed]:
+        return np.array([], dtype=int)
+    idx = np.flatnonzero(mask)
+    sub = graph[idx][:, idx]
+    _, label = connected_components(sub, directed=False)
+    return idx[label == label[np.searchsorted(idx, seed)]]
+
+
+def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
+               fit_pts: np.ndarray, owner: np.ndarray | None, smoothing: float | None,
+               degree: int, graph: csr_matrix, normals: np.ndarray,
+               kappa: float) -> BSplineSurface:
+    sub = graph[chart][:, chart].tocoo()
+    graph_edges = np.c_[sub.row, sub.col]
+    pts = vertices[chart]
+    if owner is not None:
+        mine = np.isin(owner, chart)
+        if mine.sum() >= 2 * (degree + 1) ** 2:
+            pts = fit_pts[mine]
+    spacing = float(np.median(np.linalg.norm(vertices[chart][sub.row]
+                                             - vertices[chart][sub.col], axis=1)))
+    surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
+                          knot_spacing=2.0 * spacing)
+    return replace(surface, support=_chart_support(surface, vertices[chart], normals[chart],
+                                                   graph_edges, kappa))
+
+
+def _chart_support(surface: BSplineSurface, pts: np.ndarray, normals: np.ndarray,
+                   edges: np.ndarray, kappa: float, g: int = 120) -> np.ndarray:
+    """Grid nodes (g, g) over the patch's box where the patch stands for the chart.
+
+    A node must lie on the chart's footprint in the plane: every point of a triangle is within
+    0.6 of its longest edge of a vertex (the circumradius of an equilateral one is 0.577 of it),
+    so nodes that near a chart vertex cover the projected triangles and overhang the chart's edge
+    by little more than half a spacing. And the patch there must stay near that vertex: within
+    twice ``reach`` of it in space, and off its tangent plane by no more than a twentieth of the
+    spacing (three times the patch's RMS offset from the mesh on noisy sheets) plus twice the
+    sagitta κ d²/2, κ the sheet's 95th-percentile curvature and d the distance in the plane (a
+    slope of 45° at most doubles it). This
+    drops the few nodes at a chart's edge where a near-interpolating spline ripples.
+    """
+    ab = surface.plane_coordinates(pts)
+    length = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1)
+    reach = 0.6 * np.percentile(np.linalg.norm(ab[edges[:, 0]] - ab[edges[:, 1]], axis=1), 95)
+    b = surface.bounds
+    a_, b_ = np.meshgrid(np.linspace(b[0], b[1], g), np.linspace(b[2], b[3], g), indexing="ij")
+    d, near = cKDTree(ab).query(np.c_[a_.ravel(), b_.ravel()], distance_upper_bound=reach)
+    keep = np.isfinite(d)
+    node = surface._world(a_.ravel()[keep], b_.ravel()[keep])
+    v = near[keep]
+    offset = np.abs(np.einsum("ij,ij->i", node - pts[v], normals[v]))
+    rms = np.sqrt(np.mean(surface.height(pts) ** 2))
+    dist = np.linalg.norm(node - pts[v], axis=1)
+    tol = max(0.05 * np.median(length), 3.0 * rms) + kappa * d[keep] ** 2
+    # Within 45° of the plane, a node d away in the plane is at most √2·d away on the sheet.
+    keep[np.flatnonzero(keep)[(offset > tol) | (dist > 2.0 * reach + tol)]] = False
+    return keep.reshape(g, g)
+
+
+def _patch(surface: BSplineSurface, chart: np.ndarray, core: np.ndarray, vertices: np.ndarray,
+           normals: np.ndarray, targets: np.ndarray | None,
+           owner: np.ndarray | None) -> SurfacePatch:
+    n = surface.frame[2]
+    tilt = float(np.degrees(np.arccos(np.clip((normals[chart] @ n).min(), -1.0, 1.0))))
+    if targets is not None and len(targets):
+        mine = targets[np.isin(owner, chart)]
+        dev_t = float(surface.distance(mine).max()) if len(mine) else float("nan")
+    else:
+        dev_t = float("nan")
+    return SurfacePatch(surface=surface, vertices=chart, core=core, tilt=tilt,
+                        target_deviation=dev_t,
+                        mesh_deviation=float(surface.distance(vertices[chart]).max()))
+
+
+def _overlap_gaps(patches: list[SurfacePatch], vertices: np.ndarray) -> list[SurfacePatch]:
+    """Largest distance between neighbouring patches at the mesh vertices they share."""
+    n = len(patches)
+    member = np.zeros((n, len(vertices)), dtype=bool)
+    for i, p in enumerate(patches):
+        member[i, p.vertices] = True
+    # Feet of every chart vertex on its own patch, measured against every neighbour at once.
+    feet = [p.project(vertices[p.vertices]) for p in patches]
+    gaps = np.full(n, np.nan)
+    for j, b in enumerate(patches):
+        pts, who = [], []
+        for i, a in enumerate(patches):
+            shared = member[j, a.vertices] if i != j else None
+            if shared is not None and shared.any():
+                pts.append(feet[i][shared])
+                who.append(np.full(shared.sum(), i))
+        if not pts:
+            continue
+        d = b.distance(np.concatenate(pts))
+        who = np.concatenate(who)
+        worst = np.zeros(n)
+        np.maximum.at(worst, who, d)
+        for i in np.unique(who):
+            gaps[i] = np.fmax(gaps[i], worst[i])
+            gaps[j] = np.fmax(gaps[j], worst[i])
+    return [replace(p, overlap_gap=float(g)) for p, g in zip(patches, gaps, strict=True)]
+
+
+def _mesh_graph(vertices: np.ndarray, faces: np.ndarray) -> csr_matrix:
+    """Symmetric edge-length graph (p, p) of a triangle mesh."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]),
+                    axis=1)
+    edges = np.unique(edges, axis=0)
+    length = np.linalg.norm(vertices[edges[:, 0]] - vertices[edges[:, 1]], axis=1)
+    # A zero-length edge (duplicate vertex) must still join its ends.
+    length = np.maximum(length, 1e-12 * max(np.ptp(vertices, axis=0).max(), 1e-300))
+    p = len(vertices)
+    g = coo_matrix((length, (edges[:, 0], edges[:, 1])), shape=(p, p)).tocsr()
+    return g.maximum(g.T).tocsr()
+
+
+def _check_mesh(vertices, faces, normals, targets):
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces)
+    n = np.asarray(normals, dtype=float)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InputError(f"vertices: expected a (p, 3) array, got shape {v.shape}")
+    if n.shape != v.shape:
+        raise InputError(f"normals: expected shape {v.shape} like the vertices, got {n.shape}")
+    if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0 or not np.issubdtype(f.dtype, np.integer):
+        raise InputError(f"faces: expected a non-empty (f, 3) integer array, got {f.shape}")
+    if f.min() < 0 or f.max() >= len(v):
+        raise InputError(f"faces: vertex indices must lie in [0, {len(v)})")
+    if not (np.isfinite(v).all() and np.isfinite(n).all()):
+        raise InputError("vertices and normals must be finite")
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.finfo(float).tiny)
+    t = None
+    if targets is not None:
+        t = np.asarray(targets, dtype=float)
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise InputError(f"targets: expected an (m, 3) array, got shape {t.shape}")
+        t = t[np.isfinite(t).all(axis=1)]
+    return v, f.astype(np.intp), n, t
+
+
+# --------------------------------------------------------------------------------------------
+# Curves
+# --------------------------------------------------------------------------------------------
+
+
+def fit_curve_atlas(
+    polyline: np.ndarray,
+    closed: bool,
+    *,
+    targets: np.ndarray | None = None,
+    smoothing: float | None = None,
+    degree: int = 3,
+) -> list[CurvePatch]:
+    """Arc-length B-spline of an ordered polyline, periodic where it closes.
+
+    Parameters
+    ----------
+    polyline : (p, d) float
+        Ordered vertices of the sheet (d = 2 or 3); a closed one does not repeat its first vertex.
+    closed : bool
+        The polyline closes.
+    targets : (m, d) float, optional
+        Target points to fit instead of the vertices; each is placed at the arc-length position of
+        its projection onto the polyline.
+    smoothing : float, optional
+        FITPACK smoothing factor; default: the rule of :func:`mmcsa_sym.fitting.fit_curve`.
+    degree : int
+        Spline degree.
+
+    Returns
+    -------
+    list of CurvePatch
+        One patch.
+    """
+    line = np.asarray(polyline, dtype=float)
+    if line.ndim != 2 or line.shape[1] not in (2, 3) or not np.isfinite(line).all():
+        raise InputError(f"polyline: expected a finite (p, 2) or (p, 3) array, got {line.shape}")
+    if len(line) < degree + 1:
+        raise SheetFitError(f"a degree-{degree} curve needs at least {degree + 1} vertices, "
+                            f"got {len(line)}")
+    loop = np.vstack([line, line[:1]]) if closed else line
+    total = float(np.linalg.norm(np.diff(loop, axis=0), axis=1).sum())
+    x = line
+    if targets is not None:
+        t = np.asarray(targets, dtype=float)
+        if t.ndim != 2 or t.shape[1] != line.shape[1]:
+            raise InputError(f"targets: expected an (m, {line.shape[1]}) array, got {t.shape}")
+        t = t[np.isfinite(t).all(axis=1)]
+        if len(t) >= 2 * (degree + 1):
+            x = t
+    pos = _polyline_position(loop, x)
+    if closed:
+        pos = np.mod(pos, total)
+    order = np.argsort(pos, kind="stable")
+    x, pos = x[order], pos[order]
+    # Distinct, increasing parameters in [0, 1) (closed) or [0, 1].
+    step = np.maximum(np.diff(pos), 1e-6 * total)
+    u = np.r_[0.0, np.cumsum(step)] + pos[0]
+    if closed:
+        u = u / max(total, u[-1] + 1e-6 * total)
+    else:
+        u = (u - u[0]) / (u[-1] - u[0])
+    s = len(x) * _curve_scatter(x, u, closed) if smoothing is None else float(smoothing)
+    if closed:
+        # The periodic fit starts at u = 0: shift so the first point sits there.
+        u0 = u[0]
+        u = u - u0
+        curve = BSplineCurve(_fit_parametric(np.vstack([x, x[:1]]), np.r_[u, 1.0], s, degree,
+                                             True), closed=True)
+    else:
+        curve = BSplineCurve(_fit_parametric(x, u, s, degree, False), closed=False)
+    dev_t = float(curve.distance(x).max()) if x is not line else float("nan")
+    return [CurvePatch(curve=curve, target_deviation=dev_t,
+                       mesh_deviation=float(curve.distance(line).max()))]
+
+
+# --------------------------------------------------------------------------------------------
+# Across patches
+# --------------------------------------------------------------------------------------------
+
+
+def atlas_distance(patches: list, points: np.ndarray, signed: bool = False) -> np.ndarray:
+    """Distance (q,) of points (q, d) to the nearest patch of a sheet.
+
+    Signed: the sign is the one the nearest patch gives (positive along the sheet's normal).
+    """
+    points = np.asarray(points, dtype=float)
+    if not patches:
+        raise InputError("the sheet has no patches")
+    d = np.stack([p.distance(points, signed=signed) for p in patches])
+    best = np.argmin(np.abs(d), axis=0)
+    return d[best, np.arange(d.shape[1])]
+
+
+def atlas_project(patches: list, points: np.ndarray) -> np.ndarray:
+    """Closest points (q, d) on the nearest patch of a sheet."""
+    points = np.asarray(points, dtype=float)
+    if not patches:
+        raise InputError("the sheet has no patches")
+    feet = np.stack([p.project(points) for p in patches])
+    best = np.argmin(np.linalg.norm(feet - points[None], axis=2), axis=0)
+    return feet[best, np.arange(len(points))]
+
+
+def _as_points(points: np.ndarray, d: int) -> np.ndarray:
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim == 1:
+        pts = pts[None]
+    if pts.ndim != 2 or pts.shape[1] != d:
+        raise InputError(f"points: expected a (q, {d}) array, got shape {pts.shape}")
+    return pts
