@@ -39,6 +39,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.interpolate import NdBSpline
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
@@ -116,8 +117,25 @@ class SurfacePatch:
         return self.surface(u, v)
 
     def project(self, points: np.ndarray) -> np.ndarray:
-        """Closest points (q, 3) on the supported part of the patch."""
-        return self.surface.nearest(_as_points(points, 3))
+        """Closest points (q, 3) on the supported part of the patch.
+
+        Gauss-Newton from the nearest supported grid node; a foot that walks off the supported
+        part (where the spline only extrapolates) falls back to that node.
+        """
+        points = _as_points(points, 3)
+        s = self.surface
+        a, b = s._foot(points, 4)
+        feet = s._world(a, b)
+        g = s.support.shape[0]
+        box = s.bounds
+        i = np.clip(np.rint((a - box[0]) / max(box[1] - box[0], 1e-300) * (g - 1)), 0, g - 1)
+        j = np.clip(np.rint((b - box[2]) / max(box[3] - box[2], 1e-300) * (g - 1)), 0, g - 1)
+        off = ~s.support[i.astype(int), j.astype(int)]
+        if off.any():
+            uv, tree = s._dense
+            node = uv[tree.query(points[off])[1]]
+            feet[off] = s(node[:, 0], node[:, 1])
+        return feet
 
     def distance(self, points: np.ndarray, signed: bool = False) -> np.ndarray:
         """Distance (q,) of points (q, 3) to the patch; signed: positive along the normal."""
@@ -231,17 +249,17 @@ def fit_surface_atlas(
     fit_pts = targets if targets is not None and len(targets) else vertices
     owner = cKDTree(vertices).query(targets)[1] if targets is not None else None
 
-    # A height field stays one patch, judged by today's rule.
+    # A height field stays one patch: today's fit, turned to face the way the sheet's normals do.
     centre = vertices.mean(axis=0)
-    normal = np.linalg.svd(vertices - centre, full_matrices=False)[2][2]
-    normal = normal if normals.sum(axis=0) @ normal >= 0 else -normal
     whole = np.arange(len(vertices))
     try:
-        surface = fit_surface(fit_pts, smoothing=smoothing, degree=degree, normal=normal)
+        surface = fit_surface(fit_pts, smoothing=smoothing, degree=degree)
     except SheetFitError as err:
         if "folds over" not in str(err):
             raise
     else:
+        if normals.sum(axis=0) @ surface.frame[2] < 0:
+            surface = _turned_over(surface)
         return [_patch(surface, whole, whole, vertices, normals, targets, owner)]
 
     graph = _mesh_graph(vertices, faces)
@@ -256,7 +274,7 @@ def fit_surface_atlas(
     covered = np.zeros(len(vertices), dtype=bool)
     far = np.full(len(vertices), np.inf)
     charts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    seed = int(np.argmin(np.linalg.norm(vertices - centre, axis=1)))
+    seed = _first_max(-np.linalg.norm(vertices - centre, axis=1))
     while True:
         core, chart, normal = _grow(graph, normals, seed, max_tilt - margin, max_tilt, band)
         for _ in range(4):
@@ -279,11 +297,33 @@ def fit_surface_atlas(
             break
         far = np.minimum(far, dijkstra(graph, indices=core, min_only=True))
         # A part of the mesh not connected to any core starts its own chart.
-        far_uncovered = np.where(covered, -1.0, np.where(np.isinf(far), np.inf, far))
-        seed = int(np.argmax(far_uncovered))
+        far_uncovered = np.where(covered, -1.0, far)
+        seed = _first_max(far_uncovered)
 
     patches = [_patch(s, ch, co, vertices, normals, targets, owner) for co, ch, s in charts]
     return _overlap_gaps(patches, vertices)
+
+
+def _first_max(score: np.ndarray) -> int:
+    """Index of the largest score, near-ties (1e-9 relative) going to the lowest index.
+
+    Mesh-graph distances on a regular mesh tie exactly; rounding after a rigid motion must not
+    pick another seed.
+    """
+    finite = score[np.isfinite(score)]
+    if np.isposinf(score).any():
+        return int(np.flatnonzero(np.isposinf(score))[0])
+    scale = max(np.abs(finite).max(), np.finfo(float).tiny)
+    return int(np.flatnonzero(score >= score.max() - 1e-9 * scale)[0])
+
+
+def _turned_over(surface: BSplineSurface) -> BSplineSurface:
+    """The same surface with the opposite normal: (e_u, e_v, n) -> (e_v, e_u, -n), h -> -hᵀ."""
+    f, b = surface.frame, surface.bounds
+    sp = surface.spline
+    spline = NdBSpline(sp.t[::-1], -np.asarray(sp.c).T, sp.k[::-1])
+    return BSplineSurface(origin=surface.origin, frame=np.stack([f[1], f[0], -f[2]]),
+                          bounds=b[[2, 3, 0, 1]], spline=spline, support=surface.support.T)
 
 
 def _grow(graph: csr_matrix, normals: np.ndarray, seed: int, core_deg: float, max_deg: float,
@@ -340,8 +380,10 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
 
 
 def _chart_support(surface: BSplineSurface, pts: np.ndarray, normals: np.ndarray,
-                   edges: np.ndarray, kappa: float, g: int = 120) -> np.ndarray:
+                   edges: np.ndarray, kappa: float) -> np.ndarray:
     """Grid nodes (g, g) over the patch's box where the patch stands for the chart.
+
+    g puts about five nodes on every ``reach`` (below), between 24 and 120 per side.
 
     A node must lie on the chart's footprint in the plane: every point of a triangle is within
     0.6 of its longest edge of a vertex (the circumradius of an equilateral one is 0.577 of it),
@@ -357,6 +399,7 @@ def _chart_support(surface: BSplineSurface, pts: np.ndarray, normals: np.ndarray
     length = np.linalg.norm(pts[edges[:, 0]] - pts[edges[:, 1]], axis=1)
     reach = 0.6 * np.percentile(np.linalg.norm(ab[edges[:, 0]] - ab[edges[:, 1]], axis=1), 95)
     b = surface.bounds
+    g = int(np.clip(5.0 * max(b[1] - b[0], b[3] - b[2]) / reach, 24, 120))
     a_, b_ = np.meshgrid(np.linspace(b[0], b[1], g), np.linspace(b[2], b[3], g), indexing="ij")
     d, near = cKDTree(ab).query(np.c_[a_.ravel(), b_.ravel()], distance_upper_bound=reach)
     keep = np.isfinite(d)

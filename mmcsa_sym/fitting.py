@@ -518,6 +518,10 @@ def fit_surface(
         e_u = np.linalg.svd(flat, full_matrices=False)[2][0]
         e_u = e_u - (e_u @ normal) * normal
         e_u /= np.linalg.norm(e_u)
+        # SVD leaves the sign free; fixing it by the skew of the points keeps the fit equivariant
+        # under rigid motions (FITPACK's knots depend on the in-plane axes).
+        if np.sum((flat @ e_u) ** 3) < 0:
+            e_u = -e_u
     frame = np.stack([e_u, np.cross(normal, e_u), normal])
     q = (pts - origin) @ frame.T
     _check_height_field(pts, q, normal)

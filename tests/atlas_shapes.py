@@ -113,9 +113,15 @@ def bowl_profile(radius: float = 1.0, wall: float = 0.6, lip: float = 0.3,
     return np.c_[np.interp(t, arc, pts[:, 0]), np.interp(t, arc, pts[:, 1])]
 
 
-def bowl(spacing: float = 0.06) -> Shape:
-    """Surface of revolution of :func:`bowl_profile` about the z axis (a cup with a lip)."""
+def bowl(spacing: float = 0.08, offset: float = 0.0) -> Shape:
+    """Surface of revolution of :func:`bowl_profile` about the z axis (a cup with a lip).
+
+    ``offset`` moves the profile along its outward normal: the other side of a wall of that
+    thickness.
+    """
     prof = bowl_profile()
+    profile_normal = _profile_normals(prof)
+    prof = prof + offset * profile_normal  # the floor's normal at the axis is (0, -1)
     arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(prof, axis=0), axis=1))]
     rings = np.arange(spacing, arc[-1] + 1e-9, spacing)
     rz = np.c_[np.interp(rings, arc, prof[:, 0]), np.interp(rings, arc, prof[:, 1])]
@@ -123,25 +129,22 @@ def bowl(spacing: float = 0.06) -> Shape:
     theta = np.linspace(0, 2 * np.pi, nt, endpoint=False)
     rr, tt = np.meshgrid(np.arange(len(rz)), theta, indexing="ij")
     r, z = rz[rr.ravel(), 0], rz[rr.ravel(), 1]
-    v = np.vstack([[0.0, 0.0, 0.0], np.c_[r * np.cos(tt.ravel()), r * np.sin(tt.ravel()), z]])
+    v = np.vstack([[0.0, 0.0, prof[0, 1]],
+                   np.c_[r * np.cos(tt.ravel()), r * np.sin(tt.ravel()), z]])
     ring = _grid_faces(len(rz), nt, periodic=True) + 1
     fan = np.c_[np.zeros(nt, dtype=int), 1 + np.arange(nt), 1 + (np.arange(nt) + 1) % nt]
     faces = np.vstack([fan, ring])
-    # Orientation: the floor's normal points down (out of the cup), continued along the mesh.
+    # Orient every triangle like the true normal at its centroid (out of the cup).
     a, b, c = (v[faces[:, i]] for i in range(3))
-    fn = np.cross(b - a, c - a)
-    profile_normal = _profile_normals(prof)
-    _, near = cKDTree(prof).query(np.c_[np.hypot(a[:, 0], a[:, 1]), a[:, 2]] / 3
-                                  + np.c_[np.hypot(b[:, 0], b[:, 1]), b[:, 2]] / 3
-                                  + np.c_[np.hypot(c[:, 0], c[:, 1]), c[:, 2]] / 3)
     cen = (a + b + c) / 3
+    tree = cKDTree(prof)
+    _, near = tree.query(np.c_[np.hypot(cen[:, 0], cen[:, 1]), cen[:, 2]])
     radial = cen[:, :2] / np.maximum(np.hypot(cen[:, 0], cen[:, 1]), 1e-12)[:, None]
     true_n = np.c_[profile_normal[near, 0:1] * radial, profile_normal[near, 1]]
-    flip = np.einsum("ij,ij->i", fn, true_n) < 0
+    flip = np.einsum("ij,ij->i", np.cross(b - a, c - a), true_n) < 0
     faces[flip] = faces[flip][:, ::-1]
-    tree = cKDTree(prof)
 
-    # Area-uniform samples: arc length weighted by the ring radius.
+    # Area-uniform samples: profile points weighted by their ring radius.
     weights = prof[:, 0] / prof[:, 0].sum()
 
     def sample(rng, m):
