@@ -614,10 +614,24 @@ def _surface_scatter(q: np.ndarray) -> float:
     cols = [np.ones_like(a), a, b, a * a, a * b, b * b]
     if cubic:
         cols += [a**3, a * a * b, a * b * b, b**3]
-    G = np.linalg.pinv(np.stack(cols, axis=-1))  # (p, n_coef, k)
-    coef = G @ q[nb, 2][..., None]
-    r = q[:, 2] - coef[:, 0, 0]  # the prediction at the point itself is the constant term
-    lev = np.einsum("ik,ik->i", G[:, 0, :], G[:, 0, :])
+    A = np.stack(cols, axis=-1)  # (p, k, n_coef)
+    y = q[nb, 2]
+    # The prediction at the point itself is the constant term e0ᵀ(AᵀA)⁻¹Aᵀy and its leverage
+    # e0ᵀ(AᵀA)⁻¹e0: one small solve per point (normal equations on unit-scaled coordinates are
+    # well conditioned) costs a fraction of a pseudo-inverse.
+    M = np.einsum("pki,pkj->pij", A, A)
+    rhs = np.stack([np.einsum("pki,pk->pi", A, y), np.broadcast_to(np.eye(A.shape[2])[0],
+                                                                   (p, A.shape[2]))], axis=-1)
+    try:
+        x = np.linalg.solve(M, rhs)
+        pred, lev = x[:, 0, 0], x[:, 0, 1]
+        if not (np.isfinite(pred).all() and np.isfinite(lev).all() and (lev > 0).all()):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:  # degenerate neighbourhoods (collinear points)
+        G = np.linalg.pinv(A)  # (p, n_coef, k)
+        pred = np.einsum("pk,pk->p", G[:, 0, :], y)
+        lev = np.einsum("ik,ik->i", G[:, 0, :], G[:, 0, :])
+    r = q[:, 2] - pred
     return _robust_mean(r * r / (1.0 + lev))
 
 
