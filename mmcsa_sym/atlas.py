@@ -63,6 +63,7 @@ __all__ = [
     "atlas_project",
     "fit_curve_atlas",
     "fit_surface_atlas",
+    "sheet_patches",
 ]
 
 # Largest angle between a chart's normals and its plane normal (see the module docstring).
@@ -366,13 +367,19 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
                kappa: float) -> BSplineSurface:
     sub = graph[chart][:, chart].tocoo()
     graph_edges = np.c_[sub.row, sub.col]
-    pts = vertices[chart]
-    if owner is not None:
-        mine = np.isin(owner, chart)
-        if mine.sum() >= 2 * (degree + 1) ** 2:
-            pts = fit_pts[mine]
     spacing = float(np.median(np.linalg.norm(vertices[chart][sub.row]
                                              - vertices[chart][sub.col], axis=1)))
+    # The spline is fitted one spacing beyond the chart (where the normals still pass the
+    # height-field test), so it is not left free at the edge of the part that is used: this is
+    # what makes neighbours agree on their overlap.
+    reach = dijkstra(graph, indices=chart, min_only=True, limit=1.01 * spacing)
+    wider = np.flatnonzero(np.isfinite(reach) & (normals @ normal > np.cos(np.radians(60.0))))
+    wider = np.union1d(wider, chart)
+    pts = vertices[wider]
+    if owner is not None:
+        mine = np.isin(owner, wider)
+        if mine.sum() >= 2 * (degree + 1) ** 2:
+            pts = fit_pts[mine]
     surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
                           knot_spacing=2.0 * spacing)
     return replace(surface, support=_chart_support(surface, vertices[chart], normals[chart],
@@ -605,3 +612,24 @@ def _as_points(points: np.ndarray, d: int) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != d:
         raise InputError(f"points: expected a (q, {d}) array, got shape {pts.shape}")
     return pts
+
+
+def sheet_patches(sheet: object) -> list:
+    """The B-spline patches of one entry of ``MMCSA.sheets_``.
+
+    A sheet object carries them in ``patches``; a bare height-field spline
+    (:class:`~mmcsa_sym.fitting.BSplineSurface`) or curve is one patch; a sheet that could not be
+    fitted (an exception) has none.
+    """
+    if isinstance(sheet, BaseException) or sheet is None:
+        return []
+    if hasattr(sheet, "patches"):
+        return list(sheet.patches)
+    empty = np.array([], dtype=int)
+    if isinstance(sheet, BSplineSurface):
+        return [SurfacePatch(surface=sheet, vertices=empty, core=empty, tilt=float("nan"),
+                             target_deviation=float("nan"), mesh_deviation=float("nan"))]
+    if isinstance(sheet, BSplineCurve):
+        return [CurvePatch(curve=sheet, target_deviation=float("nan"),
+                           mesh_deviation=float("nan"))]
+    raise InputError(f"not a sheet: {type(sheet).__name__}")

@@ -145,6 +145,18 @@ def build_parser() -> argparse.ArgumentParser:
     fit.add_argument("--references", default=None, help="file of reference points")
     fit.add_argument("--out", default="mmcsa-out", help="output folder (default: mmcsa-out)")
     fit.add_argument(
+        "--step",
+        action="store_true",
+        help='also write sheet-<j>.step, B-spline patches for CAD (needs: pip install '
+        '"mmcsa_sym[cad]")',
+    )
+    fit.add_argument(
+        "--step-unit",
+        default="MM",
+        help="length unit the STEP files are labelled with; coordinates are written as they "
+        "are (default: MM)",
+    )
+    fit.add_argument(
         "--drop-invalid",
         action="store_true",
         help="skip unparsable or non-finite rows instead of failing",
@@ -252,6 +264,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     refs = read_points(args.references) if args.references else None
     _check_dims(spec, pf.points, args.input, refs, args.references)
     _check_out(args.out, args.overwrite)
+    if args.step:  # before the (long) fit
+        from mmcsa_sym.io.step import check_unit, require_cad
+
+        require_cad()
+        check_unit(args.step_unit)
     est = _estimator(args, spec or args.model).fit(pf.points, references=refs)
     extra = {
         "input": {
@@ -270,6 +287,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         preview=not args.no_preview,
         points=pf.points,
         extra=extra,
+        step=args.step,
+        step_unit=args.step_unit,
     )
     if not args.quiet:
         _report(est, Path(args.out), files)

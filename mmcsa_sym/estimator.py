@@ -9,8 +9,10 @@ parameters, normalises the coordinates and records what each stage returned.
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -439,6 +441,35 @@ class MMCSA:
     def n_failed_(self) -> int:
         """Number of reference points whose local model failed."""
         return int(np.count_nonzero(~self.success_))
+
+    def write_step(self, path: str | os.PathLike, *, unit: str = "MM",
+                   overwrite: bool = False) -> list[Path]:
+        """Write ``sheet-<j>.step`` for every sheet into the folder ``path``, atomically.
+
+        One B-spline face per patch of the sheet (curves: one B-spline edge), coordinates as
+        fitted, labelled with ``unit``; see :mod:`mmcsa_sym.io.step`. Needs the ``cad`` extra
+        (``pip install "mmcsa_sym[cad]"``). A sheet with no patches gets no file.
+
+        Returns
+        -------
+        list of Path
+            The files written.
+        """
+        from mmcsa_sym.atlas import sheet_patches
+        from mmcsa_sym.io import staged_output
+        from mmcsa_sym.io.step import require_cad, write_step
+
+        if not hasattr(self, "sheets_"):
+            raise InputError("write_step: fit the estimator first")
+        require_cad()  # before anything is staged
+        names = []
+        with staged_output(path, overwrite=overwrite) as stage:
+            for j, sheet in enumerate(self.sheets_):
+                patches = sheet_patches(sheet)
+                if patches:
+                    write_step(stage / f"sheet-{j}.step", patches, unit=unit)
+                    names.append(f"sheet-{j}.step")
+        return [Path(path) / n for n in names]
 
     def summary(self) -> dict[str, Any]:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""

@@ -43,6 +43,8 @@ def write_fit(
     preview: bool = True,
     points: np.ndarray | None = None,
     extra: dict[str, Any] | None = None,
+    step: bool = False,
+    step_unit: str = "MM",
 ) -> list[Path]:
     """Write the outputs of a fitted estimator into ``out_dir``, atomically.
 
@@ -59,12 +61,21 @@ def write_fit(
         The input cloud, for the preview.
     extra : dict, optional
         Merged into ``summary.json`` (e.g. the input file and what was dropped from it).
+    step : bool
+        Also write ``sheet-<j>.step``, the B-spline patches of every sheet that has some (needs
+        the ``cad`` extra; checked before anything is written).
+    step_unit : str
+        Length unit the STEP files are labelled with (the coordinates are written unchanged).
 
     Returns
     -------
     list of Path
         The files written, in ``out_dir``.
     """
+    if step:
+        from mmcsa_sym.io.step import require_cad
+
+        require_cad()
     names = []
     with staged_output(out_dir, overwrite=overwrite) as stage:
         header, rows = targets_table(est)
@@ -84,6 +95,15 @@ def write_fit(
             else:
                 write_csv(stage / f"sheet-{j}.csv", ["x", "y"], sheet)
                 names.append(f"sheet-{j}.csv")
+        if step:
+            from mmcsa_sym.atlas import sheet_patches
+            from mmcsa_sym.io.step import write_step
+
+            for j, sheet in enumerate(est.sheets_):
+                patches = sheet_patches(sheet)
+                if patches:
+                    write_step(stage / f"sheet-{j}.step", patches, unit=step_unit)
+                    names.append(f"sheet-{j}.step")
         summary = est.summary()
         if extra:
             summary.update(extra)

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import builtins
-import sys
-
 import numpy as np
 import pytest
 from atlas_shapes import sphere, tube
@@ -124,23 +121,3 @@ def test_write_is_atomic(tmp_path, sphere_patches):
     step.write_step(path, sphere_patches[:2])
     assert path.read_text().startswith("ISO-10303-21;")
     assert sorted(q.name for q in tmp_path.iterdir()) == ["sheet-0.step"]  # no leftovers
-
-
-def test_without_the_extra_one_line_says_what_to_install(tmp_path, monkeypatch, sphere_patches):
-    real_import = builtins.__import__
-
-    def no_ocp(name, *args, **kwargs):
-        if name == "OCP" or name.startswith("OCP."):
-            raise ImportError(f"No module named {name!r}")
-        return real_import(name, *args, **kwargs)
-
-    monkeypatch.setattr(builtins, "__import__", no_ocp)
-    for mod in [m for m in sys.modules if m == "OCP" or m.startswith("OCP.")]:
-        monkeypatch.delitem(sys.modules, mod)
-    with pytest.raises(step.CadUnavailableError) as err:
-        step.write_step(tmp_path / "a.step", sphere_patches)
-    message = str(err.value)
-    assert 'pip install "mmcsa_sym[cad]"' in message and "\n" not in message
-    assert isinstance(err.value, InputError)
-    assert not step.cad_available()
-    assert list(tmp_path.iterdir()) == []

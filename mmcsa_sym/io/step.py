@@ -10,8 +10,8 @@ parameters are the patch's plane coordinates (a, b). Every
 curve closes; plane curves at z = 0). Coordinates are written as they are, labelled with the
 length unit given (millimetres unless told), so the numbers in the file are the input's.
 
-The binding is the ``cadquery-ocp`` wheel (``import OCP``, OpenCASCADE 7.8 or later with the
-``OCP.collections`` arrays); it is large, so it is an optional extra:
+The binding is the ``cadquery-ocp`` wheel (``import OCP``, version 8 or later, whose arrays live in
+``OCP.collections``); it is large, so it is an optional extra:
 ``pip install "mmcsa_sym[cad]"``.
 """
 
@@ -29,7 +29,16 @@ from scipy.spatial import ConvexHull, QhullError
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.io.writers import atomic_write
 
-__all__ = ["CAD_MISSING", "CadUnavailableError", "read_step_faces", "step_shape", "write_step"]
+__all__ = [
+    "CAD_MISSING",
+    "CadUnavailableError",
+    "cad_available",
+    "check_unit",
+    "read_step_faces",
+    "require_cad",
+    "step_shape",
+    "write_step",
+]
 
 CAD_MISSING = 'writing STEP needs the cad extra: pip install "mmcsa_sym[cad]"'
 
@@ -61,6 +70,19 @@ def _ocp() -> Any:
             + " --upgrade"
         )
     return ocp
+
+
+def check_unit(unit: str) -> str:
+    """The STEP length unit ``unit`` in upper case; InputError if OpenCASCADE does not know it."""
+    name = str(unit).upper()
+    if name not in _UNITS:
+        raise InputError(f"unit: expected one of {', '.join(_UNITS)}, got {unit!r}")
+    return name
+
+
+def require_cad() -> None:
+    """Raise :class:`CadUnavailableError` (one line: what to install) unless STEP can be written."""
+    _ocp()
 
 
 def cad_available() -> bool:
@@ -106,9 +128,7 @@ def write_step(
         No patches, an unknown unit, or a patch OpenCASCADE rejects.
     """
     path = Path(path)
-    unit = unit.upper()
-    if unit not in _UNITS:
-        raise InputError(f"unit: expected one of {', '.join(_UNITS)}, got {unit!r}")
+    unit = check_unit(unit)
     if not patches:
         raise InputError(f"{path}: no patches to write")
     ocp = _ocp()
@@ -246,8 +266,11 @@ def _edge(ocp: Any, patch, k: int) -> Any:
     return make.Edge()
 
 
-def read_step_faces(path: str | PathLike) -> tuple[list, list]:
+def read_step_faces(path: str | PathLike, *, unit: str = "MM") -> tuple[list, list]:
     """Read a STEP file back: its faces' surfaces and its edges' curves (OpenCASCADE handles).
+
+    Coordinates are converted to ``unit`` (give the unit the file was written in to get the
+    numbers back unchanged).
 
     Returns
     -------
@@ -257,7 +280,9 @@ def read_step_faces(path: str | PathLike) -> tuple[list, list]:
         ``(curve, is_bspline)`` per edge that lies on no face.
     """
     ocp = _ocp()
+    unit = check_unit(unit)
     reader = ocp.STEPControl.STEPControl_Reader()
+    ocp.Interface.Interface_Static.SetCVal_s("xstep.cascade.unit", unit)
     if reader.ReadFile(str(path)) != ocp.IFSelect.IFSelect_RetDone:
         raise InputError(f"{path}: not a readable STEP file")
     reader.TransferRoots()
