@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SHEET_COLOURS", "plot_fit", "scatter_sheets"]
+__all__ = ["SHEET_COLOURS", "plot_atlas", "plot_fit", "scatter_sheets"]
 
 SHEET_COLOURS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
 
@@ -136,6 +136,71 @@ def plot_fit(
         or f"{est.spec_.name}: {len(est.references_)} local models, "
         f"{n_fail} failed; {len(points)} points"
     )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_atlas(
+    sheets: list[tuple[np.ndarray, np.ndarray, list]],
+    path: str | Path,
+    *,
+    title: str | None = None,
+    cut: bool = True,
+    view: tuple[float, float] = (28.0, -58.0),
+) -> None:
+    """3-D view of the B-spline atlas of every sheet, each patch in its own colour.
+
+    Every mesh triangle is drawn on the patch whose core owns its first vertex (its corners
+    projected onto that patch), so the picture shows the patches themselves, tiled as the atlas
+    uses them.
+
+    Parameters
+    ----------
+    sheets : list of (vertices (p, 3), faces (f, 3), patches)
+        The mesh and the SurfacePatch list of each sheet (one panel per sheet).
+    path : where to save the PNG
+    cut : bool
+        Leave out the triangles with y > 0 (a cut-away view that shows the inside).
+    view : (elevation, azimuth) in degrees
+    """
+    plt = _pyplot()
+    from matplotlib import colormaps
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    cmap = colormaps["tab20"]
+    light = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    fig = plt.figure(figsize=(6.5 * len(sheets), 6))
+    for j, (vertices, faces, patches) in enumerate(sheets):
+        ax = fig.add_subplot(1, len(sheets), j + 1, projection="3d")
+        owner = np.full(len(vertices), -1)
+        for k in range(len(patches) - 1, -1, -1):  # the first patch owning a vertex wins
+            owner[patches[k].core] = k
+        tri = faces[owner[faces[:, 0]] >= 0]
+        centroid = vertices[tri].mean(axis=1)
+        if cut:
+            tri = tri[centroid[:, 1] <= 0]
+        polys = np.empty((len(tri), 3, 3))
+        colours = np.empty((len(tri), 4))
+        for k, patch in enumerate(patches):
+            mine = owner[tri[:, 0]] == k
+            if not mine.any():
+                continue
+            corners = patch.project(vertices[tri[mine]].reshape(-1, 3)).reshape(-1, 3, 3)
+            polys[mine] = corners
+            n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.finfo(float).tiny)
+            shade = 0.45 + 0.55 * np.abs(n @ light)
+            colours[mine] = np.c_[np.array(cmap(k % 20)[:3])[None] * shade[:, None],
+                                  np.ones(mine.sum())]
+        ax.add_collection3d(Poly3DCollection(polys, facecolors=colours, linewidths=0))
+        lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+        ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]))
+        ax.set_box_aspect(hi - lo)
+        ax.view_init(*view)
+        ax.set_title(f"sheet {j}: {len(patches)} patches")
+        ax.set_axis_off()
+    fig.suptitle(title or "B-spline atlas, one colour per patch")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
