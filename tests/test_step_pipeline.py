@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
-from mmcsa_sym import datasets as D
 from mmcsa_sym.atlas import sheet_patches
+from mmcsa_sym.bench import datasets as D
 from mmcsa_sym.cli import main
 from mmcsa_sym.io import step
 
