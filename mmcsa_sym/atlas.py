@@ -62,6 +62,7 @@ __all__ = [
     "atlas_distance",
     "atlas_project",
     "fit_curve_atlas",
+    "fit_sheet_atlas",
     "fit_surface_atlas",
     "sheet_patches",
 ]
@@ -612,6 +613,59 @@ def _as_points(points: np.ndarray, d: int) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != d:
         raise InputError(f"points: expected a (q, {d}) array, got shape {pts.shape}")
     return pts
+
+
+def fit_sheet_atlas(sheet: object, *, smoothing: float | None = None,
+                    degree: int = 3) -> tuple[list, str | None]:
+    """The B-spline patches of a sheet object (``kind``, ``mesh``, ``targets``; see
+    :mod:`mmcsa_sym.sheet`), for its ``patches``.
+
+    Returns
+    -------
+    patches : list of SurfacePatch or CurvePatch
+        Empty when the sheet cannot carry a spline.
+    error : str or None
+        Why not, in one line (the run goes on without patches for this sheet).
+    """
+    mesh = sheet.mesh
+    targets = getattr(sheet, "targets", None)
+    try:
+        if sheet.kind == "curve":
+            order = _polyline_order(mesh.faces, len(mesh.vertices))
+            return fit_curve_atlas(mesh.vertices[order], bool(mesh.closed), targets=targets,
+                                   smoothing=smoothing, degree=degree), None
+        return fit_surface_atlas(mesh.vertices, mesh.faces, mesh.normals, targets=targets,
+                                 smoothing=smoothing, degree=degree), None
+    except SheetFitError as err:
+        return [], str(err)
+
+
+def _polyline_order(segments: np.ndarray, p: int) -> np.ndarray:
+    """Vertex order along a polyline given by its segments (e, 2): from an end (or vertex
+    ``segments[0, 0]`` of a closed one), following each segment once."""
+    seg = np.asarray(segments, dtype=int).reshape(-1, 2)
+    if len(seg) == 0:
+        return np.arange(p)
+    if np.array_equal(seg[:, 1], seg[:, 0] + 1) or (
+            np.array_equal(seg[:-1, 1], seg[:-1, 0] + 1) and seg[-1, 1] == seg[0, 0]):
+        # Already in order (the documented layout): vertices seg[0, 0], ..., one after another.
+        first = seg[0, 0]
+        n = len(seg) + (0 if seg[-1, 1] == seg[0, 0] else 1)
+        return first + np.arange(n)
+    nbrs: dict[int, list[int]] = {}
+    for a, b in seg:
+        nbrs.setdefault(int(a), []).append(int(b))
+        nbrs.setdefault(int(b), []).append(int(a))
+    ends = [v for v, nb in nbrs.items() if len(nb) == 1]
+    start = min(ends) if ends else int(seg[0, 0])
+    order, prev, cur = [start], -1, start
+    while True:
+        nxt = [v for v in nbrs[cur] if v != prev]
+        if not nxt or nxt[0] == start:
+            break
+        prev, cur = cur, nxt[0]
+        order.append(cur)
+    return np.asarray(order)
 
 
 def sheet_patches(sheet: object) -> list:

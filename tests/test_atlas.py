@@ -14,6 +14,7 @@ from mmcsa_sym.atlas import (
     atlas_distance,
     atlas_project,
     fit_curve_atlas,
+    fit_sheet_atlas,
     fit_surface_atlas,
 )
 from mmcsa_sym.errors import InputError
@@ -221,3 +222,40 @@ def test_curve_too_few_vertices():
         fit_curve_atlas(np.zeros((3, 2)), False)
     with pytest.raises(InputError, match="polyline"):
         fit_curve_atlas(np.zeros((5, 4)), False)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sheet objects (the interface of mmcsa_sym.sheet: kind, mesh, targets)
+# ---------------------------------------------------------------------------------------------
+
+
+def _sheet(kind, vertices, faces, normals, targets, closed=False):
+    from types import SimpleNamespace
+
+    mesh = SimpleNamespace(vertices=vertices, faces=faces, normals=normals, closed=closed)
+    return SimpleNamespace(kind=kind, mesh=mesh, targets=targets)
+
+
+def test_fit_sheet_atlas_surface_and_curve(rng):
+    shape = tube(spacing=0.15)
+    patches, err = fit_sheet_atlas(_sheet("surface", shape.vertices, shape.faces, shape.normals,
+                                          None))
+    assert err is None and len(patches) > 1
+    truth, _ = shape.sample(rng, 2000)
+    assert np.mean(atlas_distance(patches, truth) <= 1.5 * shape.spacing) >= 0.95
+    # A closed polyline given as segments out of order.
+    theta = np.linspace(0, 2 * np.pi, 150, endpoint=False)
+    perm = rng.permutation(150)
+    verts = np.empty((150, 2))
+    verts[perm] = np.c_[np.cos(theta), np.sin(theta)]
+    segs = np.c_[perm, np.roll(perm, -1)][rng.permutation(150)]
+    (curve,), err = fit_sheet_atlas(_sheet("curve", verts, segs, None, None, closed=True))
+    assert err is None and curve.closed
+    q = curve.evaluate(np.linspace(0, 1, 500))
+    assert np.abs(np.linalg.norm(q, axis=1) - 1).max() < 1e-4  # as fit_curve on a circle
+
+
+def test_fit_sheet_atlas_reports_a_sheet_too_small(rng):
+    verts = np.array([[0.0, 0], [1, 0], [2, 1]])
+    patches, err = fit_sheet_atlas(_sheet("curve", verts, np.array([[0, 1], [1, 2]]), None, None))
+    assert patches == [] and "at least 4" in err
