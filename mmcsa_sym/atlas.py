@@ -24,6 +24,13 @@ Charts
     inside the bound. The cores cover every vertex; the bands are where neighbours overlap.
     A chart that still fails the height-field test is grown again with 0.7 θ_c.
 
+Fitting a chart
+    :func:`~mmcsa_sym.fitting.fit_surface` over the chart's plane (its mean normal), on the
+    targets nearest the chart's vertices and those one spacing beyond it, so the spline is not
+    left free at the edge of the part that is used; knots no closer than two mesh spacings. The
+    patch is used only where it stands for the chart (:func:`_chart_support`).
+    Tie-breaks go to the lowest vertex index, so a rigid motion of the sheet gives the same atlas.
+
 Reported figures (each :class:`SurfacePatch`)
     ``tilt`` (largest angle of a chart normal to the plane normal), ``target_deviation`` and
     ``mesh_deviation`` (largest distance of the chart's target points and mesh vertices to the
