@@ -685,7 +685,10 @@ def sheet_patches(sheet: object) -> list:
     if isinstance(sheet, BaseException) or sheet is None:
         return []
     if hasattr(sheet, "patches"):
-        return list(sheet.patches)
+        # A height-field sheet keeps its one bare spline; wrap it like the rest.
+        return [q for p in sheet.patches for q in sheet_patches(p)]
+    if isinstance(sheet, SurfacePatch | CurvePatch):
+        return [sheet]
     empty = np.array([], dtype=int)
     if isinstance(sheet, BSplineSurface):
         return [SurfacePatch(surface=sheet, vertices=empty, core=empty, tilt=float("nan"),

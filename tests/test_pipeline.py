@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.atlas import atlas_project
 from mmcsa_sym.bench import datasets as D
 from mmcsa_sym.bench.metrics import label_accuracy, sheet_distances, target_error
-from mmcsa_sym.fitting import BSplineCurve, BSplineSurface, SheetFitError
+from mmcsa_sym.fitting import BSplineCurve, BSplineSurface
 
 
 def _check_contract(est, data):
@@ -17,7 +18,8 @@ def _check_contract(est, data):
     assert est.references_.shape == (m, d) and est.normals_.shape == (m, d)
     assert est.success_.shape == (m,) and est.labels_.shape == (len(data.points),)
     np.testing.assert_allclose(np.linalg.norm(est.normals_[est.success_], axis=1), 1, atol=1e-9)
-    assert set(est.timings_) == {"references", "neighbourhoods", "local_solve", "sheets", "fitting"}
+    assert set(est.timings_) == {"references", "neighbourhoods", "local_solve", "sheets", "meshes",
+                                 "fitting"}
     # Sheet j is the same side everywhere: targets ordered along the oriented normal.
     ok = est.success_
     along = np.einsum(
@@ -33,9 +35,9 @@ def test_clean_plane_pair_is_recovered_exactly():
     assert est.success_.all()
     assert target_error(est.targets_, data) < 1e-8
     assert label_accuracy(est.labels_, data.side) == 1.0
-    assert all(isinstance(sh, BSplineSurface) for sh in est.sheets_)
+    assert all(isinstance(sh.patches[0], BSplineSurface) for sh in est.sheets_)
     for j, sh in enumerate(est.sheets_):
-        grid = sh.sample(10, 10).reshape(-1, 3)
+        grid = sh.patches[0].sample(10, 10).reshape(-1, 3)
         assert np.max(data.distance(grid, j)) < 1e-6
 
 
@@ -81,7 +83,12 @@ def test_sphere_shell_closed_shape():
     assert est.success_.mean() > 0.99
     assert target_error(est.targets_, data, success=est.success_) < 0.2 * data.offset  # 0.15 d
     assert label_accuracy(est.labels_, data.side) >= 0.97
-    assert all(isinstance(sh, SheetFitError) and "fold" in str(sh) for sh in est.sheets_)
+    # No sheet is a height field: each gets an atlas of patches on the true sphere.
+    for sh in est.sheets_:
+        assert len(sh.patches) > 1 and sh.fit_error is None
+        probe = sh.mesh.vertices
+        assert np.median(data.distance(atlas_project(sh.patches, probe), sh.index)) \
+            < 0.3 * 0.225 * data.offset  # 0.3 sigma
 
 
 def test_sine_curve_pair_with_two_lines():
@@ -91,7 +98,7 @@ def test_sine_curve_pair_with_two_lines():
     assert est.success_.all()
     assert target_error(est.targets_, data) < 0.1 * data.offset  # measured 0.062 d
     assert label_accuracy(est.labels_, data.side) >= 0.97
-    assert all(isinstance(sh, BSplineCurve) for sh in est.sheets_)
+    assert all(isinstance(sh.patches[0], BSplineCurve) for sh in est.sheets_)
     dist = sheet_distances(est.targets_, data)
     assert np.median(dist) < 0.05 * data.offset
 

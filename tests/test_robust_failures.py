@@ -123,12 +123,13 @@ def test_fallback_chain_order_recorded_per_reference(tmp_path, data, monkeypatch
     assert summary["counts"]["failed"] == 1 and summary["counts"]["succeeded"] == m - 1
     assert summary["statuses"] == {STATUS_MESSAGES[0]: m - 1, STATUS_MESSAGES[3]: 1}
     header, rows = _targets_rows(out)
-    assert header == ["reference", "sheet", "x", "y", "z", "success"]
+    assert header == ["reference", "sheet", "x", "y", "z", "success", "thickness", "std"]
     assert [r[5] for r in rows] == ["1"] * 4 + ["0"] * 2 + ["1"] * (2 * m - 6)
     assert rows[4][2:5] == ["nan"] * 3 and rows[5][2:5] == ["nan"] * 3
     # The fallback steps found the planes as the first step does elsewhere.
     ok = [r for r in rows if r[5] == "1"]
     z = np.array([[float(r[4]) for r in ok if r[1] == str(j)] for j in range(2)])
+    z = z[np.argsort(z.mean(axis=1))]  # a flat wall's sheet 0 is set by the cloud's moments
     assert np.abs(z[0] - 0.02).max() < 0.15 * data.offset
     assert np.abs(z[1] - 0.04).max() < 0.15 * data.offset
 
@@ -183,7 +184,7 @@ def test_every_solve_stopped_by_max_iter(tmp_path, data):
     assert summary["counts"]["failed"] == m
     assert summary["statuses"] == {reason: m}
     assert all(r["step"] is None for r in summary["references"])
-    assert all(s.startswith("error: sheet ") for s in summary["sheets"])
+    assert all(s["fit_error"].startswith("sheet ") for s in summary["sheets"])
 
 
 def test_a_solve_that_raises_does_not_stop_the_run(tmp_path, data, monkeypatch, capsys):
