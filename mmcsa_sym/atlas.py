@@ -390,6 +390,8 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
             pts = fit_pts[mine]
     surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
                           knot_spacing=2.0 * spacing)
+    if not np.isfinite(np.asarray(surface.spline.c)).all():
+        raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices is not finite")
     return replace(surface, support=_chart_support(surface, vertices[chart], normals[chart],
                                                    graph_edges, kappa))
 

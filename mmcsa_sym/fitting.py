@@ -454,7 +454,13 @@ class BSplineSurface:
             J = np.stack([np.stack([np.ones_like(ha), np.zeros_like(ha), ha], -1),
                           np.stack([np.zeros_like(hb), np.ones_like(hb), hb], -1)], axis=-1)
             JtJ = np.einsum("pki,pkj->pij", J, J)
-            step = np.linalg.solve(JtJ, np.einsum("pki,pk->pi", J, r)[..., None])[..., 0]
+            # JᵀJ = I + ∇h∇hᵀ is never singular for a finite slope; a non-finite one (far outside
+            # the data) gets no step.
+            bad = ~np.isfinite(JtJ).all(axis=(1, 2)) | ~np.isfinite(r).all(axis=1)
+            JtJ[bad] = np.eye(2)
+            rhs = np.einsum("pki,pk->pi", J, r)
+            rhs[bad] = 0.0
+            step = np.linalg.solve(JtJ, rhs[..., None])[..., 0]
             ab = np.clip(ab - step, lo, hi)
             a, b = ab[:, 0], ab[:, 1]
         return a, b
