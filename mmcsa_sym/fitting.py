@@ -454,11 +454,13 @@ class BSplineSurface:
             J = np.stack([np.stack([np.ones_like(ha), np.zeros_like(ha), ha], -1),
                           np.stack([np.zeros_like(hb), np.ones_like(hb), hb], -1)], axis=-1)
             JtJ = np.einsum("pki,pkj->pij", J, J)
-            # JᵀJ = I + ∇h∇hᵀ is never singular for a finite slope; a non-finite one (far outside
-            # the data) gets no step.
-            bad = ~np.isfinite(JtJ).all(axis=(1, 2)) | ~np.isfinite(r).all(axis=1)
-            JtJ[bad] = np.eye(2)
+            # JᵀJ = I + ∇h∇hᵀ is singular only in floating point, for an enormous or non-finite
+            # slope (far outside the data): no step there.
             rhs = np.einsum("pki,pk->pi", J, r)
+            det = JtJ[:, 0, 0] * JtJ[:, 1, 1] - JtJ[:, 0, 1] * JtJ[:, 1, 0]
+            bad = ~(np.isfinite(det) & np.isfinite(rhs).all(axis=1)
+                    & (det > 1e-12 * (JtJ[:, 0, 0] + JtJ[:, 1, 1]) ** 2))
+            JtJ[bad] = np.eye(2)
             rhs[bad] = 0.0
             step = np.linalg.solve(JtJ, rhs[..., None])[..., 0]
             ab = np.clip(ab - step, lo, hi)
