@@ -10,8 +10,10 @@ parameters, normalises the coordinates and records what each stage returned.
 from __future__ import annotations
 
 import inspect
+import os
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
@@ -666,7 +668,8 @@ default "batch"
         return self.fit(points, references).labels_
 
     def _fit_bsplines(self, spec: ModelSpec) -> None:
-        """One B-spline patch per sheet where the sheet is a height field (or a curve)."""
+        """One B-spline patch per sheet where the sheet is a height field (or a curve); an atlas
+        of overlapping patches (:mod:`mmcsa_sym.atlas`) where a surface sheet folds over."""
         if not self.fit_sheets:
             return
         from mmcsa_sym.fitting import fit_sheets
@@ -676,6 +679,13 @@ default "batch"
                                  strict=True):
             if isinstance(fitted, Exception):
                 sheet.fit_error = str(fitted)
+                if spec.kind == "surface" and len(sheet.mesh.faces) and "folds over" in str(fitted):
+                    from mmcsa_sym.atlas import fit_sheet_atlas
+
+                    # Not one height field: an atlas of overlapping height-field patches.
+                    patches, err = fit_sheet_atlas(sheet)
+                    sheet.patches = patches
+                    sheet.fit_error = None if patches else f"sheet {sheet.index}: {err}"
             else:
                 sheet.patches = [fitted]
                 if space_curve:
@@ -723,6 +733,34 @@ default "batch"
             out["thin_references"] = [int(i) for i in thin]
             out["thin_count"] = int(thin.size)
         return out
+
+    def write_step(self, path: str | os.PathLike, *, unit: str = "MM",
+                   overwrite: bool = False) -> list[Path]:
+        """Write ``sheet-<j>.step`` for every sheet into the folder ``path``, atomically.
+
+        One B-spline face per patch of the sheet (curves: one B-spline edge), coordinates as
+        fitted, labelled with ``unit``; see :mod:`mmcsa_sym.io.step`. Needs the ``cad`` extra
+        (``pip install "mmcsa_sym[cad]"``). A sheet with no patches gets no file.
+
+        Returns
+        -------
+        list of Path
+            The files written.
+        """
+        from mmcsa_sym.atlas import sheet_patches
+        from mmcsa_sym.io import staged_output
+        from mmcsa_sym.io.step import require_cad, write_step
+
+        self._check_fitted()
+        require_cad()  # before anything is staged
+        names = []
+        with staged_output(path, overwrite=overwrite) as stage:
+            for j, sheet in enumerate(self.sheets_):
+                patches = sheet_patches(sheet)
+                if patches:
+                    write_step(stage / f"sheet-{j}.step", patches, unit=unit)
+                    names.append(f"sheet-{j}.step")
+        return [Path(path) / n for n in names]
 
     def summary(self) -> dict[str, Any]:
         """A JSON-able account of the fit: model, counts, failures, timings, options."""

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.atlas import atlas_project
 from mmcsa_sym.bench import datasets as D
 from mmcsa_sym.bench.metrics import label_accuracy, sheet_distances, target_error
 from mmcsa_sym.fitting import BSplineCurve, BSplineSurface
@@ -82,7 +83,12 @@ def test_sphere_shell_closed_shape():
     assert est.success_.mean() > 0.99
     assert target_error(est.targets_, data, success=est.success_) < 0.2 * data.offset  # 0.15 d
     assert label_accuracy(est.labels_, data.side) >= 0.97
-    assert all(not sh.patches and "fold" in sh.fit_error for sh in est.sheets_)
+    # No sheet is a height field: each gets an atlas of patches on the true sphere.
+    for sh in est.sheets_:
+        assert len(sh.patches) > 1 and sh.fit_error is None
+        probe = sh.mesh.vertices
+        assert np.median(data.distance(atlas_project(sh.patches, probe), sh.index)) \
+            < 0.3 * 0.225 * data.offset  # 0.3 sigma
 
 
 def test_sine_curve_pair_with_two_lines():

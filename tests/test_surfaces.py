@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from mmcsa_sym import MMCSA
+from mmcsa_sym.atlas import atlas_project
 from mmcsa_sym.bench import walls
 from mmcsa_sym.meshing import boundary_loops, edge_counts, euler_characteristic
 from mmcsa_sym.sheet import Sheet
@@ -208,7 +209,10 @@ def test_sheet_object_projects_and_measures_distance():
         expect = 0.015 if sh.index == 0 else -0.015
         assert abs(np.median(dist) - expect) < 0.1 * wall.thickness
         assert len(sh.sample()) == sh.mesh.n_vertices
-        assert sh.patches == [] and "fold" in sh.fit_error
+        # A closed shell is no height field: an atlas of overlapping patches covers it.
+        assert len(sh.patches) > 1 and sh.fit_error is None
+        on_atlas = atlas_project(sh.patches, p)
+        assert np.median(wall.distance(on_atlas, sh.index)) < 0.25 * wall.thickness
 
 
 # ----------------------------------------------------------------------------- curves
