@@ -679,13 +679,16 @@ default "batch"
                                  strict=True):
             if isinstance(fitted, Exception):
                 sheet.fit_error = str(fitted)
-                if spec.kind == "surface" and len(sheet.mesh.faces) and "folds over" in str(fitted):
+                if spec.kind == "surface" and len(sheet.mesh.faces):
                     from mmcsa_sym.atlas import fit_sheet_atlas
 
-                    # Not one height field: an atlas of overlapping height-field patches.
-                    patches, err = fit_sheet_atlas(sheet)
+                    # Not one height field (it folds over, or its targets overlap in the best
+                    # plane, as a tube's front and back do): an atlas of overlapping
+                    # height-field patches of the mesh. If none can be made, the first reason.
+                    patches, _ = fit_sheet_atlas(sheet)
                     sheet.patches = patches
-                    sheet.fit_error = None if patches else f"sheet {sheet.index}: {err}"
+                    if patches:
+                        sheet.fit_error = None
             else:
                 sheet.patches = [fitted]
                 if space_curve:

@@ -240,8 +240,10 @@ def build_sheets(
             local = V + np.nan_to_num(off)[:, None] * np.nan_to_num(b["normal"])
             ok &= np.isfinite(b["normal"]).all(axis=1)
             if points is not None and labels is not None:
+                modelled = ok.copy()
                 ok[ok] = _near_own_points(local[ok], b["normal"][ok], points[labels == j],
                                           spacing, float(np.nanmedian(jets.sigma[:, j])))
+                ok |= _pinholes(middle, modelled & ~ok, spacing, points[labels == j])
             verts = local * scale + center
             if j + 1 < s and thickness is not None:
                 thick, tstd = v_thick[:, j] * scale, v_tstd[:, j] * scale
@@ -332,6 +334,43 @@ def single_patches(sheets: list[Sheet]) -> list:
         else:
             out.append(SheetFitError(sh.fit_error or f"sheet {sh.index}: "
                                      f"{len(sh.patches)} B-spline patches"))
+    return out
+
+
+def _pinholes(middle: MiddleMesh, dropped: np.ndarray, spacing: float,
+              own: np.ndarray) -> np.ndarray:
+    """(p,) bool: dropped vertices that form holes too small to be holes in the scan.
+
+    A random scan leaves gaps of a few point spacings here and there; the per-vertex tests
+    drop a few vertices in them. A connected set of dropped vertices that does not reach the
+    border of the middle mesh and covers less than a disk of radius 4 g (g the median gap
+    between the sheet's points) is such a gap, not a hole in the data, and is kept.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    F = middle.faces
+    out = np.zeros(len(dropped), dtype=bool)
+    if not dropped.any() or F.shape[1] != 3 or len(own) < 2:
+        return out
+    gap = float(np.median(cKDTree(own).query(own[:: max(1, len(own) // 20000)], k=2)[0][:, 1]))
+    most = np.pi * (4.0 * gap) ** 2 / max(spacing, 1e-300) ** 2
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+    keep = dropped[e[:, 0]] & dropped[e[:, 1]]
+    n = len(dropped)
+    g = coo_matrix((np.ones(keep.sum()), (e[keep, 0], e[keep, 1])), shape=(n, n))
+    _, comp = connected_components(g, directed=False)
+    es = np.sort(e, axis=1)
+    uniq, cnt = np.unique(es, axis=0, return_counts=True)
+    border = np.zeros(n, dtype=bool)
+    border[uniq[cnt == 1].ravel()] = True
+    comp = np.where(dropped, comp, -1)
+    ids = np.unique(comp[dropped])
+    size = np.bincount(comp[dropped], minlength=comp.max() + 1)
+    touches = np.bincount(comp[dropped & border], minlength=comp.max() + 1) > 0
+    small = ids[(size[ids] <= most) & ~touches[ids]]
+    out[np.isin(comp, small) & dropped] = True
     return out
 
 
