@@ -103,7 +103,7 @@ def test_chunks_carry_only_the_points_of_their_neighbourhoods(data, serial, sche
     _assert_same_fit(serial, est)
 
     m, n = len(serial.references_), len(data.points)
-    chunks = [chunk for _, chunk, _ in shipped]
+    chunks = [chunk for _, chunk, _, _ in shipped]
     assert len(chunks) == min(64, m)
     assert [c.start for c in chunks] == sorted(c.start for c in chunks)
     assert sum(len(c.references) for c in chunks) == m

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.neighbourhoods import global_thickness
-from mmcsa_sym.references import auto_references, poisson_disk
+from mmcsa_sym.references import SURFACE_SPACING_FACTOR, auto_references, poisson_disk
 
 NOISE = 0.225  # the paper's noise: 22.5 % of the offset
 
@@ -146,9 +146,9 @@ def test_default_spacing_is_even_and_follows_the_thickness(rng):
     gap = cKDTree(refs[:, :2]).query(g)[0].max()
     assert gap < 2 * np.median(nn)
     assert nn.min() > 0.5 * np.median(nn)
-    # The spacing is about one neighbourhood radius, 2.5 x thickness.
-    radius = 2.5 * global_thickness(pts)
-    assert 0.9 * radius < nn.min() and np.median(nn) < 2 * radius
+    # The spacing is SURFACE_SPACING_FACTOR (0.7) neighbourhood radii, 2.5 x thickness.
+    spacing = SURFACE_SPACING_FACTOR * 2.5 * global_thickness(pts)
+    assert 0.9 * spacing < nn.min() and np.median(nn) < 2 * spacing
 
 
 def test_max_references_caps_the_default_spacing(rng):
