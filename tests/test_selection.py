@@ -386,7 +386,7 @@ def test_cli_auto_writes_model_column_and_choices(tmp_path):
             "--references", str(refs), "--out", str(out), "--quiet", "--no-preview"]
     assert main(argv) == 0
     lines = (out / "targets.csv").read_text().splitlines()
-    assert lines[0] == "reference,sheet,x,y,z,success,model"
+    assert lines[0] == "reference,sheet,x,y,z,success,thickness,std,model"
     models = [line.rsplit(",", 1)[1] for line in lines[1:]]
     assert set(models) <= {"1-plane", "2-planes"} and len(models) == 2 * len(ds.references)
     summary = json.loads((out / "summary.json").read_text())
