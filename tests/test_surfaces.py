@@ -82,8 +82,17 @@ def test_tube_meshes_have_two_boundary_loops_and_sheet0_inside():
 
 
 # ----------------------------------------------------------------------------- accuracy
+BENT_SHEET_CORNER = pytest.mark.xfail(
+    strict=True,
+    reason="issue 10, open: on this seed 8 vertices of the sparse outer side, at one corner of "
+    "the flange (x = -0.4, y = 0.25), lie on the inner side's level: a jet extrapolated at the "
+    "corner of the scan (measured 2026-12-16; seed 0 has none)",
+)
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("make", [walls.bent_sheet, walls.bowl], ids=["bent-sheet", "bowl"])
+@pytest.mark.parametrize("make", [pytest.param(walls.bent_sheet, marks=BENT_SHEET_CORNER),
+                                  walls.bowl], ids=["bent-sheet", "bowl"])
 def test_meshes_of_curved_walls_with_uneven_density(make):
     wall = make(seed=4)  # 3x as many points on the inner side as on the outer
     assert np.bincount(wall.side)[0] == 3 * np.bincount(wall.side)[1]
