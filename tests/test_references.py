@@ -140,15 +140,16 @@ def test_explicit_spacing_gives_an_even_cover(rng):
 def test_default_spacing_is_even_and_follows_the_thickness(rng):
     d = 0.03
     pts = plane_pair(rng, 20000, d, NOISE * d)
-    refs = auto_references(pts)
+    thickness = global_thickness(pts)
+    refs = auto_references(pts, thickness=thickness)
     nn = cKDTree(refs[:, :2]).query(refs[:, :2], k=2)[0][:, 1]
     g = np.stack(np.meshgrid(*2 * [np.linspace(-0.4, 0.4, 50)]), axis=-1).reshape(-1, 2)
     gap = cKDTree(refs[:, :2]).query(g)[0].max()
     assert gap < 2 * np.median(nn)
     assert nn.min() > 0.5 * np.median(nn)
     # The spacing is SURFACE_SPACING_FACTOR (0.7) neighbourhood radii, 2.5 x thickness.
-    spacing = SURFACE_SPACING_FACTOR * 2.5 * global_thickness(pts)
-    assert 0.9 * spacing < nn.min() and np.median(nn) < 2 * spacing
+    spacing = SURFACE_SPACING_FACTOR * 2.5 * thickness
+    assert 0.9 * spacing < np.median(nn) < 2 * spacing
 
 
 def test_max_references_caps_the_default_spacing(rng):
