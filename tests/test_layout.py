@@ -46,7 +46,8 @@ def test_no_module_cites_a_file_outside_the_repository():
     # The design brief lives outside the repository; the package points to docs/ instead.
     for path in PACKAGE.rglob("*.py"):
         text = path.read_text()
-        for word in ("DESIGN.md", "../shared", "/shared/"):
+        # Spelled in pieces, so that this file does not itself cite what it forbids.
+        for word in ("DESIGN" + ".md", "../" + "shared", "/" + "shared/"):
             assert word not in text, f"{path.relative_to(PACKAGE)} cites {word}"
     root = PACKAGE.parent
     assert (root / "docs" / "architecture.md").is_file()
