@@ -47,7 +47,7 @@ def test_no_module_cites_a_file_outside_the_repository():
     for path in PACKAGE.rglob("*.py"):
         text = path.read_text()
         # Spelled in pieces, so that this file does not itself cite what it forbids.
-        for word in ("DESIGN" + ".md", "../" + "shared", "/" + "shared/"):
+        for word in ("DESIGN" + ".md", "../" + "shared", "/sha" + "red/"):
             assert word not in text, f"{path.relative_to(PACKAGE)} cites {word}"
     root = PACKAGE.parent
     assert (root / "docs" / "architecture.md").is_file()
