@@ -389,9 +389,20 @@ COMMANDS = {
 }
 
 
+class Interrupted(KeyboardInterrupt):
+    """A SIGTERM or SIGINT turned into an exception that unwinds like Ctrl-C.
+
+    A subclass, not ``KeyboardInterrupt`` itself: CPython marks the process as killed by
+    SIGINT (exit -2, whatever ``sys.exit`` says) when an exact ``KeyboardInterrupt``
+    leaves any string ``exec``/``eval`` on its way up (``run_eval_code_obj``), and SymPy
+    and ``dataclasses`` run such strings. The subclass is caught by every ``except
+    KeyboardInterrupt`` and leaves that flag alone, so an interrupted run exits 130.
+    """
+
+
 def _terminate(signum: int, frame: object) -> None:
     # Unwind like Ctrl-C so that staged outputs are removed, not left half-written.
-    raise KeyboardInterrupt
+    raise Interrupted
 
 
 _INTERRUPTED = f"{PROG}: interrupted; no partial output was written"
@@ -415,8 +426,12 @@ def _main(argv: Sequence[str] | None) -> int:
     from mmcsa_sym import capture
 
     previous = None
+    previous_int = None
     try:
         previous = signal.signal(signal.SIGTERM, _terminate)
+        # Ctrl-C the same way, unless SIGINT is ignored (a job in the background of a shell).
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            previous_int = signal.signal(signal.SIGINT, _terminate)
         args = build_parser().parse_args(argv)
         # Warnings are counted (summary.json), not printed: on exit 2 stderr holds one line.
         with capture.captured() as counts:
@@ -448,6 +463,8 @@ def _main(argv: Sequence[str] | None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        if previous_int is not None:
+            signal.signal(signal.SIGINT, previous_int)
 
 
 if __name__ == "__main__":

@@ -256,3 +256,37 @@ def test_a_signal_while_main_winds_up_is_an_interruption(tmp_path, setup):
     assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
     assert _comparable(_snapshot(out)) == _comparable(runs["cloud"])  # the run had finished
     _no_leftovers(tmp_path)
+
+
+# A signal that lands inside a string exec/eval (SymPy and dataclasses run such strings):
+# CPython then flags the process as killed by SIGINT, and under `python -m` it used to exit
+# -2 although main() had caught the interruption and returned 130 (seen once in CI).
+SIGNAL_IN_EXEC = r"""
+import os, signal, sys
+import mmcsa_sym.estimator as estimator
+def fit(self, *args, **kwargs):
+    exec("os.kill(os.getpid(), SIG)\nimport time\ntime.sleep(30)",
+         {"os": os, "SIG": int(os.environ["SIG"])})
+estimator.MMCSA.fit = fit
+from mmcsa_sym.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_inside_a_string_exec_exits_130(tmp_path, setup, sig):
+    root, _ = setup
+    (tmp_path / "signal_in_exec.py").write_text(SIGNAL_IN_EXEC)
+    out = tmp_path / "out"
+    argv = ["fit", str(root / "cloud.npy"), "--model", "two-planes", "--out", str(out),
+            "--quiet", "--no-preview"]  # fmt: skip
+    env = _env()
+    env["SIG"] = str(int(sig))
+    proc = subprocess.run(
+        [sys.executable, "-m", "signal_in_exec", *argv],
+        capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
+    assert not out.exists()
