@@ -598,21 +598,71 @@ def atlas_distance(patches: list, points: np.ndarray, signed: bool = False) -> n
     Signed: the sign is the one the nearest patch gives (positive along the sheet's normal).
     """
     points = np.asarray(points, dtype=float)
-    if not patches:
-        raise InputError("the sheet has no patches")
-    d = np.stack([p.distance(points, signed=signed) for p in patches])
-    best = np.argmin(np.abs(d), axis=0)
-    return d[best, np.arange(d.shape[1])]
+    feet, best = _nearest_feet(patches, points)
+    if not signed:
+        return np.linalg.norm(points - feet, axis=1)
+    d = np.empty(len(points))
+    for i, p in enumerate(patches):
+        mine = best == i
+        if mine.any():
+            d[mine] = p.distance(points[mine], signed=True)
+    return d
 
 
 def atlas_project(patches: list, points: np.ndarray) -> np.ndarray:
     """Closest points (q, d) on the nearest patch of a sheet."""
-    points = np.asarray(points, dtype=float)
+    return _nearest_feet(patches, np.asarray(points, dtype=float))[0]
+
+
+def _nearest_feet(patches: list, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Feet (q, d) of the points on their nearest patch, and that patch's index (q,).
+
+    A point is projected only onto the patches that can be nearest. The distance u_i to the
+    nearest node of patch i's dense sample bounds its distance to the patch from above, and
+    u_i − δ_i from below (δ_i the largest gap between neighbouring nodes, more than any point of
+    the patch is from a node): patch i can be skipped where u_i − δ_i exceeds the smallest u.
+    Projection starts at that nearest node, so the winner is never among the skipped ones. On a
+    sphere's 18 patches this projects each point onto 2–3 of them instead of all 18.
+    """
     if not patches:
         raise InputError("the sheet has no patches")
-    feet = np.stack([p.project(points) for p in patches])
-    best = np.argmin(np.linalg.norm(feet - points[None], axis=2), axis=0)
-    return feet[best, np.arange(len(points))]
+    q = len(points)
+    if len(patches) == 1:
+        return patches[0].project(points), np.zeros(q, dtype=int)
+    samples = [_node_sample(p) for p in patches]
+    # The smallest u first, on all the nodes at once; then each patch's own tree only counts
+    # its nodes within u + δ_i, which a k-d tree prunes fast (an unbounded query of a point
+    # across the sphere from a patch visits most of its nodes).
+    nearest = cKDTree(np.concatenate([t.data for t, _ in samples])).query(points)[0]
+    candidate = np.zeros((len(patches), q), dtype=bool)
+    for i, (tree, slack) in enumerate(samples):
+        r = nearest + slack * (1 + 1e-9)
+        candidate[i] = tree.query_ball_point(points, r, return_length=True) > 0
+    feet = np.full(points.shape, np.nan)
+    best = np.zeros(q, dtype=int)
+    best_d = np.full(q, np.inf)
+    for i, p in enumerate(patches):
+        idx = np.flatnonzero(candidate[i])
+        if not idx.size:
+            continue
+        f = p.project(points[idx])
+        d = np.linalg.norm(f - points[idx], axis=1)
+        better = d < best_d[idx]  # ties keep the lower patch index, as argmin does
+        sel = idx[better]
+        feet[sel], best[sel], best_d[sel] = f[better], i, d[better]
+    return feet, best
+
+
+def _node_sample(patch: SurfacePatch | CurvePatch) -> tuple[cKDTree, float]:
+    """Tree of a patch's dense sample (where projection starts) and its largest node gap."""
+    spline = patch.surface if isinstance(patch, SurfacePatch) else patch.curve
+    tree = spline._dense[1]
+    if tree.n < 2:
+        return tree, np.inf
+    # A surface node's gap to its nearest neighbour is one cell side; a point of a cell is
+    # within a half diagonal (0.71 of a side) of a corner, so the largest nearest-neighbour gap
+    # is a safe bound (the same on a curve's sample).
+    return tree, float(tree.query(tree.data, k=2)[0][:, 1].max())
 
 
 def _as_points(points: np.ndarray, d: int) -> np.ndarray:

@@ -461,8 +461,12 @@ class BSplineSurface:
             bad = ~(np.isfinite(det) & np.isfinite(rhs).all(axis=1)
                     & (det > 1e-12 * (JtJ[:, 0, 0] + JtJ[:, 1, 1]) ** 2))
             JtJ[bad] = np.eye(2)
+            det[bad] = 1.0
             rhs[bad] = 0.0
-            step = np.linalg.solve(JtJ, rhs[..., None])[..., 0]
+            # The 2 x 2 systems by Cramer's rule: a batched LAPACK solve costs 10x more here.
+            step = np.stack([JtJ[:, 1, 1] * rhs[:, 0] - JtJ[:, 0, 1] * rhs[:, 1],
+                             JtJ[:, 0, 0] * rhs[:, 1] - JtJ[:, 1, 0] * rhs[:, 0]], -1)
+            step /= det[:, None]
             ab = np.clip(ab - step, lo, hi)
             a, b = ab[:, 0], ab[:, 1]
         return a, b

@@ -30,6 +30,7 @@ gives the thickness between adjacent sheets anywhere on the wall.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -169,8 +170,18 @@ class SheetJets:
         return np.sqrt(self.cov[:, :, 0, 0])
 
     def _tree(self) -> tuple[cKDTree, np.ndarray]:
+        return self._prepared[:2]
+
+    @cached_property
+    def _prepared(self) -> tuple:
+        """The tree of the references with a jet, and their arrays with NaN made 0.
+
+        Built once: the mesher blends block after block (hundreds of calls on a large sheet).
+        The jets are not changed after they are fitted.
+        """
         ok = np.flatnonzero(self.valid.any(axis=1))
-        return cKDTree(self.references[ok]), ok
+        return (cKDTree(self.references[ok]), ok, np.nan_to_num(self.coef[ok]),
+                np.nan_to_num(self.cov[ok]), self.valid[ok])
 
     def blend(self, query: np.ndarray, *, full: bool = True,
               chunk: int = 1 << 15) -> dict[str, np.ndarray]:
@@ -204,11 +215,10 @@ class SheetJets:
             "std": np.full((q, s), np.nan),
             "weight": np.zeros((q, s)),
         }
-        tree, ok = self._tree()
+        tree, ok, coef, cov, valid = self._prepared
         if len(ok) == 0 or q == 0:
             return out
         X, N, B = self.references[ok], self.normals[ok], self.basis[ok]
-        coef, cov, valid = self.coef[ok], self.cov[ok], self.valid[ok]
         R = self.radius[ok]
         k = min(self.k, len(ok))
         p = coef.shape[2]
@@ -227,7 +237,7 @@ class SheetJets:
             t = np.einsum("ckqd,ckd->ckq", B[nb], rel)
             phi = jet_features(t, degree)  # (c, k, p)
             h = np.einsum("ckd,ckd->ck", rel, N[nb])
-            a = np.einsum("ckp,cksp->cks", phi, np.nan_to_num(coef[nb]))
+            a = np.einsum("ckp,cksp->cks", phi, coef[nb])
             ws = w[:, :, None] * valid[nb]  # (c, k, s)
             wsum = ws.sum(axis=1)
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -247,9 +257,9 @@ class SheetJets:
             if not full:
                 continue
             with np.errstate(invalid="ignore", divide="ignore"):
-                var = np.einsum("ckp,ckspq,ckq->cks", phi, np.nan_to_num(cov[nb]), phi)
+                var = np.einsum("ckp,ckspq,ckq->cks", phi, cov[nb], phi)
                 std = np.einsum("cks,cks->cs", ws, np.sqrt(np.maximum(var, 0))) / wsum
-                grad = _jet_gradient(t, np.nan_to_num(coef[nb]), degree)  # (c, k, s, q)
+                grad = _jet_gradient(t, coef[nb], degree)  # (c, k, s, q)
                 sn = N[nb][:, :, None, :] - np.einsum("cksq,ckqd->cksd", grad, B[nb])
                 sn /= np.linalg.norm(sn, axis=3, keepdims=True)
                 sn = np.einsum("cks,cksd->csd", ws, sn)

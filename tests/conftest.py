@@ -7,10 +7,26 @@ import signal
 import tempfile
 from dataclasses import dataclass
 
-import numpy as np
-import pytest
+# Under pytest-xdist every worker is a process of its own: one BLAS thread each, or the
+# workers' OpenBLAS threads spin against each other on a 2-core machine (measured: 45 % more
+# CPU time for the same suite). Set before numpy is first imported, and inherited by the CLI
+# subprocesses the tests start.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+if _WORKER is not None:
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
-# Generated solvers compile into a cache folder of this test session, not the user's.
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+# Generated solvers compile into a cache folder of this test session, not the user's. The
+# xdist workers of one run share it (the cache is safe for concurrent processes, see
+# test_kernel_cache.py), so each kernel is compiled once per run, not once per worker.
+if _WORKER is not None and os.environ.get("PYTEST_XDIST_TESTRUNUID"):
+    _cache = os.path.join(tempfile.gettempdir(),
+                          f"mmcsa-sym-test-cache-{os.environ['PYTEST_XDIST_TESTRUNUID']}")
+    os.makedirs(_cache, exist_ok=True)
+    os.environ.setdefault("MMCSA_SYM_CACHE", _cache)
 os.environ.setdefault("MMCSA_SYM_CACHE", tempfile.mkdtemp(prefix="mmcsa-sym-test-cache-"))
 
 # Started in the background of a shell (`pytest &`, some CI runners), this process inherits

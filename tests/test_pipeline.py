@@ -86,7 +86,7 @@ def test_sphere_shell_closed_shape():
     # No sheet is a height field: each gets an atlas of patches on the true sphere.
     for sh in est.sheets_:
         assert len(sh.patches) > 1 and sh.fit_error is None
-        probe = sh.mesh.vertices
+        probe = sh.mesh.vertices[::8]  # 20,000 of 161,000: the median is as good
         assert np.median(data.distance(atlas_project(sh.patches, probe), sh.index)) \
             < 0.3 * 0.225 * data.offset  # 0.3 sigma
 
