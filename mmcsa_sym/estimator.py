@@ -138,6 +138,22 @@ def _same(a: Any, b: Any) -> bool:
         return False
 
 
+def _drop_collapsed(sol, references: np.ndarray, slab: np.ndarray) -> None:
+    """Turn the local models whose sheets collapsed (see
+    :func:`mmcsa_sym.sheets.collapsed_sheets`) into failures, in place: their targets would
+    put one side's points on the other sheet, and its mesh across the wall."""
+    from mmcsa_sym.local.problem import STATUS_MESSAGES, Status
+    from mmcsa_sym.sheets import collapsed_sheets
+
+    bad = collapsed_sheets(references, sol.normals, sol.targets, slab) & sol.success
+    for i in np.flatnonzero(bad):
+        sol.success[i] = False
+        sol.status[i] = Status.COLLAPSED
+        sol.targets[i] = np.nan
+        sol.step[i] = -1
+        sol.messages[i] = STATUS_MESSAGES[Status.COLLAPSED]
+
+
 class MMCSA:
     """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
 
@@ -550,6 +566,7 @@ default "batch"
                 normals=hints,
             )
             n_sheets = np.full(len(refs), spec.s, dtype=np.int64)
+            _drop_collapsed(sol, refs, nb.thickness)
         else:
             from mmcsa_sym.selection import check_selection, select_models
 

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from mmcsa_sym.geometry import tangent_basis
 
 __all__ = [
+    "collapsed_sheets",
     "label_points",
     "normal_divergence",
     "order_sheets",
@@ -222,6 +223,67 @@ def _global_sign(X: np.ndarray, N: np.ndarray, points: np.ndarray | None = None,
     mean = N.mean(axis=0)
     a = int(np.argmax(np.abs(mean)))
     return -1.0 if mean[a] < 0 else 1.0
+
+
+def collapsed_sheets(
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    slab: np.ndarray,
+    *,
+    k: int = 6,
+    ratio: float = 0.25,
+) -> np.ndarray:
+    """Reference points whose sheets collapsed onto each other where their neighbours' do not.
+
+    Where one side of the wall is thinly scanned in a ball (a corner of the scan, a sparse
+    side), the product objective has a minimum with two sheets on the dense side: every point
+    of the dense side is then near a sheet, and the few of the other side pay little. Its
+    targets are a few hundredths of the wall apart, its labels put dense-side points on the
+    other sheet, and a mesh built on them crosses the wall. Such a reference point is told
+    apart from a wall that really thins or merges by its neighbours and by its own slab (the
+    width of its ball's points across the wall: the wall plus about 3.3 σ, whatever the model
+    made of them). It is collapsed where
+
+    * its smallest gap between adjacent sheets is below ``ratio`` times the median smallest
+      gap g of its ``k`` nearest valid reference points (a wall thinning linearly by 2x across
+      a ball changes g by a few per cent between neighbours, far from the factor 4);
+    * g is a wall, not noise: at least half the neighbours' median slab width W per gap (a
+      merged wall has g ≈ 0);
+    * its own slab still holds that wall: it is at least W − g/2 wide (W − g is the noise
+      part). Where the wall merges, the models next to the last resolved ones have a slab of
+      noise only, and are left alone.
+
+    Parameters
+    ----------
+    references : (m, d) float
+    normals : (m, d) float
+        NaN rows are invalid.
+    targets : (m, s, d) float
+    slab : (m,) float
+        Slab width at every reference point (:attr:`Neighbourhoods.thickness`).
+    k : int
+    ratio : float
+
+    Returns
+    -------
+    (m,) bool
+    """
+    m, s = targets.shape[:2]
+    out = np.zeros(m, dtype=bool)
+    ok = valid_references(normals, targets)
+    if s < 2 or np.count_nonzero(ok) <= k:
+        return out
+    h = np.einsum("msd,md->ms", targets - references[:, None, :], np.nan_to_num(normals))
+    gap = np.full(m, np.nan)
+    gap[ok] = np.diff(np.sort(h[ok], axis=1), axis=1).min(axis=1)
+    idx = np.flatnonzero(ok)
+    _, nb = cKDTree(references[idx]).query(references[idx], k=k + 1)
+    around = np.median(gap[idx][nb[:, 1:]], axis=1)  # itself excluded
+    width = np.median(slab[idx][nb[:, 1:]], axis=1)
+    wall = (around >= 0.5 * width / (s - 1)) & (slab[idx] >= width - 0.5 * around)
+    out[idx] = wall & (gap[idx] < ratio * around)
+    return out
 
 
 def order_sheets(targets: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

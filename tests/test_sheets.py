@@ -8,6 +8,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import norm
 
 from mmcsa_sym.sheets import (
+    collapsed_sheets,
     label_points,
     order_sheets,
     orient_normals,
@@ -264,3 +265,49 @@ def test_tangent_basis_is_orthonormal(rng):
                                    np.broadcast_to(np.eye(d), (50, d, d)), atol=1e-12)
         if d == 3:
             np.testing.assert_allclose(np.linalg.det(frame), 1.0, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------------------------
+# collapsed_sheets
+# ---------------------------------------------------------------------------------------------
+
+
+def _wall_references(gap, sigma: float, rng: np.random.Generator, signs: bool = False):
+    """A 12 x 12 grid of references on z = 0 with sheets at ∓gap/2 (gap a function of x), the
+    normals of random sign, and the slab width gap + 3.3 σ."""
+    g = np.linspace(-1, 1, 12)
+    refs = np.array([[x, y, 0.0] for x in g for y in g])
+    m = len(refs)
+    sep = gap(refs[:, 0])
+    n = np.tile([0.0, 0.0, 1.0], (m, 1)) * (_random_signs(rng, m) if signs else 1.0)
+    targets = refs[:, None, :] + np.stack([-sep / 2, sep / 2], axis=1)[..., None] * [0, 0, 1.0]
+    return refs, n, targets, sep + 3.3 * sigma
+
+
+def test_a_collapsed_model_among_resolved_neighbours_is_found(rng):
+    refs, n, targets, slab = _wall_references(lambda x: np.full_like(x, 0.02), 0.003, rng,
+                                              signs=True)
+    i = 50
+    targets[i, 1] = targets[i, 0] + [0, 0, 0.002]  # both sheets on the lower side
+    bad = collapsed_sheets(refs, n, targets, slab)
+    assert np.flatnonzero(bad).tolist() == [i]
+
+
+def test_a_wall_that_thins_or_merges_is_not_collapsed(rng):
+    # From d to 2d across the grid: neighbours differ by a few per cent.
+    refs, n, targets, slab = _wall_references(lambda x: 0.02 * (1.5 + 0.5 * x), 0.003, rng)
+    assert not collapsed_sheets(refs, n, targets, slab).any()
+    # Two sheets on the left, merged (gap at the noise level) on the right: the merged models
+    # are next to resolved ones, but their own slab is noise, not a wall.
+    noise = np.random.default_rng(3).uniform(0, 0.002, 144)
+    gap = lambda x: np.where(x < 0, 0.02, noise)  # noqa: E731
+    refs, n, targets, slab = _wall_references(gap, 0.003, rng)
+    assert not collapsed_sheets(refs, n, targets, slab).any()
+
+
+def test_collapsed_sheets_needs_two_sheets_and_valid_rows(rng):
+    refs, n, targets, slab = _wall_references(lambda x: np.full_like(x, 0.02), 0.003, rng)
+    assert not collapsed_sheets(refs, n, targets[:, :1], slab).any()
+    targets[50] = np.nan  # a failed model is neither judged nor a neighbour
+    n[51] = np.nan
+    assert not collapsed_sheets(refs, n, targets, slab).any()

@@ -82,21 +82,16 @@ def test_tube_meshes_have_two_boundary_loops_and_sheet0_inside():
 
 
 # ----------------------------------------------------------------------------- accuracy
-BENT_SHEET_CORNER = pytest.mark.xfail(
-    strict=True,
-    reason="issue 10, open: on this seed 8 vertices of the sparse outer side, at one corner of "
-    "the flange (x = -0.4, y = 0.25), lie on the inner side's level: a jet extrapolated at the "
-    "corner of the scan (measured 2026-12-16; seed 0 has none)",
-)
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("make", [pytest.param(walls.bent_sheet, marks=BENT_SHEET_CORNER),
-                                  walls.bowl], ids=["bent-sheet", "bowl"])
+@pytest.mark.parametrize("make", [walls.bent_sheet, walls.bowl], ids=["bent-sheet", "bowl"])
 def test_meshes_of_curved_walls_with_uneven_density(make):
     wall = make(seed=4)  # 3x as many points on the inner side as on the outer
     assert np.bincount(wall.side)[0] == 3 * np.bincount(wall.side)[1]
     est = _fit(wall)
+    # On this seed the bent sheet's scan corner (x = -0.4, y = 0.25) has a reference point
+    # whose two sheets collapsed onto the dense side; it is dropped (status 12), and with it
+    # the 8 outer-side vertices that used to lie on the inner side's level.
+    assert np.count_nonzero(est.status_ == 12) <= 0.01 * len(est.status_)
     _check_sides(est, wall)
     for sh in est.sheets_:
         chi, loops, bad = _topology(sh.mesh)

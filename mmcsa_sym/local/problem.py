@@ -62,6 +62,9 @@ class Status(IntEnum):
     #: A backend's answer "not vouched for": the reference backend solves the row.
     #: Never appears in the results of the stage.
     DEFERRED = 11
+    #: Two sheets that coincide here although the neighbouring reference points resolve the
+    #: wall (:func:`mmcsa_sym.sheets.collapsed_sheets`): the model fitted one side twice.
+    COLLAPSED = 12
 
 
 STATUS_MESSAGES: dict[int, str] = {
@@ -77,6 +80,8 @@ STATUS_MESSAGES: dict[int, str] = {
     Status.ERROR: "the local solve raised an error",
     Status.THIN_SHEET: "too few points on a sheet for its free parameters",
     Status.DEFERRED: "left to the reference backend",
+    Status.COLLAPSED: "two sheets coincide where the neighbouring reference points resolve "
+    "the wall",
 }
 SUCCESS_STATUSES = frozenset({Status.CONVERGED, Status.ACCEPTABLE})
 
