@@ -75,7 +75,10 @@ def test_paper_objective_is_biased_and_refinement_removes_it():
 @pytest.mark.slow
 def test_sphere_shell_closed_shape():
     data = D.sphere_shell(n=20000, noise_fraction=0.225, seed=14)
-    est = MMCSA("two-paraboloids").fit(data.points)
+    # Meshes at 1.5 d instead of the default d / 2: the closed shape and its atlas are the
+    # point here (the default spacing on a sphere is test_surfaces.py's), and 9x fewer
+    # vertices make this 100 s test a 20 s one.
+    est = MMCSA("two-paraboloids", mesh_spacing=1.5 * data.offset).fit(data.points)
     _check_contract(est, data)
     # Closed: normals all outward (or all inward), consistently.
     outward = np.einsum("md,md->m", est.normals_, est.references_ - est.references_.mean(0))
@@ -86,7 +89,7 @@ def test_sphere_shell_closed_shape():
     # No sheet is a height field: each gets an atlas of patches on the true sphere.
     for sh in est.sheets_:
         assert len(sh.patches) > 1 and sh.fit_error is None
-        probe = sh.mesh.vertices[::8]  # 20,000 of 161,000: the median is as good
+        probe = sh.mesh.vertices
         assert np.median(data.distance(atlas_project(sh.patches, probe), sh.index)) \
             < 0.3 * 0.225 * data.offset  # 0.3 sigma
 
