@@ -285,21 +285,27 @@ def fit_surface_atlas(
     charts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     seed = _first_max(-np.linalg.norm(vertices - centre, axis=1))
     while True:
-        core, chart, normal = _grow(graph, normals, seed, max_tilt - margin, max_tilt, band)
-        for _ in range(4):
+        core_deg, reach = max_tilt - margin, band
+        core, chart, normal = _grow(graph, normals, seed, core_deg, max_tilt, reach)
+        for _ in range(6):
             try:
                 surface = _fit_chart(chart, normal, vertices, fit_pts, owner, smoothing, degree,
                                      graph, normals, kappa)
                 break
             except SheetFitError as err:
-                if "folds over" not in str(err):
+                if "distinct points" in str(err):
+                    # A small leftover between cores (a few vertices on a coarse mesh): its
+                    # chart takes a wider band around the core, the normals still within
+                    # the bound, until it carries a spline.
+                    reach *= 2.0
+                elif "folds over" in str(err):
+                    core_deg = 0.7 * np.degrees(np.arccos(_core_cos(normals, core, normal)))
+                else:
                     raise
-                core, chart, normal = _grow(graph, normals, seed,
-                                            0.7 * np.degrees(np.arccos(_core_cos(normals, core,
-                                                                                 normal))),
-                                            max_tilt, band)
+                core, chart, normal = _grow(graph, normals, seed, core_deg, max_tilt, reach)
         else:
-            raise SheetFitError(f"a chart around mesh vertex {seed} folds over even when small")
+            raise SheetFitError(f"no chart around mesh vertex {seed} carries a spline: it folds "
+                                "over even when small, or stays too small")
         charts.append((core, chart, surface))
         covered[core] = True
         if covered.all():

@@ -213,7 +213,8 @@ default "batch"
         Show a progress bar over the local solves.
     mesh_spacing : float, optional
         Vertex spacing of the sheet meshes (world units). Default: half the median wall
-        thickness.
+        thickness, and at least a tenth of the median reference spacing
+        (:func:`mmcsa_sym.surfaces.default_spacing`).
     min_thickness : float, optional
         Reference points where the wall is thinner are flagged in :meth:`summary` and the
         thickness figure.

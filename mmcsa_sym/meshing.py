@@ -48,6 +48,7 @@ __all__ = [
     "edge_counts",
     "euler_characteristic",
     "grid_spacing",
+    "large_components",
     "mesh_middle",
     "middle_jets",
 ]
@@ -262,19 +263,24 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
     return MiddleMesh(V, F.astype(np.int64))
 
 
-def _drop_slivers(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Drop small components and unused vertices."""
-    if len(F) == 0:
-        return V[:0], F
-    n = len(V)
+def large_components(F: np.ndarray, n: int) -> np.ndarray:
+    """(f,) bool: the faces (f, 3) of the components, over n vertices, with at least
+    ``_MIN_COMPONENT_SHARE`` of the largest component's faces."""
     rows = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
     cols = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
     g = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
     _, comp = connected_components(g, directed=False)
     face_comp = comp[F[:, 0]]
     sizes = np.bincount(face_comp)
-    keep = sizes[face_comp] >= max(1, _MIN_COMPONENT_SHARE * sizes.max())
-    F = F[keep]
+    return sizes[face_comp] >= max(1, _MIN_COMPONENT_SHARE * sizes.max())
+
+
+def _drop_slivers(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop small components and unused vertices."""
+    if len(F) == 0:
+        return V[:0], F
+    n = len(V)
+    F = F[large_components(F, n)]
     used = np.zeros(n, dtype=bool)
     used[F.ravel()] = True
     remap = np.cumsum(used) - 1

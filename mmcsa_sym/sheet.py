@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from mmcsa_sym.jets import SheetJets
-from mmcsa_sym.meshing import MiddleMesh
+from mmcsa_sym.meshing import MiddleMesh, large_components
 
 __all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 
@@ -385,6 +385,10 @@ def _submesh(middle: MiddleMesh, ok: np.ndarray, verts, normals, thick, std, tst
     d = middle.vertices.shape[1]
     keep_f = ok[F].all(axis=1) if len(F) else np.zeros(0, dtype=bool)
     F = F[keep_f]
+    if d == 3 and len(F):
+        # The trim to a sheet's own points can leave islands of a few faces beyond its scan's
+        # edge: dropped by the middle mesh's own sliver rule (they also carry no spline).
+        F = F[large_components(F, len(verts))]
     used = np.zeros(len(verts), dtype=bool)
     used[F.ravel()] = True
     remap = np.cumsum(used) - 1

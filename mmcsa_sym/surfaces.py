@@ -85,12 +85,26 @@ class SurfaceStage:
     sheets: list[Sheet]
 
 
-def default_spacing(thickness: np.ndarray, slab: np.ndarray) -> float:
-    """Half the median wall thickness; half the median slab width where there is no wall."""
+def default_spacing(thickness: np.ndarray, slab: np.ndarray,
+                    references: np.ndarray | None = None) -> float:
+    """Half the median wall thickness; half the median slab width where there is no wall.
+
+    Never finer than a tenth of the median spacing of the reference points: the mesh is a
+    blend of their quadratic jets, and ten vertices per reference spacing and direction
+    sample each jet's part of the surface finely. On a wall as estimated here the bound does
+    not bind: the references are 0.7 ball radii = 1.75 slab widths apart (the slab is the
+    wall d plus about 3.3 σ), so a tenth of that is below d / 2 unless σ exceeds 0.56 d. It
+    stops a wall thickness that came out near 0 (a solid thicker than the balls, both sheets
+    on one face of it: 0.005 on a CT blade 2 thick) from asking for 10⁷ vertices.
+    """
     t = thickness[np.isfinite(thickness) & (thickness > 0)]
-    if t.size:
-        return 0.5 * float(np.median(t))
-    return 0.5 * float(np.median(slab))
+    h = 0.5 * float(np.median(t)) if t.size else 0.5 * float(np.median(slab))
+    if references is not None and len(references) > 1:
+        gap = cKDTree(references).query(references, k=2)[0][:, 1]
+        gap = gap[np.isfinite(gap) & (gap > 0)]
+        if gap.size:
+            h = max(h, 0.1 * float(np.median(gap)))
+    return h
 
 
 def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: np.ndarray, *,
@@ -232,7 +246,7 @@ def sheet_surfaces(
         thickness_std = np.where(use, joint_std, np.hypot(target_std[:, 1:], target_std[:, :-1]))
     else:
         thickness_std = np.full_like(thickness, np.nan)
-    h = default_spacing(thickness, slab) if spacing is None else float(spacing)
+    h = default_spacing(thickness, slab, references) if spacing is None else float(spacing)
     h = grid_spacing(points, h)
     sheets: list[Sheet]
     if mesh and not space_curve:

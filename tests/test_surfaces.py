@@ -281,3 +281,19 @@ def test_thickness_map_beats_m3c2_on_the_bowl():
     theirs = (np.abs(m3c2["distance"]) - true) / true
     assert np.sqrt(np.mean(ours**2)) <= np.sqrt(np.nanmean(theirs**2))
     assert abs(np.median(ours)) < 0.02
+
+
+def test_default_mesh_spacing_is_half_the_wall_and_never_far_below_the_references():
+    from mmcsa_sym.surfaces import default_spacing
+
+    # References 1.75 slab widths apart, as the surface default puts them (slab 0.03).
+    g = np.arange(10) * 0.0525
+    refs = np.array([[x, y, 0.0] for x in g for y in g])
+    wall = np.full((len(refs), 1), 0.02)
+    assert default_spacing(wall, np.full(len(refs), 0.03), refs) == pytest.approx(0.01)
+    # Both sheets on one face of a solid thicker than the balls: a "wall" of 0.0005 would ask
+    # for 10^4 vertices per reference; a tenth of the reference spacing is the floor.
+    refs5 = refs / 0.0525 * 0.5
+    thin = np.full((len(refs), 1), 0.0005)
+    assert default_spacing(thin, np.full(len(refs), 0.008), refs5) == pytest.approx(0.05)
+    assert default_spacing(thin, np.full(len(refs), 0.008)) == pytest.approx(0.00025)
