@@ -44,6 +44,7 @@ periodic where it closes, with the smoothing rule of :func:`mmcsa_sym.fitting.fi
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 from scipy.interpolate import NdBSpline
@@ -115,6 +116,10 @@ class SurfacePatch:
 
     kind = "surface"
 
+    @cached_property
+    def _nodes(self) -> tuple[cKDTree, float]:
+        return _node_sample(self.surface)
+
     @property
     def size(self) -> float:
         """Diagonal of the box of the patch's plane coordinates (the patch size)."""
@@ -171,6 +176,10 @@ class CurvePatch:
     mesh_deviation: float
 
     kind = "curve"
+
+    @cached_property
+    def _nodes(self) -> tuple[cKDTree, float]:
+        return _node_sample(self.curve)
 
     @property
     def closed(self) -> bool:
@@ -635,7 +644,7 @@ def _nearest_feet(patches: list, points: np.ndarray) -> tuple[np.ndarray, np.nda
     q = len(points)
     if len(patches) == 1:
         return patches[0].project(points), np.zeros(q, dtype=int)
-    samples = [_node_sample(p) for p in patches]
+    samples = [p._nodes for p in patches]
     # The smallest u first, on all the nodes at once; then each patch's own tree only counts
     # its nodes within u + δ_i, which a k-d tree prunes fast (an unbounded query of a point
     # across the sphere from a patch visits most of its nodes).
@@ -659,9 +668,9 @@ def _nearest_feet(patches: list, points: np.ndarray) -> tuple[np.ndarray, np.nda
     return feet, best
 
 
-def _node_sample(patch: SurfacePatch | CurvePatch) -> tuple[cKDTree, float]:
-    """Tree of a patch's dense sample (where projection starts) and its largest node gap."""
-    spline = patch.surface if isinstance(patch, SurfacePatch) else patch.curve
+def _node_sample(spline: BSplineSurface | BSplineCurve) -> tuple[cKDTree, float]:
+    """Tree of a patch spline's dense sample (where projection starts) and its largest node
+    gap; cached per patch (``_nodes``), as the sample itself is per spline."""
     tree = spline._dense[1]
     if tree.n < 2:
         return tree, np.inf

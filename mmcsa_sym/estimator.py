@@ -208,7 +208,7 @@ default "batch"
     nlpsol_opts : dict, optional
         Passed through to ``casadi.nlpsol`` (e.g. ``{"ipopt.max_iter": 500}``).
     fit_sheets : bool, default True
-        Fit a B-spline to every sheet.
+        Fit a B-spline to every sheet, and build its mesh (see ``mesh``).
     progress : bool, default False
         Show a progress bar over the local solves.
     mesh_spacing : float, optional
@@ -216,18 +216,16 @@ default "batch"
         thickness, and at least a tenth of the median reference spacing
         (:func:`mmcsa_sym.surfaces.default_spacing`).
     min_thickness : float, optional
-        Reference points where the wall is thinner are flagged in :meth:`summary` and the
-        thickness figure.
+        Reference points whose wall is thinner than this (world units) are flagged in
+        :meth:`summary` and the thickness figure. Default: none flagged.
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
         n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
         The candidates are solved by the same backend as a fixed model (``solver``).
-    mesh_spacing : float, optional
-        Vertex spacing of the sheet meshes (world units). Default: half the
-        median wall thickness.
-    min_thickness : float, optional
-        Reference points whose wall is thinner than this (world units) are
-        flagged in the summary and the figure. Default: none flagged.
+    mesh : bool, default True
+        Build the triangle mesh (a polyline in 2-D) of every sheet. Without it (or without
+        ``fit_sheets``) the sheets keep empty meshes: the B-splines of height-field sheets
+        are still fitted, a sheet that folds over gets no atlas.
 
     Attributes
     ----------
@@ -321,6 +319,7 @@ default "batch"
         selection: dict | None = None,
         mesh_spacing: float | None = None,
         min_thickness: float | None = None,
+        mesh: bool = True,
     ) -> None:
         self.model = model
         self.radius_factor = radius_factor
@@ -340,6 +339,7 @@ default "batch"
         self.selection = selection
         self.mesh_spacing = mesh_spacing
         self.min_thickness = min_thickness
+        self.mesh = mesh
 
     # -- parameters ------------------------------------------------------------
 
@@ -654,7 +654,7 @@ default "batch"
             center=center,
             scale=rms_radius,
             tree=tree,
-            mesh=bool(self.fit_sheets),
+            mesh=bool(self.fit_sheets and self.mesh),
         )
         self.labels_[order] = stage.labels
         self.target_std_ = stage.target_std * rms_radius

@@ -295,6 +295,14 @@ PARAMETERS: tuple[Param, ...] = (
         "summary and the figure (default: none flagged)",
         _flag("min_thickness"),
     ),
+    Param(
+        "mesh",
+        True,
+        ("boolean",),
+        "build the triangle mesh (a polyline in 2-D) of every sheet; without it the sheet "
+        "files hold no faces and a sheet that folds over gets no B-spline atlas",
+        _flag("mesh"),
+    ),
 )
 
 #: The rows of :data:`PARAMETERS` by name.

@@ -57,7 +57,7 @@ def test_the_flags_reach_the_estimator():
         "--solver", "ipopt", "--init", "paper", "--refine", "0", "--max-neighbours", "none",
         "--spacing", "0.1", "--thickness", "local", "--no-fallback", "--jobs", "2",
         "--executor", "processes", "--nlpsol-opts", '{"ipopt.max_iter": 7}', "--no-fit-sheets",
-        "--progress", "--mesh-spacing", "0.01", "--min-thickness", "0.002",
+        "--progress", "--mesh-spacing", "0.01", "--min-thickness", "0.002", "--no-mesh",
     ]  # fmt: skip
     args = _subparser("fit").parse_args(argv)
     got = _estimator(args, args.model).get_params()
@@ -80,6 +80,7 @@ def test_the_flags_reach_the_estimator():
         "selection": None,
         "mesh_spacing": 0.01,
         "min_thickness": 0.002,
+        "mesh": False,
     }
     quiet = _subparser("fit").parse_args([*argv, "--quiet"])
     assert _estimator(quiet, "two-lines").progress is False

@@ -53,6 +53,7 @@ GOOD = {
     "selection": [None, {"s_max": 2}],
     "mesh_spacing": [None, 0.01],
     "min_thickness": [None, 1e-3],
+    "mesh": [False, np.bool_(True)],
 }
 BAD = {
     "model": [3, None],
@@ -73,6 +74,7 @@ BAD = {
     "selection": ["auto"],
     "mesh_spacing": [0, "half"],
     "min_thickness": [-1e-3],
+    "mesh": [1, None],
 }
 
 

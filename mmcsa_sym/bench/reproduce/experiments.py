@@ -542,8 +542,6 @@ class Runner:
         key = (name, tuple(sorted(kwargs.items())), model, refine, init, auto_references)
         if key in self._cache and (keep is None or (keep, refine) in self.artifacts.estimators):
             return self._cache[key]
-        from mmcsa_sym.fitting import fit_sheets
-
         ds = self.dataset(name, kwargs)
         # The paper's pipeline ends in one B-spline per sheet, fitted to the target points:
         # that is what is scored and drawn. The sheet meshes (beyond the paper) would take half
@@ -554,16 +552,10 @@ class Runner:
             refine=refine,
             init=init,
             n_jobs=1,
-            fit_sheets=False,
+            mesh=False,
         )
         t0 = time.perf_counter()
         est.fit(ds.points, None if auto_references else ds.references)
-        for sheet, fitted in zip(est.sheets_, fit_sheets(est.targets_, kind=est.spec_.kind),
-                                 strict=True):
-            if isinstance(fitted, Exception):
-                sheet.fit_error = str(fitted)
-            else:
-                sheet.patches = [fitted]
         seconds = time.perf_counter() - t0
         self.n_fits += 1
         bsplines = single_patches(est.sheets_)
