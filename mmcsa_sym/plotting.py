@@ -83,10 +83,17 @@ def _draw_meshes_3d(ax: Any, est: Any, max_faces: int, units: str | None) -> Non
     lo, hi = [], []
     for sheet in est.sheets_:
         m = sheet.mesh
+        colour = SHEET_COLOURS[sheet.index % len(SHEET_COLOURS)]
         if not len(m.faces) or m.faces.shape[1] != 3:
+            # No mesh (mesh=False, or none could be made): the sheet's target points instead.
+            tj = sheet.targets
+            if len(tj) and tj.shape[1] == 3:
+                ax.scatter(tj[:, 0], tj[:, 1], tj[:, 2], s=8, c=colour,
+                           label=f"sheet {sheet.index} targets (no mesh)")
+                lo.append(tj.min(axis=0))
+                hi.append(tj.max(axis=0))
             continue
         tri = m.vertices[_mesh_faces(m, max_faces)]
-        colour = SHEET_COLOURS[sheet.index % len(SHEET_COLOURS)]
         ax.add_collection3d(Poly3DCollection(tri, facecolor=colour, edgecolor="none",
                                              alpha=0.45, label=f"sheet {sheet.index}"))
         lo.append(m.vertices.min(axis=0))
@@ -128,6 +135,11 @@ def _draw_thickness_3d(fig: Any, ax: Any, est: Any, max_faces: int, units: str |
         ax.set_ylim(lo[1], hi[1])
         ax.set_zlim(lo[2], hi[2])
         ax.set_box_aspect(np.maximum(hi - lo, 1e-9 * np.max(hi - lo)))
+    elif est.thickness_.shape[1]:
+        # No mesh: the thickness at the reference points.
+        r, tr = est.references_, est.thickness_[:, 0]
+        ok = np.isfinite(tr)
+        ax.scatter(r[ok, 0], r[ok, 1], r[ok, 2], s=12, c=cmap(norm(tr[ok])))
     thin = est.thin_references()
     if thin.size:
         r = est.references_[thin]
@@ -259,6 +271,8 @@ def plot_fit(
         keep = np.abs(rel @ b) < 0.25 * width
         scatter_sheets(ax, rel[keep] @ np.stack([t, n]).T, labels[keep], size=3.0, alpha=0.5)
         for sheet in est.sheets_:
+            if not len(sheet.mesh.vertices):
+                continue
             v = sheet.mesh.vertices - c
             near = np.abs(v @ b) < 0.5 * est.mesh_spacing_
             q = v[near] @ np.stack([t, n]).T
