@@ -464,7 +464,7 @@ default "batch"
         from mmcsa_sym.local import solve_local_models
         from mmcsa_sym.neighbourhoods import find_neighbourhoods, global_thickness, local_frames
         from mmcsa_sym.references import auto_references
-        from mmcsa_sym.sheets import label_points, order_sheets, orient_normals
+        from mmcsa_sym.sheets import label_sheets, orient_normals, sheet_identities
         from mmcsa_sym.symbolic import build_model
 
         spec = self._validate_params()
@@ -603,14 +603,9 @@ default "batch"
         # correction of the tangent-line heights needs references on both sides
         # in every tangent direction, which a curve (one direction) lacks.
         label_opts = {"k": 2, "curvature": False} if spec.kind == "curve" else {}
-        if selection is None:
-            targets, _ = order_sheets(sol.targets, normals)
-            labels = label_points(pn, refs, normals, targets, **label_opts)
-        else:
-            from mmcsa_sym.selection import label_by_level, order_by_level
-
-            targets = order_by_level(sol.targets, normals, n_sheets)
-            labels = label_by_level(pn, refs, normals, targets, n_sheets, **label_opts)
+        # One path for fixed models and auto: sheet indices kept where s changes.
+        targets = sheet_identities(refs, normals, sol.targets, n_sheets)
+        labels = label_sheets(pn, refs, normals, targets, **label_opts)
         timings["sheets"] = time.perf_counter() - t0
 
         self.spec_ = spec

@@ -350,6 +350,7 @@ def fit_jets(
     degree: int = 2,
     k: int = 10,
     chunk: int = 256,
+    present: np.ndarray | None = None,
 ) -> SheetJets:
     """Fit the jet of every sheet at every reference point to the points labelled with it.
 
@@ -376,6 +377,12 @@ def fit_jets(
         coefficient of a constant.
     k : int
         References blended per query point (:meth:`SheetJets.blend`).
+    present : (m, s) bool, optional
+        The sheets of each reference point's local model (default all). A sheet the local model
+        lacks gets no jet there: where the number of sheets changes (``model="auto"``), the
+        points of a local sheet seen at the edge of a neighbouring ball must not make that ball
+        a jet of a sheet it does not have, which would then claim the points of the other
+        sheets (labels from the nearest jet, :func:`~mmcsa_sym.surfaces.jet_labels`).
 
     Returns
     -------
@@ -402,7 +409,10 @@ def fit_jets(
             continue
         lab, h, t, L = _ball_coordinates(points, labels, references, normals, index, rows)
         for j in range(s):
-            wj = np.where(lab == j, weights[rows], 0.0)
+            mine = lab == j
+            if present is not None:
+                mine &= present[rows, j][:, None]
+            wj = np.where(mine, weights[rows], 0.0)
             nj = np.count_nonzero(wj > 0, axis=1)
             count[rows, j] = nj
             for deg in range(degree, -1, -1):

@@ -61,52 +61,68 @@ into s thin slices), so any penalty small enough to accept a real second sheet w
 spurious one too. Under the mixture a spurious split leaves the density of the band almost
 unchanged, and the penalty decides.
 
-Degenerate fits (:func:`mixture_bic`, ``degenerate``): a candidate whose components coincide
-(weighted RMS gap between two components below ``MIN_SEPARATION`` sigma) or whose component
-holds fewer than ``MIN_POINTS`` effective points is a smaller model in disguise, or a failed
-fit. It keeps its score (an honest likelihood, penalised for its extra parameters) but is not
-eligible at that reference point.
+Degenerate fits (:func:`mixture_bic`, ``degenerate``): a candidate whose sheets are not
+distinct modes of the fitted density of heights (:func:`n_modes`: fewer modes than sheets, the
+sheet heights taken where the targets are reported, on the reference point's normal line) or
+whose component holds fewer than ``MIN_POINTS`` effective points is a smaller model in
+disguise, or a failed fit. It keeps its score (an honest likelihood, penalised for its extra
+parameters) but is not eligible at that reference point. The mode rule is the definition of a
+sheet as a layer of points: a band of heights with one maximum is one sheet however EM slices
+it. It is what catches a "third sheet" that is a density split of one side (of the denser side
+of an uneven wall: two components 2-2.5 sigma apart, which a rule of a fixed number of sigma
+would have to be tuned to). It needs no constant of its own: two Gaussians of a common sigma
+make two modes only beyond 2 sigma, and how far beyond depends on their weights, which the
+count takes as they are.
 
-Smoothing and choice (:func:`pool_scores`, :func:`choose`)
-----------------------------------------------------------
-Scores are made relative to the best candidate at each reference point (Delta_ic = BIC_ic -
-min_c BIC_ic, which removes the per-point constants such as the number of points) and averaged
-over the ``n_pool`` nearest reference points (itself included) with Gaussian distance weights of
-bandwidth ``bandwidth`` x the median spacing of the reference points. Averaging, not summing:
-neighbouring neighbourhoods overlap and are not independent evidence; the average only removes
-the flicker of a noisy score, it does not lower the bar a model has to clear.
+Smoothing and choice (:func:`potts_levels`, :func:`pool_scores`, :func:`choose`)
+-------------------------------------------------------------------------------
+The choice has two steps. First the number of sheets s_i, by a Potts smoothing of every
+point's own evidence on the reference graph (:func:`potts_levels`): the level score of s at a
+point is the best BIC among its eligible (solved, not degenerate) candidates with s sheets
+(:func:`level_scores`), half its difference to the point's best is the point's evidence
+against s (about a log Bayes factor), and a change of s between two neighbours on the graph
+costs ``POTTS_EVIDENCE / (2 (n_pool - 1))``: a point alone against all its neighbours keeps its
+own s only with a BIC margin over 10, "very strong" evidence on the scale of Kass and Raftery
+(1995). This removes the flicker of a noisy score but, unlike the average of the neighbours'
+scores used before, never imposes a level on a point whose own data reject it by more than
+that: on a two-sided wall with a local foot ring the balls that see the ring carried hundreds
+of BIC units for three sheets, their average outvoted the balls that do not see it, and those
+took three-sheet fits that split one side in two (the wall of ``tests/test_auto_sheets.py``:
+40 % of the references had 3 sheets, 89 % of the points on the right side; now 19 %, all of
+them within reach of the ring, and 99 %).
 
-The choice has two steps. First the number of sheets: the score of a level s at a point is the
-best BIC among the candidates with s sheets (:func:`level_scores`); these are pooled the same way
-and s_i is the level of least pooled score among those with an eligible (solved, not degenerate)
-candidate at the point. Then the family: the eligible candidate with s_i sheets of least pooled
-score. Pooling the levels separately keeps the number of sheets stable where the best family
-flips from point to point (where a curved fit fails at the end of a curve, the flat one of the
-same s is next best). Ties go to the simpler candidate (the order of :func:`candidate_models`).
-A point with no eligible candidate takes the best pooled one anyway and is a failure
-(``success=False``), as for a fixed model.
+Then the family: the eligible candidate with s_i sheets of least pooled score. Scores are
+made relative to the best candidate at each reference point (Delta_ic = BIC_ic - min_c BIC_ic,
+which removes the per-point constants such as the number of points) and averaged over the
+``n_pool`` nearest reference points (itself included) with Gaussian distance weights of
+bandwidth ``bandwidth`` x the median spacing of the reference points (:func:`pool_scores`).
+Averaging, not summing: neighbouring neighbourhoods overlap and are not independent evidence.
+This keeps the family stable where the best one flips from point to point (where a curved fit
+fails at the end of a curve, the flat one of the same s is next best). Ties go to the simpler
+candidate (the order of :func:`candidate_models`). A point with no eligible candidate takes the
+best pooled one anyway and is a failure (``success=False``), as for a fixed model.
 
 Support (:func:`enforce_support`): a sheet must be carried by a connected region of at least
 ``n_pool`` reference points (connected on the graph of each point's ``n_pool`` nearest). Smaller
 regions cannot hold a single point whose pooling neighbourhood agrees with its choice; they take
-their best eligible choice with fewer sheets, from the top level down. With pooling this removes
-the sheets once invented at single reference points and at corners of a cloud.
+their best eligible choice with fewer sheets, from the top level down. With the smoothing this
+removes the sheets once invented at single reference points and at corners of a cloud.
 
 Cost: every candidate is solved at every reference point, so a fit with the 11 default
 candidates costs about 11 fixed-model fits (less for the simpler ones).
 
-Sheet indices where s changes (:func:`order_by_level`)
-------------------------------------------------------
-Reference point i of a model with s_i sheets gets its targets in sheets 0 .. s_i - 1, ordered
-along the oriented normal (sheet 0 lowest); sheets s_i .. S - 1 (S = the largest s chosen
-anywhere) are NaN. So where a two-sheet wall merges into one sheet
-(:func:`~mmcsa_sym.bench.datasets.merging_wall`), the merged sheet continues sheet 0 and sheet 1
-ends. Points are labelled by the references of the nearest level (see :func:`label_by_level`).
+Sheet indices where s changes (:func:`mmcsa_sym.sheets.sheet_identities`)
+--------------------------------------------------------------------------
+Fixed models and auto share one ordering and labelling path. The base number of sheets is the
+most frequent s_i; a reference point with another s_i keeps the indices of the base sheets it
+has by their position along its normal, and a local extra sheet (a foot ring over a two-sided
+wall) gets the next index, b, wherever it appears. Sheets a point lacks are NaN in its row
+(so where a two-sheet wall merges into one, the merged sheet continues the nearer side, and
+the other ends). Points are labelled by :func:`mmcsa_sym.sheets.label_sheets`.
 """
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -126,12 +142,12 @@ __all__ = [
     "candidate_models",
     "check_selection",
     "choose",
-    "label_by_level",
     "level_scores",
     "mixture_bic",
     "n_free_parameters",
-    "order_by_level",
+    "n_modes",
     "pool_scores",
+    "potts_levels",
     "select_chunk",
     "select_models",
 ]
@@ -147,13 +163,18 @@ CURVED = {"curve": "parabola", "surface": "paraboloid"}
 BACKGROUND = 0.5
 #: sigma floor, in units of the neighbourhood radius (about the precision of a solve).
 SIGMA_FLOOR = 1e-5
-#: Components closer than this many sigma (weighted RMS gap) coincide.
-MIN_SEPARATION = 1.0
+#: Grid of the mode count (:func:`n_modes`): half-width of the window around every component,
+#: in sigma, and the samples per sigma.
+MODE_WINDOW = 4.0
+MODE_SAMPLES = 10
 #: A component holding fewer effective points (pi_l n_eff) is empty.
 MIN_POINTS = 2.0
 #: Reference points pooled per decision, and the bandwidth in units of their median spacing.
 DEFAULT_POOL = 9
 DEFAULT_BANDWIDTH = 1.0
+#: BIC difference a point alone against all its neighbours needs to keep its number of sheets
+#: ("very strong" evidence, Kass and Raftery 1995; :func:`potts_levels`).
+POTTS_EVIDENCE = 10.0
 #: Point weights of the likelihood: every point of B_x alike, or the solver's weights.
 SCORE_WEIGHTS = ("ball", "fit")
 
@@ -270,6 +291,39 @@ class MixtureFit:
     degenerate: str = ""
 
 
+def n_modes(heights: np.ndarray, pi: np.ndarray, sigma: float) -> int:
+    """Number of modes of the density sum_l pi_l N(h; heights_l, sigma^2) of the heights.
+
+    A sheet is a mode of the density of heights along the normal: two Gaussians of a common
+    sigma closer than 2 sigma never make two modes, whatever their weights, and farther apart
+    they make two only if the lighter one is not a shoulder of the heavier (Robertson and
+    Fryer, 1969). A candidate with fewer modes than sheets has split one sheet's band of
+    heights into slices (a "density split", e.g. of the denser side of an uneven wall).
+
+    The density is sampled every ``1 / MODE_SAMPLES`` sigma within ``MODE_WINDOW`` sigma of
+    every component (beyond that it only falls towards the next window).
+
+    Parameters
+    ----------
+    heights : (s,) float
+    pi : (s,) float
+        Non-negative weights.
+    sigma : float
+        > 0.
+
+    Returns
+    -------
+    int
+    """
+    h = np.asarray(heights, dtype=float)
+    pi = np.asarray(pi, dtype=float)
+    step = np.linspace(-MODE_WINDOW, MODE_WINDOW, int(2 * MODE_WINDOW * MODE_SAMPLES) + 1)
+    grid = np.unique((h[:, None] + sigma * step[None, :]).ravel())
+    f = np.exp(-0.5 * ((grid[:, None] - h[None, :]) / sigma) ** 2) @ pi
+    inner = (f[1:-1] > f[:-2]) & (f[1:-1] >= f[2:])
+    return int(np.count_nonzero(inner))
+
+
 def mixture_bic(
     residuals: np.ndarray,
     weights: np.ndarray,
@@ -278,8 +332,8 @@ def mixture_bic(
     n_iter: int = 200,
     tol: float = 1e-10,
     sigma_floor: float = SIGMA_FLOOR,
-    min_separation: float = MIN_SEPARATION,
     min_points: float = MIN_POINTS,
+    heights: np.ndarray | None = None,
 ) -> MixtureFit:
     """BIC of a Gaussian mixture across the sheets, the geometry held fixed (module docstring).
 
@@ -298,8 +352,13 @@ def mixture_bic(
     n_iter, tol : EM iterations and tolerance on the change of the mean log-likelihood.
     sigma_floor : float
         Smallest sigma.
-    min_separation, min_points : float
-        Degeneracy thresholds (module docstring).
+    min_points : float
+        Fewest effective points on a sheet (module docstring); a candidate whose sheets are
+        not distinct modes of the heights (:func:`n_modes`) is degenerate too.
+    heights : (s,) float, optional
+        Heights of the sheets on the reference point's normal line, where the targets are
+        reported (normalised units, any origin). Default: the weighted mean height of every
+        component over the ball (which only differs for sheets not parallel to each other).
 
     Returns
     -------
@@ -352,12 +411,12 @@ def mixture_bic(
     degenerate = ""
     if np.min(sheets) * n_eff < min_points:
         degenerate = f"component {int(np.argmin(sheets))} holds {np.min(sheets) * n_eff:.2g} points"
-    else:
-        for a, b in itertools.combinations(range(s), 2):
-            gap = float(np.sqrt(w @ (r[:, a] - r[:, b]) ** 2))
-            if gap < min_separation * sigma:
-                degenerate = f"components {a} and {b} coincide ({gap / sigma:.2g} sigma apart)"
-                break
+    elif s > 1:
+        # r_il = height of point i above component l, so the height of l itself is -E_w[r_il].
+        at = -(w @ r) if heights is None else np.asarray(heights, dtype=float)
+        modes = n_modes(at, sheets, sigma)
+        if modes < s:
+            degenerate = f"components coincide: {s} sheets but {modes} modes of the heights"
     bic = -2.0 * loglik + n_params * np.log(n_eff)
     return MixtureFit(
         bic=float(bic),
@@ -488,6 +547,8 @@ def select_chunk(
             nlpsol_opts=nlpsol_opts, solver=solver, keep_residuals=True,
         )  # fmt: skip
         n_params = n_free_parameters(cand)
+        heights = np.einsum("isd,id->is", sol.targets - sol.origins[:, None, :], sol.normals)
+        heights = heights / np.asarray(chunk.scale, dtype=float)[:, None]
         out.status[:, c] = sol.status
         out.nit[:, c] = sol.nit
         out.fun[:, c] = sol.fun
@@ -500,7 +561,7 @@ def select_chunk(
             out.messages[i][c] = sol.messages[i]
             if not sol.success[i]:
                 continue
-            fit = mixture_bic(sol.residuals[i], w_score[i], n_params)
+            fit = mixture_bic(sol.residuals[i], w_score[i], n_params, heights=heights[i])
             out.bic[i, c] = fit.bic
             out.sigma[i, c] = fit.sigma
             out.degenerate[i, c] = bool(fit.degenerate)
@@ -825,9 +886,13 @@ def select_models(
         references, level_scores(sol.bic, levels), n_pool=n_pool, bandwidth=bandwidth
     )
     eligible = sol.success & ~sol.degenerate
-    choice = (
-        choose(pooled, eligible, levels, pooled_levels) if m else np.zeros(0, dtype=np.int64)
-    )
+    if m:
+        own = level_scores(np.where(eligible, sol.bic, np.inf), levels)
+        level = potts_levels(references, own, n_pool=n_pool)
+        at = np.where(np.arange(own.shape[1])[None, :] == level[:, None], 0.0, 1.0)
+        choice = choose(pooled, eligible, levels, at)
+    else:
+        choice = np.zeros(0, dtype=np.int64)
     if m:
         choice = enforce_support(references, choice, levels, pooled, eligible, pooled_levels,
                                  n_pool=n_pool)  # fmt: skip
@@ -839,6 +904,80 @@ def select_models(
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
     return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
+
+
+def potts_levels(
+    references: np.ndarray,
+    level_bic: np.ndarray,
+    *,
+    n_pool: int = DEFAULT_POOL,
+    evidence: float = POTTS_EVIDENCE,
+    n_sweeps: int = 100,
+) -> np.ndarray:
+    """The number of sheets at every reference point: a Potts smoothing of the own scores.
+
+    Minimises, over the level l_i of every reference point (a column of ``level_bic``)::
+
+        E = sum_i U_i(l_i) + beta sum_{(i, j) in G} [l_i != l_j],
+        U_i(l) = (BIC_il - min_l' BIC_il') / 2,    beta = evidence / (2 (n_pool - 1))
+
+    on the reference graph G (:func:`support_graph`). U is the point's own evidence against a
+    level in log-likelihood units (half a BIC difference is about a log Bayes factor); beta
+    is the prior cost of a change of level between neighbours. A point whose level differs
+    from all its ``n_pool - 1`` neighbours pays ``evidence / 2``: it keeps its level only if
+    its own scores favour it by more than ``evidence`` in BIC, by default 10, "very strong"
+    evidence on the scale of Kass and Raftery (1995). Unlike an average of the neighbours'
+    scores, the smoothing cannot impose a level on a point whose own data reject it strongly:
+    where a local third layer (a foot ring) is seen in some balls, an average let their
+    evidence for three sheets, hundreds of BIC units, outvote the neighbours that do not see
+    it, which then took a three-sheet fit that split one side of the wall in two.
+
+    Solved by iterated conditional modes from the own best levels, the points visited in
+    index order, until no level changes (a local minimum of E; each sweep lowers E).
+
+    Parameters
+    ----------
+    references : (m, D) float
+    level_bic : (m, L) float
+        Best eligible BIC of every level at every point; inf where the level has no eligible
+        candidate (it is never chosen there). A row with no finite entry has no evidence
+        (U = 0 for every level): its neighbours decide.
+    n_pool : int
+    evidence : float
+    n_sweeps : int
+        At most this many sweeps.
+
+    Returns
+    -------
+    (m,) int
+        Column index of the chosen level.
+    """
+    bic = np.asarray(level_bic, dtype=float)
+    m, n_levels = bic.shape
+    finite = np.isfinite(bic)
+    best = np.where(finite.any(axis=1), np.min(np.where(finite, bic, np.inf), axis=1), 0.0)
+    unary = np.where(finite, 0.5 * (bic - best[:, None]), np.inf)
+    unary[~finite.any(axis=1)] = 0.0
+    level = np.argmin(unary, axis=1)
+    if m < 2 or n_levels < 2 or n_pool < 2:
+        return level
+    beta = evidence / (2.0 * (n_pool - 1))
+    adj = support_graph(references, n_pool).tocsr()
+    nbrs = [adj.indices[adj.indptr[i]:adj.indptr[i + 1]] for i in range(m)]
+    for _ in range(n_sweeps):
+        changed = False
+        for i in range(m):
+            if len(nbrs[i]) == 0:
+                continue
+            agree = np.bincount(level[nbrs[i]], minlength=n_levels)
+            cost = unary[i] + beta * (len(nbrs[i]) - agree)
+            new = int(np.argmin(cost))
+            if cost[new] < cost[level[i]]:
+                level[i] = new
+                changed = True
+        if not changed:
+            break
+    return level
 
 
 def support_graph(references: np.ndarray, n_pool: int = DEFAULT_POOL):
@@ -1017,84 +1156,3 @@ def auto_candidates(dim: int, options: dict | None = None) -> list[ModelSpec]:
         )
     except InputError as exc:
         raise InputError(f"selection: {exc}") from None
-
-
-# ----------------------------------------------------------------------------- sheets
-def order_by_level(
-    targets: np.ndarray, normals: np.ndarray, n_sheets: np.ndarray
-) -> np.ndarray:
-    """Sort the first s_i targets of every reference along its normal (sheet 0 lowest).
-
-    Parameters
-    ----------
-    targets : (m, S, d) float
-        Row i holds its s_i targets first, NaN after.
-    normals : (m, d) float
-        Oriented normals.
-    n_sheets : (m,) int
-
-    Returns
-    -------
-    (m, S, d) float
-        Rows with a NaN among their first s_i targets or a NaN normal are all NaN.
-    """
-    from mmcsa_sym.sheets import order_sheets
-
-    targets = np.asarray(targets, dtype=float)
-    out = np.full_like(targets, np.nan)
-    for s in np.unique(n_sheets):
-        rows = np.flatnonzero(n_sheets == s)
-        s = min(int(s), targets.shape[1])
-        ordered, _ = order_sheets(targets[rows, :s], normals[rows])
-        out[rows, :s] = ordered
-    return out
-
-
-def label_by_level(
-    points: np.ndarray,
-    references: np.ndarray,
-    normals: np.ndarray,
-    targets: np.ndarray,
-    n_sheets: np.ndarray,
-    **label_opts,
-) -> np.ndarray:
-    """Labels when the number of sheets changes over the cloud.
-
-    The reference points of each level (one value of s_i) label the points with
-    :func:`~mmcsa_sym.sheets.label_points` on their own s_i sheets; every point takes the label
-    of the level whose nearest valid reference point is nearest to it.
-
-    Parameters
-    ----------
-    points : (n, d) float
-    references : (m, d) float
-    normals : (m, d) float
-    targets : (m, S, d) float
-        Ordered as by :func:`order_by_level`.
-    n_sheets : (m,) int
-    **label_opts
-        Passed to :func:`~mmcsa_sym.sheets.label_points`.
-
-    Returns
-    -------
-    labels : (n,) int
-        Sheet index, -1 where undecided.
-    """
-    from mmcsa_sym.sheets import label_points, valid_references
-
-    n = len(points)
-    labels = np.full(n, -1, dtype=int)
-    best = np.full(n, np.inf)
-    for s in np.unique(n_sheets):
-        rows = np.flatnonzero(n_sheets == s)
-        s = min(int(s), targets.shape[1])
-        t = targets[rows, :s]
-        ok = valid_references(normals[rows], t)
-        if not ok.any():
-            continue
-        lab = label_points(points, references[rows], normals[rows], t, **label_opts)
-        dist, _ = cKDTree(references[rows][ok]).query(points)
-        nearer = dist < best
-        labels[nearer] = lab[nearer]
-        best[nearer] = dist[nearer]
-    return labels

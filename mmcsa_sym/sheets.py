@@ -30,6 +30,8 @@ sheet 0. It is chosen as follows:
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
@@ -40,9 +42,11 @@ from mmcsa_sym.geometry import tangent_basis
 __all__ = [
     "collapsed_sheets",
     "label_points",
+    "label_sheets",
     "normal_divergence",
     "order_sheets",
     "orient_normals",
+    "sheet_identities",
     "tangent_basis",
     "valid_references",
 ]
@@ -321,6 +325,152 @@ def order_sheets(targets: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, 
     out = np.take_along_axis(targets, order[:, :, None], axis=1)
     out[~ok] = np.nan
     return out, order
+
+
+def sheet_identities(
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    n_sheets: np.ndarray | None = None,
+    *,
+    k: int = 4,
+) -> np.ndarray:
+    """Ordered targets with one sheet index per sheet over the whole cloud, whatever s_i.
+
+    The one ordering path of fixed models and ``model="auto"``. The base number of sheets b
+    is the most frequent s_i among the valid rows (ties: the smaller). A row with s_i = b is
+    sorted along its normal (:func:`order_sheets`): sheet 0 lowest. A row with another s_i
+    keeps the indices of the base sheets it shares by position along its normal: the heights
+    of the base sheets on its normal line are predicted from its ``k`` nearest base rows (the
+    median over them of where the row's normal line meets the plane through T_j normal to
+    the base row's normal), and its own sorted sheets are matched to them by the
+    order-preserving assignment of least total height difference (sheets do not cross, so
+    the order along the normal is kept; ties go to the lower indices). With s_i < b the base
+    sheets left over are NaN in the row (where a two-sheet wall merges into one, the merged
+    sheet continues the nearer side); with s_i > b the extra sheets get the indices b, b + 1,
+    ... in their order along the normal (a local third layer is sheet b wherever it appears).
+    With every s_i equal this is :func:`order_sheets`, bit for bit.
+
+    Parameters
+    ----------
+    references : (m, d) float
+    normals : (m, d) float
+        Consistently oriented unit normals (NaN rows invalid).
+    targets : (m, S, d) float
+        Row i holds its s_i targets first (any order), NaN after.
+    n_sheets : (m,) int, optional
+        s_i; default S everywhere.
+    k : int
+        Base rows that predict the base sheets' heights at another row.
+
+    Returns
+    -------
+    (m, S', d) float
+        S' = b + the largest number of extra sheets; rows with a NaN among their first s_i
+        targets or a NaN normal are all NaN.
+    """
+    targets = np.asarray(targets, dtype=float)
+    normals = np.asarray(normals, dtype=float)
+    m, top, d = targets.shape
+    if n_sheets is None:
+        return order_sheets(targets, normals)[0]
+    n_sheets = np.minimum(np.asarray(n_sheets, dtype=np.int64), top)
+    ordered = np.full_like(targets, np.nan)
+    valid = np.isfinite(normals).all(axis=1)
+    for s in np.unique(n_sheets):
+        rows = np.flatnonzero(n_sheets == s)
+        ordered[rows, :s] = order_sheets(targets[rows, :s], normals[rows])[0]
+        valid[rows] &= np.isfinite(ordered[rows, :s]).all(axis=(1, 2))
+    if valid.any():
+        counts = np.bincount(n_sheets[valid])
+        base = int(np.argmax(counts))
+    else:
+        base = int(n_sheets.max(initial=1))
+    if np.all(n_sheets[valid] == base):
+        return ordered[:, :base] if valid.any() else ordered
+    extra = int(max(0, (n_sheets[valid] - base).max(initial=0)))
+    out = np.full((m, base + extra, d), np.nan)
+    is_base = valid & (n_sheets == base)
+    out[is_base, :base] = ordered[is_base, :base]
+    rows = np.flatnonzero(valid & (n_sheets != base))
+    base_rows = np.flatnonzero(is_base)
+    if rows.size == 0 or base_rows.size == 0:
+        for i in rows:  # no base row to match: in order from sheet 0
+            out[i, : n_sheets[i]] = ordered[i, : n_sheets[i]]
+        return out
+    kk = min(k, base_rows.size)
+    _, nb = cKDTree(references[base_rows]).query(references[rows], k=kk)
+    nb = base_rows[np.asarray(nb).reshape(len(rows), kk)]
+    # Heights of the base sheets on each row's normal line: where the line X_i + t n_i meets
+    # the tangent plane of the base row's sheet (through its target, normal to its normal),
+    # so that a row whose normal is tilted does not see a lateral offset as a height.
+    nn = normals[nb]  # (r, k, d)
+    along = np.einsum("rksd,rkd->rks", out[nb, :base] - references[rows, None, None, :], nn)
+    cos = np.einsum("rkd,rd->rk", nn, normals[rows])
+    pred = np.median(along / cos[:, :, None], axis=1)
+    for a, i in enumerate(rows):
+        s = int(n_sheets[i])
+        own = (ordered[i, :s] - references[i]) @ normals[i]
+        if s < base:  # which base sheets the row has
+            pick = min(itertools.combinations(range(base), s),
+                       key=lambda c: float(np.sum(np.abs(own - pred[a, list(c)]))))
+            out[i, list(pick)] = ordered[i, :s]
+        else:  # which of the row's sheets are the base ones
+            pick = min(itertools.combinations(range(s), base),
+                       key=lambda c: float(np.sum(np.abs(own[list(c)] - pred[a]))))
+            rest = [j for j in range(s) if j not in pick]
+            out[i, :base] = ordered[i, list(pick)]
+            out[i, base: base + len(rest)] = ordered[i, rest]
+    return out
+
+
+def label_sheets(
+    points: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    targets: np.ndarray,
+    **label_opts,
+) -> np.ndarray:
+    """Labels on targets whose rows may lack some sheets (:func:`sheet_identities`).
+
+    The rows are grouped by the sheets they have; every group labels the points with
+    :func:`label_points` on its own sheets, and every point takes the label (a sheet index
+    of the whole cloud) of the group whose nearest valid reference point is nearest to it.
+    With every row having every sheet this is :func:`label_points`.
+
+    Parameters
+    ----------
+    points : (n, d) float
+    references : (m, d) float
+    normals : (m, d) float
+    targets : (m, S, d) float
+        NaN in the sheets a row lacks.
+    **label_opts
+        Passed to :func:`label_points`.
+
+    Returns
+    -------
+    labels : (n,) int
+        Sheet index, -1 where undecided.
+    """
+    targets = np.asarray(targets, dtype=float)
+    have = np.isfinite(targets).all(axis=2) & np.isfinite(normals).all(axis=1)[:, None]
+    patterns = np.unique(have[have.any(axis=1)], axis=0)
+    if len(patterns) <= 1:
+        return label_points(points, references, normals, targets, **label_opts)
+    n = len(points)
+    labels = np.full(n, -1, dtype=int)
+    best = np.full(n, np.inf)
+    for pattern in patterns:
+        rows = np.flatnonzero((have == pattern).all(axis=1))
+        sheets = np.flatnonzero(pattern)
+        lab = label_points(points, references[rows], normals[rows],
+                           targets[rows][:, sheets], **label_opts)  # fmt: skip
+        dist, _ = cKDTree(references[rows]).query(points)
+        nearer = dist < best
+        labels[nearer] = np.where(lab[nearer] >= 0, sheets[np.maximum(lab[nearer], 0)], -1)
+        best[nearer] = dist[nearer]
+    return labels
 
 
 def label_points(

@@ -221,8 +221,8 @@ def sheet_surfaces(
     # keep their labels, get B-spline meshes (estimator) and no standard errors.
     space_curve = kind == "curve" and d == 3
     relabel = 0 if space_curve else relabel
-    jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
     ok_t = np.isfinite(targets).all(axis=2)
+    jets = fit_jets(points, labels, references, normals, index, weights, s, radius, present=ok_t)
     level = np.einsum("isd,id->is", targets, np.nan_to_num(normals))
     level[~ok_t] = np.nan
     thickness = np.diff(level, axis=1)
@@ -233,9 +233,10 @@ def sheet_surfaces(
         # half a wall plus 4 σ from every sheet is an outlier.
         sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
         labels = jet_labels(jets, points, labels, radius, max_offset=0.5 * wall + 4.0 * sigma)
-        jets = fit_jets(points, labels, references, normals, index, weights, s, radius)
+        jets = fit_jets(points, labels, references, normals, index, weights, s, radius,
+                        present=ok_t)
     tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
-                                             weights, s, radius, degree=degree)
+                                             weights, s, radius, degree=degree, present=ok_t)
     target_std = np.where(ok_t & (not space_curve), tjets.height_std, np.nan)
     if not space_curve:
         joint, joint_std = fit_wall_thickness(points, labels, references, normals, index,

@@ -90,11 +90,6 @@ def _wall(rng, n_thin: int = 1500, t: float = 0.04):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 11, not solved: on this wall auto chooses 3 sheets at about 40 % of the "
-    "reference points, far from the foot ring (measured 2026-12-16: 28 of 47 with 2 sheets)",
-)
 def test_a_two_sided_wall_with_uneven_sides_a_foot_ring_and_a_rim():
     rng = np.random.default_rng(SEED)
     pts, side = _wall(rng)

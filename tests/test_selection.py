@@ -26,7 +26,6 @@ from mmcsa_sym.selection import (
     level_scores,
     mixture_bic,
     n_free_parameters,
-    order_by_level,
     pool_scores,
 )
 
@@ -242,16 +241,32 @@ def test_choose_decides_the_number_of_sheets_first():
     assert choose(pooled, nothing, levels, pooled_levels).tolist() == [2]
 
 
-def test_order_by_level_sorts_each_level_and_keeps_nan_slots():
-    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
-    targets = np.full((3, 3, 3), np.nan)
-    targets[0] = [[0, 0, 2.0], [0, 0, 1.0], [0, 0, 3.0]]
-    targets[1, :2] = [[0, 0, 5.0], [0, 0, -1.0]]
-    targets[2, :1] = [[0, 0, 7.0]]
-    out = order_by_level(targets, normals, np.array([3, 2, 1]))
-    assert out[0, :, 2].tolist() == [1.0, 2.0, 3.0]
-    assert out[1, :2, 2].tolist() == [-1.0, 5.0] and np.isnan(out[1, 2]).all()
-    assert out[2, 0, 2] == 7.0 and np.isnan(out[2, 1:]).all()
+def test_sheet_identities_sort_each_row_and_keep_the_base_indices():
+    # Base: two sheets (the most frequent s). A row with three keeps the base sheets' indices
+    # by position (z = 0 and 1 -> 0 and 1) and its extra sheet (z = 0.5) becomes sheet 2; a row
+    # with one sheet near z = 1 continues sheet 1.
+    from mmcsa_sym.sheets import sheet_identities
+
+    refs = np.array([[0, 0, 0.5], [1, 0, 0.5], [0, 1, 0.5], [1, 1, 0.5], [0.5, 0.5, 0.5]])
+    normals = np.tile([0.0, 0.0, 1.0], (5, 1))
+    targets = np.full((5, 3, 3), np.nan)
+    for i in range(3):
+        targets[i, :2] = [refs[i] + [0, 0, 0.5], refs[i] - [0, 0, 0.5]]
+    targets[3] = [refs[3] + [0, 0, 0.5], refs[3], refs[3] - [0, 0, 0.5]]
+    targets[4, 0] = refs[4] + [0, 0, 0.45]
+    out = sheet_identities(refs, normals, targets, np.array([2, 2, 2, 3, 1]))
+    assert out.shape == (5, 3, 3)
+    assert out[0, :2, 2].tolist() == [0.0, 1.0] and np.isnan(out[0, 2]).all()
+    assert out[3, :, 2].tolist() == [0.0, 1.0, 0.5]
+    assert np.isnan(out[4, [0, 2]]).all() and out[4, 1, 2] == pytest.approx(0.95)
+    # Every s_i equal: order_sheets, bit for bit.
+    from mmcsa_sym.sheets import order_sheets
+
+    same = targets[:3, :2]
+    np.testing.assert_array_equal(
+        sheet_identities(refs[:3], normals[:3], same, np.array([2, 2, 2])),
+        order_sheets(same, normals[:3])[0],
+    )
 
 
 # ----------------------------------------------------------------------------- end to end
