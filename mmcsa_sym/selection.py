@@ -334,6 +334,8 @@ def mixture_bic(
     sigma_floor: float = SIGMA_FLOOR,
     min_points: float = MIN_POINTS,
     heights: np.ndarray | None = None,
+    inner: np.ndarray | None = None,
+    sheet_parameters: np.ndarray | None = None,
 ) -> MixtureFit:
     """BIC of a Gaussian mixture across the sheets, the geometry held fixed (module docstring).
 
@@ -359,6 +361,13 @@ def mixture_bic(
         Heights of the sheets on the reference point's normal line, where the targets are
         reported (normalised units, any origin). Default: the weighted mean height of every
         component over the ball (which only differs for sheets not parallel to each other).
+    inner : (k,) bool, optional
+        The points near the reference point's normal line (within half the radius, see the
+        module docstring). With ``sheet_parameters``, a sheet that does not pay for its
+        parameters there (twice the log-likelihood it adds over these points below its BIC
+        penalty, (parameters + 1) log n_inner) is not seen at the reference point.
+    sheet_parameters : (s,) int, optional
+        Free parameters of every sheet (:func:`mmcsa_sym.local.stage.sheet_parameters`).
 
     Returns
     -------
@@ -370,6 +379,8 @@ def mixture_bic(
         raise ValueError(f"mixture_bic: residuals {r.shape} must be (k, s), weights (k,)")
     keep = w > 0
     r, w = r[keep], w[keep] / w[keep].sum()
+    if inner is not None:
+        inner = np.asarray(inner, dtype=bool)[keep]
     s = r.shape[1]
     n_eff = 1.0 / float(np.sum(w * w))
     r2 = r * r
@@ -417,6 +428,23 @@ def mixture_bic(
         modes = n_modes(at, sheets, sigma)
         if modes < s:
             degenerate = f"components coincide: {s} sheets but {modes} modes of the heights"
+    if not degenerate and inner is not None and sheet_parameters is not None and inner.any():
+        # Each sheet must pay for itself where its target is reported: over the points near
+        # the normal line, the log-likelihood gained by having sheet l (against the mixture
+        # without it, its weight spread over the rest) must exceed its BIC penalty there.
+        n_in = n_eff * float(w[inner].sum())
+        li = logp[inner]
+        full = li.max(axis=1) + np.log(np.exp(li - li.max(axis=1, keepdims=True)).sum(axis=1))
+        for j in range(s):
+            rest = np.delete(li, j, axis=1) - np.log(max(1.0 - pi[j], 1e-300))
+            top_r = rest.max(axis=1)
+            without = top_r + np.log(np.exp(rest - top_r[:, None]).sum(axis=1))
+            gain = 2.0 * n_eff * float(w[inner] @ (full - without))
+            cost = (int(sheet_parameters[j]) + 1) * np.log(max(n_in, 1.0 + 1e-12))
+            if gain < cost:
+                degenerate = (f"component {j} is not needed near the normal line (2 dlogL "
+                              f"{gain:.3g} < {cost:.3g} over {n_in:.3g} points)")
+                break
     bic = -2.0 * loglik + n_params * np.log(n_eff)
     return MixtureFit(
         bic=float(bic),
@@ -526,8 +554,9 @@ def select_chunk(
     -------
     CandidateSolutions
     """
-    from mmcsa_sym.local.stage import solve_chunk
+    from mmcsa_sym.local.stage import sheet_parameters, solve_chunk
     from mmcsa_sym.neighbourhoods import WEIGHTS
+    from mmcsa_sym.symbolic import build_model
 
     if score_weights not in SCORE_WEIGHTS:
         raise InputError(
@@ -547,6 +576,7 @@ def select_chunk(
             nlpsol_opts=nlpsol_opts, solver=solver, keep_residuals=True,
         )  # fmt: skip
         n_params = n_free_parameters(cand)
+        need = sheet_parameters(build_model(cand))
         heights = np.einsum("isd,id->is", sol.targets - sol.origins[:, None, :], sol.normals)
         heights = heights / np.asarray(chunk.scale, dtype=float)[:, None]
         out.status[:, c] = sol.status
@@ -561,7 +591,12 @@ def select_chunk(
             out.messages[i][c] = sol.messages[i]
             if not sol.success[i]:
                 continue
-            fit = mixture_bic(sol.residuals[i], w_score[i], n_params, heights=heights[i])
+            ix = chunk.index[i]
+            rel = chunk.points[ix] - chunk.references[i]
+            along = rel @ sol.normals[i]
+            inner = np.sum(rel * rel, axis=1) - along * along < (0.5 * chunk.scale[i]) ** 2
+            fit = mixture_bic(sol.residuals[i], w_score[i], n_params, heights=heights[i],
+                              inner=inner, sheet_parameters=need)  # fmt: skip
             out.bic[i, c] = fit.bic
             out.sigma[i, c] = fit.sigma
             out.degenerate[i, c] = bool(fit.degenerate)

@@ -108,3 +108,37 @@ def test_a_two_sided_wall_with_uneven_sides_a_foot_ring_and_a_rim():
     truth = side[wall]
     right = max(np.mean(lab == truth), np.mean(lab == 1 - truth))
     assert right >= 0.97, right
+
+
+@pytest.mark.slow
+def test_sheets_keep_their_index_and_position_across_a_local_third_layer():
+    # A plane pair z = 0 and z = t with a local layer between them, z = t / 2 over a disc: the
+    # references whose balls see the disc have 3 sheets. Sheets 0 and 1 are the two sides on
+    # both sides of that region (matched by position along the normal), the layer is sheet 2;
+    # sorting each reference's targets along its normal would make the layer sheet 1 there.
+    rng = np.random.default_rng(SEED + 1)
+    t, n = 0.04, 2000
+    a = np.column_stack([rng.uniform(0, 1, (n, 2)), np.zeros(n)])
+    b = np.column_stack([rng.uniform(0, 1, (n, 2)), np.full(n, t)])
+    r = 0.2 * np.sqrt(rng.uniform(0, 1, 600))
+    phi = rng.uniform(0, 2 * np.pi, len(r))
+    mid = np.column_stack([0.5 + r * np.cos(phi), 0.5 + r * np.sin(phi), np.full(len(r), t / 2)])
+    pts = np.vstack([a, b, mid]) + rng.normal(0.0, 0.05 * t, (2 * n + len(r), 3))
+    side = np.repeat([0, 1, 2], [n, n, len(r)])
+    est = _auto(pts)
+    ok = est.success_
+    ns = est.n_sheets_
+    assert set(ns[ok].tolist()) == {2, 3}
+    z = est.targets_[..., 2]
+    # The normals' common sign is the estimator's choice: sheet 0 is one side everywhere.
+    low, high = (0.0, t) if np.nanmedian(z[ok, 0]) < t / 2 else (t, 0.0)
+    for s in (2, 3):
+        rows = ok & (ns == s)
+        assert np.all(np.abs(z[rows, 0] - low) < 0.25 * t), s
+        assert np.all(np.abs(z[rows, 1] - high) < 0.25 * t), s
+    three = ok & (ns == 3)
+    assert np.all(np.abs(z[three, 2] - t / 2) < 0.25 * t)
+    assert np.isnan(z[ok & (ns == 2), 2]).all()
+    # Labels follow: the sides keep their sheet, the layer is sheet 2.
+    want = np.where(side == 2, 2, np.where(side == 0, 0, 1) if low == 0.0 else 1 - side)
+    assert np.mean(est.labels_ == want) > 0.97

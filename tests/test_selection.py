@@ -392,7 +392,9 @@ def test_auto_gives_the_fixed_models_targets():
 def test_cli_auto_writes_model_column_and_choices(tmp_path):
     from mmcsa_sym.cli import main
 
-    ds = datasets.merging_wall(n=1200, noise_fraction=0.1, grid=4, seed=SEED + 7)
+    # 6 x 6 references: a two-sheet region of at least n_pool = 9 of them (the support rule)
+    # fits in the open half of the wall; with 4 x 4 it holds at most 8.
+    ds = datasets.merging_wall(n=1200, noise_fraction=0.1, grid=6, seed=SEED + 7)
     inp, refs = tmp_path / "wall.xyz", tmp_path / "refs.xyz"
     np.savetxt(inp, ds.points)
     np.savetxt(refs, ds.references)
