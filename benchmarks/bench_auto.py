@@ -1,16 +1,17 @@
 """model="auto" against the fixed model on the same cloud: CPU time of the whole fit, one process.
 
-Run:  python benchmarks/bench_auto.py [plane] [pair-clean] [three]
+Run:  python benchmarks/bench_auto.py [--repeat N] [plane] [pair-clean] [three]
 
 Clouds (automatic reference points): ``plane`` a single noisy sheet
 (:func:`~mmcsa_sym.bench.datasets.single_sheet`), ``pair-clean`` a clean plane pair,
 ``three`` three layers. The fixed model is two-planes. Kernels are compiled (or found in the
-cache) by a first, untimed fit of each.
+cache) by a first, untimed fit of each. Every repeat times auto and then the fixed model in
+the same process; the ratio is reported as the median and the range over the repeats.
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 import time
 
 import numpy as np
@@ -26,21 +27,33 @@ CASES = {
 
 
 def main() -> None:
-    names = sys.argv[1:] or list(CASES)
-    for name in names:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("cases", nargs="*", help=f"any of {', '.join(CASES)} (default all)")
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    unknown = sorted(set(args.cases) - set(CASES))
+    if unknown:
+        parser.error(f"unknown case {unknown[0]!r} (choose from {', '.join(CASES)})")
+    for name in args.cases or list(CASES):
         make, want = CASES[name]
         ds = make()
         MMCSA("auto", fit_sheets=False).fit(ds.points[:400])  # compile every candidate
-        t0 = time.process_time()
-        auto = MMCSA("auto", fit_sheets=False).fit(ds.points)
-        t_auto = time.process_time() - t0
-        t0 = time.process_time()
-        MMCSA("two-planes", fit_sheets=False).fit(ds.points)
-        t_fixed = time.process_time() - t0
+        MMCSA("two-planes", fit_sheets=False).fit(ds.points[:400])
+        t_auto, t_fixed = [], []
+        for _ in range(args.repeat):
+            t0 = time.process_time()
+            auto = MMCSA("auto", fit_sheets=False).fit(ds.points)
+            t_auto.append(time.process_time() - t0)
+            t0 = time.process_time()
+            MMCSA("two-planes", fit_sheets=False).fit(ds.points)
+            t_fixed.append(time.process_time() - t0)
+        ratio = np.array(t_auto) / np.array(t_fixed)
         counts = np.bincount(auto.n_sheets_[auto.success_])
         print(f"{name}: want {want} sheets, chosen per reference {counts.tolist()} "
-              f"({len(auto.n_sheets_)} references); auto {t_auto:.1f} s, fixed {t_fixed:.1f} s, "
-              f"ratio {t_auto / t_fixed:.1f}x", flush=True)  # fmt: skip
+              f"({len(auto.n_sheets_)} references); auto median {np.median(t_auto):.1f} s, "
+              f"fixed median {np.median(t_fixed):.1f} s; ratio median {np.median(ratio):.1f}x "
+              f"(range {ratio.min():.1f}-{ratio.max():.1f}x, {args.repeat} repeats)",
+              flush=True)  # fmt: skip
 
 
 if __name__ == "__main__":

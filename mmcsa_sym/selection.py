@@ -72,7 +72,12 @@ it. It is what catches a "third sheet" that is a density split of one side (of t
 of an uneven wall: two components 2-2.5 sigma apart, which a rule of a fixed number of sigma
 would have to be tuned to). It needs no constant of its own: two Gaussians of a common sigma
 make two modes only beyond 2 sigma, and how far beyond depends on their weights, which the
-count takes as they are.
+count takes as they are. Last, every sheet must pay for its parameters where its target is
+reported: over the points within half the radius of the reference's normal line (where the
+Gauss weights (4) of the fit put most of their weight), twice the log-likelihood the sheet
+adds to the mixture (against the mixture without it) must exceed its BIC penalty there,
+(free parameters of the sheet + 1) log n_inner. A sheet seen only at the edge of a ball (a
+local layer a ball grazes) is an extrapolation at the target and is rejected.
 
 Smoothing and choice (:func:`potts_levels`, :func:`pool_scores`, :func:`choose`)
 -------------------------------------------------------------------------------
@@ -109,7 +114,14 @@ their best eligible choice with fewer sheets, from the top level down. With the 
 removes the sheets once invented at single reference points and at corners of a cloud.
 
 Cost: every candidate is solved at every reference point, so a fit with the 11 default
-candidates costs about 11 fixed-model fits (less for the simpler ones).
+candidates costs about 11 fixed-model fits (less for the simpler ones); the mixture EM is
+batched over a chunk (:func:`mixture_bics`). Skipping the levels above the first one that
+does not improve on the one below (forward selection) was tried and dropped: the BIC is not
+unimodal in s at the border of a cloud (three layers: at a border reference two sheets
+score worse than one and three better than both), and it chose 1 sheet at 28 % of them.
+Most of what is left is IPOPT solving again what the Newton backend does not vouch for:
+the candidates with more sheets than the data (singular on clean data), about half of the
+time of a fit on a clean plane pair.
 
 Sheet indices where s changes (:func:`mmcsa_sym.sheets.sheet_identities`)
 --------------------------------------------------------------------------
@@ -144,6 +156,7 @@ __all__ = [
     "choose",
     "level_scores",
     "mixture_bic",
+    "mixture_bics",
     "n_free_parameters",
     "n_modes",
     "pool_scores",
@@ -373,47 +386,136 @@ def mixture_bic(
     -------
     MixtureFit
     """
-    r = np.asarray(residuals, dtype=float)
-    w = np.asarray(weights, dtype=float)
-    if r.ndim != 2 or w.shape != (r.shape[0],):
-        raise ValueError(f"mixture_bic: residuals {r.shape} must be (k, s), weights (k,)")
-    keep = w > 0
-    r, w = r[keep], w[keep] / w[keep].sum()
-    if inner is not None:
-        inner = np.asarray(inner, dtype=bool)[keep]
+    return mixture_bics([residuals], [weights], n_params, n_iter=n_iter, tol=tol,
+                        sigma_floor=sigma_floor, min_points=min_points,
+                        heights=None if heights is None else [heights],
+                        inner=None if inner is None else [inner],
+                        sheet_parameters=sheet_parameters)[0]  # fmt: skip
+
+
+def mixture_bics(
+    residuals: Sequence[np.ndarray],
+    weights: Sequence[np.ndarray],
+    n_params: int,
+    *,
+    n_iter: int = 200,
+    tol: float = 1e-10,
+    sigma_floor: float = SIGMA_FLOOR,
+    min_points: float = MIN_POINTS,
+    heights: Sequence[np.ndarray | None] | None = None,
+    inner: Sequence[np.ndarray | None] | None = None,
+    sheet_parameters: np.ndarray | None = None,
+) -> list[MixtureFit]:
+    """:func:`mixture_bic` of many neighbourhoods at once: EM on padded (m, K, s) arrays.
+
+    Every row iterates until its own log-likelihood settles (the rows that have are frozen),
+    so each result is that of :func:`mixture_bic` on the row alone, up to rounding.
+
+    Parameters
+    ----------
+    residuals : sequence of m (k_i, s) float
+    weights : sequence of m (k_i,) float
+    n_params, n_iter, tol, sigma_floor, min_points, sheet_parameters
+        As for :func:`mixture_bic`.
+    heights, inner : sequence of m arrays (or None), optional
+        Per row, as for :func:`mixture_bic`.
+
+    Returns
+    -------
+    list of m MixtureFit
+    """
+    rows, ws = [], []
+    for r, w in zip(residuals, weights, strict=True):
+        r = np.asarray(r, dtype=float)
+        w = np.asarray(w, dtype=float)
+        if r.ndim != 2 or w.shape != (r.shape[0],):
+            raise ValueError(f"mixture_bic: residuals {r.shape} must be (k, s), weights (k,)")
+        rows.append(r)
+        ws.append(w)
+    m = len(rows)
+    if m == 0:
+        return []
+    s = rows[0].shape[1]
+    size = max(len(r) for r in rows)
+    R2 = np.zeros((m, size, s))
+    W = np.zeros((m, size))
+    for i, (r, w) in enumerate(zip(rows, ws, strict=True)):
+        R2[i, : len(r)] = r * r
+        W[i, : len(w)] = np.maximum(w, 0.0)
+    W /= W.sum(axis=1, keepdims=True)
+    pi, var = _em(R2, W, n_iter=n_iter, tol=tol, sigma_floor=sigma_floor)
+    out = []
+    for i, (r, w) in enumerate(zip(rows, ws, strict=True)):
+        keep = w > 0
+        inn = None if inner is None or inner[i] is None else np.asarray(inner[i], bool)[keep]
+        out.append(_finish(r[keep], w[keep] / w[keep].sum(), pi[i], float(var[i]), n_params,
+                           min_points=min_points,
+                           heights=None if heights is None else heights[i], inner=inn,
+                           sheet_parameters=sheet_parameters))  # fmt: skip
+    return out
+
+
+def _log_terms(r2: np.ndarray, pi: np.ndarray, var: np.ndarray) -> np.ndarray:
+    """(..., k, s + 1) log of pi_l times the component densities; r2 (..., k, s), var (...)."""
+    v = np.asarray(var)[..., None, None]
+    gauss = -0.5 * r2 / v - 0.5 * np.log(2 * np.pi * v)
+    back = np.broadcast_to(np.log(BACKGROUND), (*gauss.shape[:-1], 1))
+    return np.log(np.maximum(pi, 1e-300))[..., None, :] + np.concatenate([gauss, back], axis=-1)
+
+
+def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
+        sigma_floor: float) -> tuple[np.ndarray, np.ndarray]:
+    """EM of the mixture's pi (m, s + 1) and common variance (m,), the geometry fixed.
+
+    R2 (m, K, s) squared residuals, W (m, K) weights summing to 1 per row (0 on padding).
+    """
+    m, _, s = R2.shape
+    # Robust start (median absolute residual to the nearest sheet): a mean square would let
+    # far points blow sigma up past the sheet spacing, and EM would merge the sheets.
+    nearest = np.sqrt(R2.min(axis=2))
+    nearest = np.where(W > 0, nearest, np.inf)
+    order = np.argsort(nearest, axis=1, kind="stable")
+    csum = np.cumsum(np.take_along_axis(W, order, axis=1), axis=1)
+    at = np.argmax(csum >= 0.5, axis=1)
+    mad = np.take_along_axis(nearest, order, axis=1)[np.arange(m), at]
+    var = np.maximum((1.4826 * mad) ** 2, sigma_floor**2)
+    pi = np.full((m, s + 1), 0.99 / s)
+    pi[:, -1] = 0.01  # the background
+    previous = np.full(m, -np.inf)
+    live = np.arange(m)
+    for _ in range(n_iter):
+        if live.size == 0:
+            break
+        r2, w = R2[live], W[live]
+        logp = _log_terms(r2, pi[live], var[live])
+        top = logp.max(axis=2, keepdims=True)
+        dens = np.exp(logp - top)
+        total = dens.sum(axis=2, keepdims=True)
+        loglik = np.einsum("ik,ik->i", w, top[..., 0] + np.log(total[..., 0]))
+        resp = dens / total
+        new_pi = np.einsum("ik,ikc->ic", w, resp)
+        share = new_pi[:, :s].sum(axis=1)
+        spread = np.einsum("ik,ik->i", w, np.sum(resp[..., :s] * r2, axis=2))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            new_var = np.where(share > 0, np.maximum(spread / np.where(share > 0, share, 1.0),
+                                                     sigma_floor**2), var[live])  # fmt: skip
+        pi[live], var[live] = new_pi, new_var
+        settled = np.abs(loglik - previous[live]) <= tol
+        previous[live] = loglik
+        live = live[~settled]
+    return pi, var
+
+
+def _finish(r: np.ndarray, w: np.ndarray, pi: np.ndarray, var: float, n_params: int, *,
+            min_points: float, heights, inner, sheet_parameters) -> MixtureFit:
+    """The score and degeneracy of one row from its EM estimates (see :func:`mixture_bic`)."""
     s = r.shape[1]
     n_eff = 1.0 / float(np.sum(w * w))
     r2 = r * r
-    log_u = np.log(BACKGROUND)
-    # Robust start (median absolute residual to the nearest sheet): a mean square would let
-    # far points blow sigma up past the sheet spacing, and EM would merge the sheets.
-    nearest = np.sqrt(r2.min(axis=1))
-    order = np.argsort(nearest)
-    mad = nearest[order][np.searchsorted(np.cumsum(w[order]), 0.5)]
-    var = max((1.4826 * mad) ** 2, sigma_floor**2)
-    pi = np.full(s + 1, 0.99 / s)
-    pi[-1] = 0.01  # the background
-    previous = -np.inf
 
     def log_terms(pi: np.ndarray, var: float) -> np.ndarray:
-        gauss = -0.5 * r2 / var - 0.5 * np.log(2 * np.pi * var)
-        comps = np.column_stack([gauss, np.full(len(r), log_u)])
-        return np.log(np.maximum(pi, 1e-300)) + comps
+        return _log_terms(r2, pi, np.asarray(var))
 
-    for _ in range(n_iter):
-        logp = log_terms(pi, var)
-        top = logp.max(axis=1, keepdims=True)
-        dens = np.exp(logp - top)
-        total = dens.sum(axis=1, keepdims=True)
-        loglik = float(w @ (top[:, 0] + np.log(total[:, 0])))
-        resp = dens / total
-        pi = w @ resp
-        sheet_share = float(pi[:s].sum())
-        if sheet_share > 0:
-            var = max(float(w @ np.sum(resp[:, :s] * r2, axis=1)) / sheet_share, sigma_floor**2)
-        if abs(loglik - previous) <= tol:
-            break
-        previous = loglik
     logp = log_terms(pi, var)
     top = logp.max(axis=1)
     loglik = n_eff * float(w @ (top + np.log(np.exp(logp - top[:, None]).sum(axis=1))))
@@ -554,9 +656,8 @@ def select_chunk(
     -------
     CandidateSolutions
     """
-    from mmcsa_sym.local.stage import sheet_parameters, solve_chunk
+    from mmcsa_sym.local.stage import solve_chunk
     from mmcsa_sym.neighbourhoods import WEIGHTS
-    from mmcsa_sym.symbolic import build_model
 
     if score_weights not in SCORE_WEIGHTS:
         raise InputError(
@@ -570,41 +671,52 @@ def select_chunk(
         WEIGHTS[weight](chunk.points[ix], x) if score_weights == "fit" else np.ones(len(ix))
         for ix, x in zip(chunk.index, chunk.references, strict=True)
     ]
+    kwargs = {"weight": weight, "init": init, "refine": refine, "fallback": fallback,
+              "nlpsol_opts": nlpsol_opts, "solver": solver}
+    rows = np.arange(m)
     for c, cand in enumerate(candidates):
-        sol = solve_chunk(
-            cand, chunk, weight=weight, init=init, refine=refine, fallback=fallback,
-            nlpsol_opts=nlpsol_opts, solver=solver, keep_residuals=True,
-        )  # fmt: skip
-        n_params = n_free_parameters(cand)
-        need = sheet_parameters(build_model(cand))
-        heights = np.einsum("isd,id->is", sol.targets - sol.origins[:, None, :], sol.normals)
-        heights = heights / np.asarray(chunk.scale, dtype=float)[:, None]
-        out.status[:, c] = sol.status
-        out.nit[:, c] = sol.nit
-        out.fun[:, c] = sol.fun
-        out.normals[:, c] = sol.normals
-        out.origins[:, c] = sol.origins
-        out.success[:, c] = sol.success
-        out.step[:, c] = sol.step
-        out.targets[:, c, : cand.s] = sol.targets
-        for i in range(m):
-            out.messages[i][c] = sol.messages[i]
-            if not sol.success[i]:
-                continue
-            ix = chunk.index[i]
-            rel = chunk.points[ix] - chunk.references[i]
-            along = rel @ sol.normals[i]
-            inner = np.sum(rel * rel, axis=1) - along * along < (0.5 * chunk.scale[i]) ** 2
-            fit = mixture_bic(sol.residuals[i], w_score[i], n_params, heights=heights[i],
-                              inner=inner, sheet_parameters=need)  # fmt: skip
-            out.bic[i, c] = fit.bic
-            out.sigma[i, c] = fit.sigma
-            out.degenerate[i, c] = bool(fit.degenerate)
-            if fit.degenerate:
-                out.messages[i][c] += f"; {fit.degenerate}"
+        _score_candidate(out, c, cand, chunk, rows, w_score, solve_chunk, kwargs)
     if progress is not None:
         progress(m)
     return out
+
+
+def _score_candidate(out, c, cand, sub, rows, w_score, solve_chunk, kwargs) -> None:
+    """Solve candidate ``c`` at the ``rows`` of the chunk (``sub``) and score it into ``out``."""
+    from mmcsa_sym.local.stage import sheet_parameters
+    from mmcsa_sym.symbolic import build_model
+
+    sol = solve_chunk(cand, sub, keep_residuals=True, **kwargs)
+    n_params = n_free_parameters(cand)
+    need = sheet_parameters(build_model(cand))
+    heights = np.einsum("isd,id->is", sol.targets - sol.origins[:, None, :], sol.normals)
+    heights = heights / np.asarray(sub.scale, dtype=float)[:, None]
+    out.status[rows, c] = sol.status
+    out.nit[rows, c] = sol.nit
+    out.fun[rows, c] = sol.fun
+    out.normals[rows, c] = sol.normals
+    out.origins[rows, c] = sol.origins
+    out.success[rows, c] = sol.success
+    out.step[rows, c] = sol.step
+    out.targets[rows, c, : cand.s] = sol.targets
+    done = np.flatnonzero(sol.success)
+    inner = []
+    for a in done:
+        rel = sub.points[sub.index[a]] - sub.references[a]
+        along = rel @ sol.normals[a]
+        inner.append(np.sum(rel * rel, axis=1) - along * along < (0.5 * sub.scale[a]) ** 2)
+    fits = mixture_bics([sol.residuals[a] for a in done], [w_score[rows[a]] for a in done],
+                        n_params, heights=[heights[a] for a in done], inner=inner,
+                        sheet_parameters=need)  # fmt: skip
+    for a, i in enumerate(rows):
+        out.messages[i][c] = sol.messages[a]
+    for a, fit in zip(done, fits, strict=True):
+        i = rows[a]
+        out.bic[i, c] = fit.bic
+        out.sigma[i, c] = fit.sigma
+        out.degenerate[i, c] = bool(fit.degenerate)
+        if fit.degenerate:
+            out.messages[i][c] += f"; {fit.degenerate}"
 
 
 def _select_chunk_kw(chunk, *, candidates, progress=None, **kwargs) -> CandidateSolutions:
@@ -1052,13 +1164,14 @@ def enforce_support(
     fewer than ``n_pool`` of them, every point takes its best eligible choice with fewer
     sheets (:func:`choose` restricted to the lower levels).
 
-    Why ``n_pool``: a choice is made from scores pooled over a point's ``n_pool`` nearest
-    reference points. A region smaller than that cannot hold a single point whose pooling
-    neighbourhood agrees with it; its sheet is the flicker pooling is meant to remove, left
-    over where a few noisy scores outweigh the rest (e.g. at a corner of the cloud, where
-    the neighbourhood is a half ball). The minimum in points is the mixture's
-    (``MIN_POINTS`` effective points per component, :func:`mixture_bic`): a fit that has
-    fewer on a sheet is degenerate and not eligible in the first place.
+    Why ``n_pool``: a choice is smoothed over a point's ``n_pool`` nearest reference points
+    (:func:`potts_levels`, :func:`pool_scores`). A region smaller than that cannot hold a
+    single point whose neighbourhood agrees with it; its sheet is the flicker the smoothing
+    is meant to remove, left over where a few strong but wrong scores outweigh the rest (e.g.
+    at a corner of the cloud, where the neighbourhood is a half ball). The minimum in points
+    is the mixture's (``MIN_POINTS`` effective points per component, and the sheet's free
+    parameters near the normal line, :func:`mixture_bic`): a fit that has fewer on a sheet is
+    degenerate and not eligible in the first place.
 
     Parameters
     ----------
