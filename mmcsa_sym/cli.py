@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from mmcsa_sym.errors import InputError
+from mmcsa_sym.io.results import MESH_FORMATS
 from mmcsa_sym.params import PARAMETERS, add_cli_options
 
 __all__ = ["main"]
@@ -100,6 +101,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="MM",
         help="length unit the STEP files are labelled with; coordinates are written as they "
         "are (default: MM)",
+    )
+    fit.add_argument(
+        "--mesh-format",
+        default="ply",
+        choices=MESH_FORMATS,
+        help="format of the 3-D sheet-<j> meshes: ply keeps the thickness and errors per "
+        "vertex, obj only the vertices, normals and faces (default: ply)",
     )
     fit.add_argument(
         "--drop-invalid",
@@ -198,7 +206,7 @@ def _report(est, out: Path, files: list[Path]) -> None:
 def _cmd_fit(args: argparse.Namespace) -> int:
     from mmcsa_sym import capture
     from mmcsa_sym.io import load_points, read_points
-    from mmcsa_sym.outputs import write_fit
+    from mmcsa_sym.io.results import write_fit
 
     # Cheap checks first, the points last: arguments, spec, output folder (and the
     # kernel cache), the input file; only then the work.
@@ -237,6 +245,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         extra=extra,
         step=args.step,
         step_unit=args.step_unit,
+        mesh_format=args.mesh_format,
     )
     if not args.quiet:
         _report(est, Path(args.out), files)
@@ -302,7 +311,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from mmcsa_sym import capture
     from mmcsa_sym.bench.datasets import sphere_pair
     from mmcsa_sym.bench.metrics import label_accuracy, target_error
-    from mmcsa_sym.outputs import write_fit
+    from mmcsa_sym.io.results import write_fit
 
     est = _estimator(args, args.model)
     est._validate_params()

@@ -17,9 +17,9 @@ import pytest
 from mmcsa_sym import MMCSA
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.cli import main
+from mmcsa_sym.io.results import write_fit
 from mmcsa_sym.local import STATUS_MESSAGES, Status, registry
 from mmcsa_sym.local.ipopt import ipopt_backend
-from mmcsa_sym.outputs import write_fit
 
 STEPS = ["gauss", "inverse-square", "gauss, other side"]
 

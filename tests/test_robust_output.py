@@ -51,8 +51,8 @@ if moment == "solve":
         return real_call(*args, **kwargs)
     stage._call_backend = call
 elif moment == "write":
-    import mmcsa_sym.outputs as outputs
-    for name in ("write_csv", "write_ply", "write_json"):
+    import mmcsa_sym.io.results as outputs
+    for name in ("write_csv", "write_mesh", "write_points", "write_json"):
         real = getattr(outputs, name)
         def wrapped(*args, _real=real, **kwargs):
             shoot_at(3)

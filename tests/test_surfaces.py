@@ -221,7 +221,7 @@ def test_sheet_object_projects_and_measures_distance():
 
 # ----------------------------------------------------------------------------- curves
 def test_closed_plane_curve_gives_closed_polylines(tmp_path):
-    from mmcsa_sym.outputs import write_fit
+    from mmcsa_sym.io.results import write_fit
 
     rng = np.random.default_rng(12)
     n, d = 3000, 0.03
@@ -250,7 +250,7 @@ def test_space_curves_are_polylines_of_their_bsplines(tmp_path):
     import plyfile
 
     from mmcsa_sym.bench.datasets import double_helix
-    from mmcsa_sym.outputs import write_fit
+    from mmcsa_sym.io.results import write_fit
 
     data = double_helix(n=3000, seed=16)
     est = MMCSA("two-lines").fit(data.points)

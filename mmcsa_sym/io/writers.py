@@ -31,7 +31,19 @@ import numpy as np
 
 from mmcsa_sym.errors import InputError
 
-__all__ = ["atomic_write", "staged_output", "write_csv", "write_json", "write_ply"]
+__all__ = [
+    "MESH_WRITERS",
+    "POINT_WRITERS",
+    "atomic_write",
+    "staged_output",
+    "write_csv",
+    "write_json",
+    "write_mesh",
+    "write_obj",
+    "write_ply",
+    "write_points",
+    "write_xyz",
+]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -195,6 +207,192 @@ def write_ply(
     )
     with atomic_write(path, "wb") as fh:
         ply.write(fh)
+
+
+def write_xyz(
+    path: str | PathLike, points: np.ndarray, properties: Mapping[str, np.ndarray] | None = None
+) -> None:
+    """Write points as whitespace-separated text, one point per line, atomically.
+
+    Parameters
+    ----------
+    path : str or path-like
+    points : (n, d) float
+    properties : mapping of name -> (n,) float, optional
+        Extra columns after the coordinates (3-D points only: a reader takes the first three
+        columns of an ``.xyz`` file as x, y, z). Their names go into a ``#`` comment line, which
+        every ``.xyz`` reader (and this package's) skips.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise ValueError(f"write_xyz: points must have shape (n, 2) or (n, 3), got {pts.shape}")
+    cols = _property_columns("write_xyz", pts, properties)
+    if cols and pts.shape[1] != 3:
+        raise ValueError("write_xyz: extra columns after 2-D points would read back as z; "
+                         "use .csv, whose header names the columns")
+    names = [*"xyz"[: pts.shape[1]], *cols]
+    rows = np.column_stack([pts, *cols.values()]).tolist()
+    with atomic_write(path, "w") as fh:
+        fh.write("# " + " ".join(names) + "\n")
+        for row in rows:
+            fh.write(" ".join(_format_value(v) for v in row) + "\n")
+
+
+def write_obj(
+    path: str | PathLike,
+    vertices: np.ndarray,
+    *,
+    normals: np.ndarray | None = None,
+    faces: np.ndarray | None = None,
+    edges: np.ndarray | None = None,
+    comments: Sequence[str] = (),
+) -> None:
+    """Write a mesh as Wavefront OBJ, atomically.
+
+    OBJ is the mesh format that almost every modelling and inspection tool opens. It has no
+    per-vertex scalars, so a thickness or a standard error cannot travel with it: use PLY for
+    those.
+
+    Parameters
+    ----------
+    path : str or path-like
+    vertices : (n, 3) float
+        Written with 17 significant digits (an exact round trip of float64).
+    normals : (n, 3) float, optional
+        One normal per vertex (``vn``), referenced by the faces as ``v//vn``.
+    faces : (f, 3) int, optional
+        Triangles, 0-based here, 1-based in the file.
+    edges : (e, 2) int, optional
+        Segments, as ``l`` lines.
+    comments : sequence of str
+        ``#`` lines at the top.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"write_obj: vertices must have shape (n, 3), got {v.shape}")
+    if normals is not None and np.shape(normals) != v.shape:
+        raise ValueError(f"write_obj: normals must have shape {v.shape}")
+    lines = [f"# {c}" for c in comments]
+    lines += [f"v {x:.17g} {y:.17g} {z:.17g}" for x, y, z in v.tolist()]
+    if normals is not None:
+        lines += [f"vn {x:.9g} {y:.9g} {z:.9g}" for x, y, z in np.asarray(normals).tolist()]
+    if faces is not None:
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3) + 1
+        pat = "f {0}//{0} {1}//{1} {2}//{2}" if normals is not None else "f {0} {1} {2}"
+        lines += [pat.format(*t) for t in f.tolist()]
+    if edges is not None:
+        lines += [f"l {a} {b}" for a, b in (np.asarray(edges, dtype=np.int64).reshape(-1, 2) + 1)
+                  .tolist()]
+    with atomic_write(path, "w") as fh:
+        fh.write("\n".join(lines) + "\n")
+
+
+def _property_columns(
+    who: str, points: np.ndarray, properties: Mapping[str, np.ndarray] | None
+) -> dict[str, np.ndarray]:
+    cols = {str(k): np.asarray(v, dtype=np.float64) for k, v in (properties or {}).items()}
+    for name, values in cols.items():
+        if values.shape != (len(points),):
+            raise ValueError(f"{who}: property {name!r} must have shape ({len(points)},)")
+    return cols
+
+
+# ----------------------------------------------------------------------------------------------
+# Registries by extension, like the readers' LOADERS
+# ----------------------------------------------------------------------------------------------
+
+
+def _points_ply(path: PathLike, points: np.ndarray, properties: Mapping | None) -> None:
+    write_ply(path, points, properties=properties)
+
+
+def _points_csv(path: PathLike, points: np.ndarray, properties: Mapping | None) -> None:
+    cols = _property_columns("write_csv", points, properties)
+    write_csv(path, [*"xyz"[: points.shape[1]], *cols], np.column_stack([points, *cols.values()]))
+
+
+#: Point-set writers by lower-case extension: ``writer(path, points (n, d), properties)`` where
+#: ``properties`` maps a name to one float per point. Each writes what the matching reader in
+#: :data:`mmcsa_sym.io.LOADERS` reads back (the coordinates exactly).
+POINT_WRITERS: dict[str, Callable[[PathLike, np.ndarray, Mapping | None], None]] = {
+    ".ply": _points_ply,
+    ".csv": _points_csv,
+    ".xyz": write_xyz,
+}
+
+#: Point dimensions each point writer takes (PLY's vertices are 3-D).
+POINT_DIMS: dict[str, tuple[int, ...]] = {".ply": (3,), ".csv": (2, 3), ".xyz": (2, 3)}
+
+
+def _mesh_ply(path, vertices, faces, edges, properties) -> None:
+    write_ply(path, vertices, properties=properties, faces=faces, edges=edges)
+
+
+def _mesh_obj(path, vertices, faces, edges, properties) -> None:
+    props = properties or {}
+    normals = (np.column_stack([props["nx"], props["ny"], props["nz"]])
+               if {"nx", "ny", "nz"} <= set(props) else None)
+    write_obj(path, vertices, normals=normals, faces=faces, edges=edges)
+
+
+#: 3-D mesh writers by lower-case extension: ``writer(path, vertices (n, 3), faces (f, 3) or
+#: None, edges (e, 2) or None, properties)``. PLY keeps every per-vertex property; OBJ keeps the
+#: normals (``nx, ny, nz``) only.
+MESH_WRITERS: dict[str, Callable[..., None]] = {".ply": _mesh_ply, ".obj": _mesh_obj}
+
+
+def _suffix(path: str | PathLike, registry: Mapping[str, Any], what: str) -> str:
+    ext = PurePath(path).suffix.lower()
+    if ext not in registry:
+        raise ValueError(
+            f"{path}: no {what} writer for '{ext or 'no extension'}'; "
+            f"supported: {', '.join(sorted(registry))}"
+        )
+    return ext
+
+
+def write_points(
+    path: str | PathLike, points: np.ndarray, properties: Mapping[str, np.ndarray] | None = None
+) -> None:
+    """Write a point set with per-point properties, in the format of the path's extension.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Its extension picks the writer in :data:`POINT_WRITERS`.
+    points : (n, d) float
+    properties : mapping of name -> (n,) float, optional
+    """
+    ext = _suffix(path, POINT_WRITERS, "point")
+    pts = np.asarray(points, dtype=np.float64)
+    dims = POINT_DIMS.get(ext)
+    if dims is not None and (pts.ndim != 2 or pts.shape[1] not in dims):
+        raise ValueError(f"{path}: '{ext}' holds {' or '.join(map(str, dims))}-D points, "
+                         f"got shape {pts.shape}")
+    POINT_WRITERS[ext](path, pts, properties)
+
+
+def write_mesh(
+    path: str | PathLike,
+    vertices: np.ndarray,
+    *,
+    faces: np.ndarray | None = None,
+    edges: np.ndarray | None = None,
+    properties: Mapping[str, np.ndarray] | None = None,
+) -> None:
+    """Write a 3-D triangle or segment mesh in the format of the path's extension.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Its extension picks the writer in :data:`MESH_WRITERS`.
+    vertices : (n, 3) float
+    faces : (f, 3) int, optional
+    edges : (e, 2) int, optional
+    properties : mapping of name -> (n,) float, optional
+        Per-vertex values; ``nx, ny, nz`` are the normals.
+    """
+    MESH_WRITERS[_suffix(path, MESH_WRITERS, "mesh")](path, vertices, faces, edges, properties)
 
 
 def write_json(path: str | PathLike, obj: Any) -> None:

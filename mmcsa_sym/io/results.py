@@ -1,16 +1,40 @@
-"""The files of ``mmcsa-sym fit`` (see README.md), written as one transaction."""
+"""The files of ``mmcsa-sym fit`` (see README.md), written as one transaction.
+
+The formats come from the writer registries of :mod:`mmcsa_sym.io.writers`, keyed by
+extension: a 3-D sheet is a mesh (:data:`~mmcsa_sym.io.writers.MESH_WRITERS`: PLY with every
+per-vertex value, or OBJ), a 2-D sheet an ordered polyline table, and the labelled points a point
+set (:data:`~mmcsa_sym.io.writers.POINT_WRITERS`).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mmcsa_sym.estimator import MMCSA
-from mmcsa_sym.io import staged_output, write_csv, write_json, write_ply
+from mmcsa_sym.io.writers import (
+    MESH_WRITERS,
+    staged_output,
+    write_csv,
+    write_json,
+    write_mesh,
+    write_points,
+)
 
-__all__ = ["targets_table", "write_fit", "write_sheet", "write_side_points"]
+if TYPE_CHECKING:
+    from mmcsa_sym.estimator import MMCSA
+
+__all__ = [
+    "MESH_FORMATS",
+    "targets_table",
+    "write_fit",
+    "write_sheet",
+    "write_side_points",
+]
+
+#: The formats a 3-D sheet can be written in (``--mesh-format``), from the mesh registry.
+MESH_FORMATS: tuple[str, ...] = tuple(ext.lstrip(".") for ext in MESH_WRITERS)
 
 
 def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
@@ -44,12 +68,13 @@ def targets_table(est: MMCSA) -> tuple[list[str], list[list[Any]]]:
 
 
 def write_sheet(path: Path, sheet: Any, neighbour_thickness: np.ndarray | None = None) -> None:
-    """Write one sheet: a PLY mesh (3-D) or an ordered polyline CSV (2-D).
+    """Write one sheet: a mesh (3-D, in the format of ``path``'s extension) or a polyline CSV (2-D).
 
-    3-D: vertex properties ``x, y, z, nx, ny, nz, thickness, std, thickness_std, quality``
+    3-D, PLY: vertex properties ``x, y, z, nx, ny, nz, thickness, std, thickness_std, quality``
     (``quality`` is the wall thickness at the vertex, to the next sheet or, on the last sheet,
     to the previous one: MeshLab colours by it) and ``face`` ``vertex_indices``; a space curve
-    has an ``edge`` element instead of faces. 2-D: ``x,y,thickness,std``, the pieces in order,
+    has an ``edge`` element instead of faces. 3-D, OBJ: the vertices, normals and faces (or
+    ``l`` segments) only. 2-D: ``x,y,thickness,std``, the pieces in order,
     each closed piece repeating its first vertex at its end, pieces separated by a row of NaN.
     """
     mesh = sheet.mesh
@@ -61,10 +86,8 @@ def write_sheet(path: Path, sheet: Any, neighbour_thickness: np.ndarray | None =
             "thickness": mesh.thickness, "std": mesh.std, "thickness_std": mesh.thickness_std,
             "quality": quality,
         }
-        if mesh.faces.shape[1] == 3:
-            write_ply(path, mesh.vertices, properties=props, faces=mesh.faces)
-        else:
-            write_ply(path, mesh.vertices, properties=props, edges=mesh.faces)
+        cells = {"faces": mesh.faces} if mesh.faces.shape[1] == 3 else {"edges": mesh.faces}
+        write_mesh(path, mesh.vertices, properties=props, **cells)
         return
     cols = np.column_stack([mesh.vertices, mesh.thickness, mesh.std])
     blocks = []
@@ -84,12 +107,8 @@ def write_side_points(path: Path, sheet: Any, points: np.ndarray) -> None:
     else:
         nrm = np.zeros((0, points.shape[1]))
         dist = np.zeros(0)
-    if points.shape[1] == 3:
-        write_ply(path, points, properties={"nx": nrm[:, 0], "ny": nrm[:, 1], "nz": nrm[:, 2],
-                                            "distance": dist})
-    else:
-        write_csv(path, ["x", "y", "nx", "ny", "distance"],
-                  np.column_stack([points, nrm, dist]))
+    props = {f"n{c}": nrm[:, i] for i, c in enumerate("xyz"[: points.shape[1]])}
+    write_points(path, points, {**props, "distance": dist})
 
 
 def write_fit(
@@ -102,6 +121,7 @@ def write_fit(
     extra: dict[str, Any] | None = None,
     step: bool = False,
     step_unit: str = "MM",
+    mesh_format: str = "ply",
 ) -> list[Path]:
     """Write the outputs of a fitted estimator into ``out_dir``, atomically.
 
@@ -123,12 +143,18 @@ def write_fit(
         the ``cad`` extra; checked before anything is written).
     step_unit : str
         Length unit the STEP files are labelled with (the coordinates are written unchanged).
+    mesh_format : str
+        Format of a 3-D ``sheet-<j>`` mesh, one of :data:`MESH_FORMATS` (``"ply"``, which keeps
+        the thickness and errors per vertex, or ``"obj"``). 2-D sheets are always CSV.
 
     Returns
     -------
     list of Path
         The files written, in ``out_dir``.
     """
+    if mesh_format not in MESH_FORMATS:
+        raise ValueError(f"mesh_format must be one of {', '.join(MESH_FORMATS)}, "
+                         f"got {mesh_format!r}")
     if step:
         from mmcsa_sym.io.step import require_cad
 
@@ -142,7 +168,8 @@ def write_fit(
         write_csv(stage / "labels.csv", ["index", "sheet"], labels)
         names.append("labels.csv")
         d = est.targets_.shape[2]
-        ext = "ply" if d == 3 else "csv"
+        ext = mesh_format if d == 3 else "csv"
+        pext = "ply" if d == 3 else "csv"
         sheets = est.sheets_
         for j, sheet in enumerate(sheets):
             wall = None
@@ -154,8 +181,8 @@ def write_fit(
             write_sheet(stage / f"sheet-{j}.{ext}", sheet, wall)
             names.append(f"sheet-{j}.{ext}")
             if points is not None:
-                write_side_points(stage / f"points-{j}.{ext}", sheet, points[est.labels_ == j])
-                names.append(f"points-{j}.{ext}")
+                write_side_points(stage / f"points-{j}.{pext}", sheet, points[est.labels_ == j])
+                names.append(f"points-{j}.{pext}")
         if step:
             from mmcsa_sym.atlas import sheet_patches
             from mmcsa_sym.io.step import write_step
