@@ -162,23 +162,37 @@ def frame_with_normal(axes: np.ndarray, normal: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    axes : (d, d) float
-        Candidate directions, most wanted first (e.g. from :func:`weighted_plane`).
-    normal : (d,) float
+    axes : (d, d) or (m, d, d) float
+        Candidate directions, most wanted first (e.g. from :func:`weighted_plane`); a stack of
+        m frames at once.
+    normal : (d,) or (m, d) float
         Need not be of unit length.
 
     Returns
     -------
-    (d, d) float
+    (d, d) or (m, d, d) float
     """
-    normal = normal / np.linalg.norm(normal)
-    rows = []
-    for a in axes:
-        for b in [*rows, normal]:
-            a = a - (a @ b) * b
-        if np.linalg.norm(a) > 1e-8 and len(rows) < len(normal) - 1:
-            rows.append(a / np.linalg.norm(a))
-    return np.array([*rows, normal])
+    axes = np.asarray(axes, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    if axes.ndim == 2:
+        return frame_with_normal(axes[None], normal[None])[0]
+    m, d, _ = axes.shape
+    nrm = normal / np.linalg.norm(normal, axis=1)[:, None]
+    tang = np.zeros((m, d - 1, d))
+    count = np.zeros(m, dtype=np.int64)
+    for i in range(d):
+        a = axes[:, i].copy()
+        for t in range(d - 1):
+            has = count > t
+            a -= np.where(has, np.einsum("md,md->m", a, tang[:, t]), 0.0)[:, None] * tang[:, t]
+        a -= np.einsum("md,md->m", a, nrm)[:, None] * nrm
+        size = np.linalg.norm(a, axis=1)
+        # A candidate (nearly) in the span of the rows so far is skipped.
+        ok = (size > 1e-8) & (count < d - 1)
+        rows = np.flatnonzero(ok)
+        tang[rows, count[rows]] = a[rows] / size[rows, None]
+        count[rows] += 1
+    return np.concatenate([tang, nrm[:, None, :]], axis=1)
 
 
 def normal_rotation(axes: np.ndarray, centroid: np.ndarray | None = None) -> np.ndarray:

@@ -526,7 +526,7 @@ def initial_guesses(
     if normals is not None:
         has = np.all(np.isfinite(normals), axis=1)
         if np.any(has):
-            axes[has] = _frames_with_normals(axes[has], normals[has])
+            axes[has] = frame_with_normal(axes[has], normals[has])
     rot = axes
     normal = rot[:, -1]
     key = -np.einsum("md,md->m", centroid, normal)
@@ -626,23 +626,3 @@ def _residuals_padded(kernels, x, qr, length) -> np.ndarray:
     lo = np.arange(m, dtype=np.int64) * size
     r = kernels.residuals(lo, lo + size, x, qr.reshape(m * size, d), length)
     return r.reshape(m, size, -1)
-
-
-def _frames_with_normals(axes: np.ndarray, normals: np.ndarray) -> np.ndarray:
-    """:func:`_frame_with_normal` of m rows: axes (m, d, d), normals (m, d)."""
-    m, d, _ = axes.shape
-    nrm = normals / np.linalg.norm(normals, axis=1)[:, None]
-    tang = np.zeros((m, d - 1, d))
-    count = np.zeros(m, dtype=np.int64)
-    for i in range(d):
-        a = axes[:, i].copy()
-        for t in range(d - 1):
-            has = count > t
-            a -= np.where(has, np.einsum("md,md->m", a, tang[:, t]), 0.0)[:, None] * tang[:, t]
-        a -= np.einsum("md,md->m", a, nrm)[:, None] * nrm
-        size = np.linalg.norm(a, axis=1)
-        ok = (size > 1e-8) & (count < d - 1)
-        rows = np.flatnonzero(ok)
-        tang[rows, count[rows]] = a[rows] / size[rows, None]
-        count[rows] += 1
-    return np.concatenate([tang, nrm[:, None, :]], axis=1)

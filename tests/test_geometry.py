@@ -94,3 +94,24 @@ def test_fit_graphs_recovers_a_quadratic_exactly(rng):
     got = fit_graphs(design, h, few)
     np.testing.assert_allclose(got[:, 0, 0], h[:, :5, 0].mean(axis=1))
     assert np.all(got[:, 1:] == 0)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_frame_with_normal_stacks_frames_and_skips_dependent_axes(d):
+    rng = np.random.default_rng(7)
+    m = 40
+    axes = rng.normal(size=(m, d, d))
+    normals = rng.normal(size=(m, d))
+    # Some rows whose first candidate is the normal itself, so it must be skipped.
+    axes[::3, 0] = 5 * normals[::3]
+    stack = frame_with_normal(axes, normals)
+    assert stack.shape == (m, d, d)
+    for i in range(m):
+        one = frame_with_normal(axes[i], normals[i])
+        np.testing.assert_allclose(stack[i], one, atol=1e-14)
+        np.testing.assert_allclose(one @ one.T, np.eye(d), atol=1e-12)
+        np.testing.assert_allclose(one[-1], normals[i] / np.linalg.norm(normals[i]), atol=1e-14)
+        # The first tangent follows the first candidate that is not along the normal.
+        first = axes[i, 1] if i % 3 == 0 else axes[i, 0]
+        t = first - (first @ one[-1]) * one[-1]
+        np.testing.assert_allclose(one[0], t / np.linalg.norm(t), atol=1e-12)
