@@ -1,4 +1,4 @@
-"""Asynchronous SIGTERM/SIGINT under CPU load, 10 times in a row (issue 12).
+"""Asynchronous SIGTERM/SIGINT under CPU load, 20 times in a row (issue 12).
 
 ``test_real_asynchronous_signal`` of test_robust_output.py once failed under load. Here a
 busy loop runs in another process while ``mmcsa-sym fit`` gets a signal from outside, 10
@@ -34,7 +34,7 @@ import pytest
 from mmcsa_sym.bench.datasets import plane_pair
 
 REPO = Path(__file__).resolve().parent.parent
-RUNS = 10
+RUNS = 20
 
 
 def _env() -> dict[str, str]:
@@ -69,7 +69,7 @@ def busy():
 
 
 @pytest.mark.slow
-def test_asynchronous_signals_under_load_10_times(tmp_path, busy):
+def test_asynchronous_signals_under_load_20_times(tmp_path, busy):
     data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=12)
     np.save(tmp_path / "a.npy", data.points)
     np.save(tmp_path / "b.npy", data.points + np.array([0.0, 0.0, 0.001]))  # other outputs
