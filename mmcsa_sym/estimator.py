@@ -171,6 +171,13 @@ class MMCSA:
         of sheets and families) per reference point, see :mod:`mmcsa_sym.selection`.
     radius_factor : float, default 2.5
         Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
+    radius : float, "adaptive" or None, default None
+        The neighbourhood radius in world units, the same for every reference point; or
+        ``"adaptive"``: after a first pass at ``radius_factor`` × thickness, each reference
+        point takes the largest of 0.25–4 times that radius at which its sheets' heights
+        still agree with those of the smaller balls within their standard errors (Lepski's
+        method, :mod:`mmcsa_sym.radius`), and the local models are solved again there.
+        Fixed models only.
     weight : {"gauss", "inverse-square"}, default "gauss"
         Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
     solver : {"batch", "newton", "ipopt", "ipopt-block"}, a registered name or a callable, \
@@ -279,7 +286,12 @@ default "batch"
     mesh_spacing_ : float
         Vertex spacing of the sheet meshes (``mesh_spacing``, or half the median thickness).
     radius_ : (m,) float
-        Neighbourhood radius at each reference point (``radius_factor * thickness_``).
+        Neighbourhood radius at each reference point (``radius_factor`` × the slab width, the
+        given ``radius``, or the adaptive choice).
+    radius_choice_ : AdaptiveRadius or None
+        With ``radius="adaptive"``: the candidate radii, the target heights and standard errors
+        compared at each, and the choice (:class:`mmcsa_sym.radius.AdaptiveRadius`, normalised
+        units); else None.
     n_neighbours_ : (m,) int
         Points in each neighbourhood.
     n_failed_ : int
@@ -303,6 +315,7 @@ default "batch"
         model: str | ModelSpec = "two-planes",
         *,
         radius_factor: float = 2.5,
+        radius: float | str | None = None,
         weight: str = "gauss",
         solver: str = "batch",
         init: str = "cluster",
@@ -323,6 +336,7 @@ default "batch"
     ) -> None:
         self.model = model
         self.radius_factor = radius_factor
+        self.radius = radius
         self.weight = weight
         self.solver = solver
         self.init = init
@@ -438,6 +452,9 @@ default "batch"
         auto = isinstance(self.model, str) and self.model == AUTO
         if self.selection is not None and not auto:
             raise _bad("selection", self.selection, "None unless model='auto'")
+        if auto and isinstance(self.radius, str):
+            raise _bad("radius", self.radius, "a number or None with model='auto' (an "
+                       "adaptive radius needs the sheets of one model)")
         check_selection(self.selection)
         # The spec last: the parameters are checked before any file is read.
         return None if auto else load_model(self.model)
@@ -538,7 +555,12 @@ default "batch"
             min_k=max(3 * model_vars, 16),
             max_k=self.max_neighbours,
         )
-        index = [nb.neighbours(i) for i in range(len(nb))]
+        if self.radius is not None and not isinstance(self.radius, str):
+            from mmcsa_sym.radius import adapted_neighbourhoods
+
+            nb = adapted_neighbourhoods(
+                pn, refs, np.full(len(refs), float(self.radius) / rms_radius), nb, tree=tree,
+                max_k=self.max_neighbours, min_k=max(3 * model_vars, 16))
         hints = None
         if lead.local_dim == dim:
             # Normals seen at twice the radius: at the border of the cloud, B_x is
@@ -546,9 +568,13 @@ default "batch"
             hints, _ = local_frames(pn, refs, 2.0 * nb.radius, tree=tree, dim_manifold=dim_manifold)
         timings["neighbourhoods"] = time.perf_counter() - t0
 
-        t0 = time.perf_counter()
-        selection = None
-        if candidates is None:
+        # Curves: the two references that bracket a point decide; the quadratic
+        # correction of the tangent-line heights needs references on both sides
+        # in every tangent direction, which a curve (one direction) lacks.
+        label_opts = {"k": 2, "curvature": False} if lead.kind == "curve" else {}
+
+        def solve_fixed(nb):
+            index = [nb.neighbours(i) for i in range(len(nb))]
             sol = solve_local_models(
                 spec,
                 pn,
@@ -566,8 +592,19 @@ default "batch"
                 map_chunks=self._map_chunks(),
                 normals=hints,
             )
-            n_sheets = np.full(len(refs), spec.s, dtype=np.int64)
             _drop_collapsed(sol, refs, nb.thickness)
+            return sol
+
+        def fixed_sheets(sol):
+            normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn)
+            targets, _ = order_sheets(sol.targets, normals)
+            return normals, targets, label_points(pn, refs, normals, targets, **label_opts)
+
+        t0 = time.perf_counter()
+        selection = None
+        if candidates is None:
+            sol = solve_fixed(nb)
+            n_sheets = np.full(len(refs), spec.s, dtype=np.int64)
         else:
             from mmcsa_sym.selection import check_selection, select_models
 
@@ -576,7 +613,7 @@ default "batch"
                 candidates,
                 pn,
                 refs,
-                index,
+                [nb.neighbours(i) for i in range(len(nb))],
                 nb.radius,
                 weight=self.weight,
                 init=self.init,
@@ -598,20 +635,33 @@ default "batch"
         timings["local_solve"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn)
-        # Curves: the two references that bracket a point decide; the quadratic
-        # correction of the tangent-line heights needs references on both sides
-        # in every tangent direction, which a curve (one direction) lacks.
-        label_opts = {"k": 2, "curvature": False} if spec.kind == "curve" else {}
         if selection is None:
-            targets, _ = order_sheets(sol.targets, normals)
-            labels = label_points(pn, refs, normals, targets, **label_opts)
+            normals, targets, labels = fixed_sheets(sol)
         else:
             from mmcsa_sym.selection import label_by_level, order_by_level
 
+            normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn)
             targets = order_by_level(sol.targets, normals, n_sheets)
             labels = label_by_level(pn, refs, normals, targets, n_sheets, **label_opts)
         timings["sheets"] = time.perf_counter() - t0
+
+        self.radius_choice_ = None
+        if self.radius == "adaptive":
+            from mmcsa_sym.radius import adaptive_radius
+            from mmcsa_sym.surfaces import family_degree
+
+            # More passes: the first one's normals and labels tell the sheets apart in every
+            # candidate ball, and each reference point keeps the solve of its chosen ball.
+            t0 = time.perf_counter()
+            choice, sol, nb = adaptive_radius(
+                pn, labels, refs, normals, nb, spec.s, solve_fixed, degree=family_degree(spec),
+                tree=tree, pilot=sol, weight=self.weight, max_k=self.max_neighbours,
+                min_k=max(3 * model_vars, 16))
+            timings["adaptive_radius"] = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            normals, targets, labels = fixed_sheets(sol)
+            timings["sheets"] += time.perf_counter() - t0
+            self.radius_choice_ = choice
 
         self.spec_ = spec
         self.selection_ = selection

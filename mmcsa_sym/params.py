@@ -172,6 +172,16 @@ PARAMETERS: tuple[Param, ...] = (
         _flag("radius_factor"),
     ),
     Param(
+        "radius",
+        None,
+        (_POSITIVE, StrOptions(("adaptive",)), None),
+        "neighbourhood radius in world units, or 'adaptive': chosen per reference point by "
+        "Lepski's intersection of confidence intervals over 0.25-4 times the radius_factor "
+        "radius (default: radius_factor times the thickness)",
+        _flag("radius"),
+        "R|adaptive",
+    ),
+    Param(
         "weight",
         "gauss",
         (StrOptions(("gauss", "inverse-square")),),

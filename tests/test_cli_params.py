@@ -55,7 +55,8 @@ def test_the_flags_reach_the_estimator():
     argv = [
         "x.xyz", "--model", "two-lines", "--radius-factor", "3.5", "--weight", "inverse-square",
         "--solver", "ipopt", "--init", "paper", "--refine", "0", "--max-neighbours", "none",
-        "--spacing", "0.1", "--thickness", "local", "--no-fallback", "--jobs", "2",
+        "--spacing", "0.1", "--thickness", "local", "--radius", "adaptive",
+        "--no-fallback", "--jobs", "2",
         "--executor", "processes", "--nlpsol-opts", '{"ipopt.max_iter": 7}', "--no-fit-sheets",
         "--progress", "--mesh-spacing", "0.01", "--min-thickness", "0.002", "--no-mesh",
     ]  # fmt: skip
@@ -71,6 +72,7 @@ def test_the_flags_reach_the_estimator():
         "max_neighbours": None,
         "spacing": 0.1,
         "thickness": "local",
+        "radius": "adaptive",
         "fallback": False,
         "n_jobs": 2,
         "executor": "processes",

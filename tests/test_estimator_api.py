@@ -44,8 +44,8 @@ def test_set_params_returns_self_and_rejects_unknown_names():
     est = MMCSA()
     assert est.set_params(radius_factor=3.0, solver="ipopt") is est
     assert est.radius_factor == 3.0 and est.solver == "ipopt"
-    with pytest.raises(InputError, match="Invalid parameter 'radius'"):
-        est.set_params(radius=1.0)
+    with pytest.raises(InputError, match="Invalid parameter 'radii'"):
+        est.set_params(radii=1.0)
     # Values are checked by fit, as in scikit-learn: set_params stores whatever it is given.
     est.set_params(radius_factor=-1.0)
     with pytest.raises(InputError, match="'radius_factor' parameter of MMCSA must be a number > 0"):

@@ -46,6 +46,7 @@ GOOD = {
     "refine": [0, 5, np.int64(2)],
     "max_neighbours": [16, 4096, None],
     "thickness": [0.1, "global", "local", None],
+    "radius": [0.05, "adaptive", None],
     "fallback": [False, np.bool_(True)],
     "n_jobs": [1, 8],
     "executor": [None, "dask", "processes", map],
@@ -65,6 +66,7 @@ BAD = {
     "max_neighbours": [15, 100.0],
     "spacing": [0.0, -0.1, "auto"],
     "thickness": [0, -1.0, "mean"],
+    "radius": [0, -0.1, "lepski"],
     "fallback": [1, "yes", None],
     "n_jobs": [0, 2.0, None],
     "executor": ["threads", 3],
@@ -102,5 +104,5 @@ def test_fit_validates_with_the_table(rng):
 
 
 def test_unknown_names_are_named():
-    with pytest.raises(InputError, match="Invalid parameter 'radius' for estimator MMCSA"):
-        validate_params({"radius": 1.0})
+    with pytest.raises(InputError, match="Invalid parameter 'radii' for estimator MMCSA"):
+        validate_params({"radii": 1.0})

@@ -1,0 +1,316 @@
+"""A neighbourhood radius per reference point, chosen from the data (``radius="adaptive"``).
+
+The paper's ball has one radius, 2.5 × the thickness, everywhere. That is a bias–variance
+choice made once: on a flat wall a larger ball costs no model error and averages more noise
+away, on a curved one it costs model error (a plane's offset grows as r²/R), and on a clean wall
+the variance is nil and the smallest ball that determines the model is best. This module makes
+the choice per reference point by Lepski's method in its intersection-of-confidence-intervals
+form (ICI; Goldenshluger & Nemirovski 1997, Katkovnik 1999):
+
+1. after a first pass at the base radius r₀ (its normals and point labels), the local model is
+   solved again in balls of a geometric sequence of radii r_k = r₀ · RADIUS_STEPS[k]; the
+   height a_kj of its target j on the normal line of X_i is the estimate, and its standard
+   error s_kj is that of the weighted least-squares jet of the model's polynomial degree fitted
+   to the points labelled j in the same ball with the same weights (the sandwich covariance of
+   :func:`mmcsa_sym.jets.fit_jets`);
+2. the intervals [a_kj − Γ s_kj, a_kj + Γ s_kj] are intersected from the smallest radius up,
+   and the radius chosen is the largest one whose interval still meets all the smaller ones,
+   for every sheet at once.
+
+While the bias is below the noise, the estimates of growing balls agree within their errors
+and the ball grows; once the model error of a ball exceeds about Γ of its standard errors, its
+interval leaves the intersection and the growth stops. No curvature or noise level has to be
+estimated, and the rule is the same for every family, since each radius is judged by the
+model's own fit. (A jet's intercept is not a substitute for it: on a clean paraboloid pair the
+jets of every radius agree, while the model, whose second sheet is a paraboloid and the true
+one its offset surface, is off by 20 times more at 4 r₀ than at r₀.) The cost is one local
+stage per candidate radius, K − 1 = 8 more than the fixed radius.
+
+Γ is calibrated, not chosen (Spokoiny's "propagation condition"): it is the smallest value for
+which pure noise stops the growth before the largest radius at no more than
+:data:`ICI_ALPHA` = 5 % of the reference points, computed by :func:`ici_gamma` from a seeded
+simulation of bias-free nested estimates (a ball holds all the points of the smaller ones, so
+estimate k is estimate k + 1 plus independent noise of variance s_k² − s_{k+1}², with
+s_k ∝ 1/r_k as for points spread over a surface). It grows with the number of radii and sheets
+compared: Γ ≈ 2.45 for 9 radii and 2 sheets, where Γ = 2 would stop 17 % of noise-only
+references early. The largest radius
+(4 × r₀) bounds the cost; the smallest candidate radius where a sheet has fewer than
+3 points per coefficient of its jet does not constrain the choice, and the chosen radius is
+never below the smallest one at which every sheet is determined.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from mmcsa_sym.jets import _POINTS_PER_COEFFICIENT, _n_features, fit_jets
+from mmcsa_sym.local.stage import LocalSolutions
+from mmcsa_sym.neighbourhoods import Neighbourhoods, find_neighbourhoods, neighbourhood_weights
+
+__all__ = [
+    "ICI_ALPHA",
+    "RADIUS_STEPS",
+    "AdaptiveRadius",
+    "adapted_neighbourhoods",
+    "adaptive_radius",
+    "ici_choice",
+    "ici_gamma",
+    "take_rows",
+]
+
+#: Candidate radii relative to the base radius: 0.25 … 4, in steps of √2.
+RADIUS_STEPS = 2.0 ** (np.arange(-4, 5) / 2)
+#: Largest share of bias-free reference points whose radius noise may stop below the largest.
+ICI_ALPHA = 0.05
+_CALIBRATION_DRAWS = 4000
+
+
+@functools.lru_cache(maxsize=64)
+def ici_gamma(steps: tuple[float, ...], s: int, alpha: float = ICI_ALPHA) -> float:
+    """Half width Γ of the ICI intervals, in standard errors, calibrated by simulation.
+
+    Parameters
+    ----------
+    steps : tuple of K float
+        Candidate radii (relative), increasing.
+    s : int
+        Sheets compared at every radius.
+    alpha : float
+        Share of bias-free estimates allowed to stop before the largest radius.
+
+    Returns
+    -------
+    float
+        The smallest Γ on a grid of step 0.05 that meets ``alpha`` (seeded, so deterministic).
+    """
+    r = np.asarray(steps, dtype=float)
+    se = r[0] / r
+    inc = np.sqrt(np.maximum(se**2 - np.r_[se[1:], 0.0] ** 2, 0.0))
+    z = np.random.default_rng(0).normal(size=(_CALIBRATION_DRAWS, len(r), s))
+    h = np.cumsum((inc[None, :, None] * z)[:, ::-1], axis=1)[:, ::-1]
+    e = np.broadcast_to(se[None, :, None], h.shape)
+    for gamma in np.arange(1.0, 6.0, 0.05):
+        if np.mean(ici_choice(h, e, float(gamma)) < len(r) - 1) <= alpha:
+            return round(float(gamma), 2)
+    return 6.0
+
+
+@dataclass(frozen=True)
+class AdaptiveRadius:
+    """The ICI choice at every reference point.
+
+    Attributes
+    ----------
+    radius : (m,) float
+        The chosen radius.
+    candidates : (m, K) float
+        The radii tried, smallest first.
+    heights : (m, K, s) float
+        Height of every sheet on the normal line of X_i in each candidate ball (NaN where the
+        sheet is not determined there).
+    std : (m, K, s) float
+        Their standard errors.
+    choice : (m,) int
+        Index of the chosen candidate.
+    """
+
+    radius: np.ndarray
+    candidates: np.ndarray
+    heights: np.ndarray
+    std: np.ndarray
+    choice: np.ndarray
+
+
+def ici_choice(heights: np.ndarray, std: np.ndarray, gamma: float) -> np.ndarray:
+    """Index of the largest radius whose intervals meet those of every smaller radius.
+
+    Parameters
+    ----------
+    heights : (m, K, s) float
+        Estimates at K radii, smallest first; NaN where undetermined (no constraint).
+    std : (m, K, s) float
+        Their standard errors.
+    gamma : float
+        Half width of the intervals in standard errors.
+
+    Returns
+    -------
+    (m,) int
+        At least the first index at which every sheet is determined (0 if there is none).
+    """
+    h = np.asarray(heights, dtype=float)
+    e = np.asarray(std, dtype=float)
+    known = np.isfinite(h) & np.isfinite(e)
+    lo = np.where(known, h - gamma * e, -np.inf)
+    hi = np.where(known, h + gamma * e, np.inf)
+    low = np.maximum.accumulate(lo, axis=1)
+    high = np.minimum.accumulate(hi, axis=1)
+    meets = np.all(low <= high, axis=2)  # (m, K)
+    K = h.shape[1]
+    first_fail = np.where(meets.all(axis=1), K, np.argmin(meets, axis=1))
+    determined = known.all(axis=2)
+    first_known = np.where(determined.any(axis=1), np.argmax(determined, axis=1), 0)
+    return np.maximum(first_fail - 1, first_known).clip(0, K - 1)
+
+
+def adaptive_radius(
+    points: np.ndarray,
+    labels: np.ndarray,
+    references: np.ndarray,
+    normals: np.ndarray,
+    base: Neighbourhoods,
+    s: int,
+    solve: Callable[[Neighbourhoods], LocalSolutions],
+    *,
+    degree: int,
+    tree: cKDTree,
+    pilot: LocalSolutions | None = None,
+    weight: str = "gauss",
+    max_k: int | None = None,
+    min_k: int | None = None,
+    steps: np.ndarray = RADIUS_STEPS,
+    gamma: float | None = None,
+) -> tuple[AdaptiveRadius, LocalSolutions, Neighbourhoods]:
+    """Choose the radius of every reference point's ball by ICI over ``base.radius × steps``.
+
+    Each candidate ball is solved with the model itself (``solve``): its target heights on the
+    normal line are the estimates compared. Their standard errors are those of the jet of the
+    model's degree fitted to the same ball and weights (:func:`mmcsa_sym.jets.fit_jets`), which
+    has the model's number of coefficients per sheet on the same points.
+
+    Parameters
+    ----------
+    points : (n, d) float
+    labels : (n,) int
+        Sheet of every point from the first pass, −1 where undecided.
+    references : (m, d) float
+    normals : (m, d) float
+        Oriented unit normals of the first pass (a NaN row keeps the first pass's result).
+    base : Neighbourhoods
+        The first pass's balls.
+    s : int
+        Number of sheets.
+    solve : callable
+        ``solve(neighbourhoods) -> LocalSolutions``, the local stage of the model.
+    degree : {0, 1, 2}
+        Polynomial degree of the model's families (:func:`mmcsa_sym.surfaces.family_degree`).
+    tree : cKDTree
+        Tree of ``points``.
+    pilot : LocalSolutions, optional
+        The first pass's solutions, reused for the candidate ``step == 1``.
+    weight : str
+        Weights of the balls, as in the local solves.
+    max_k, min_k : int, optional
+        As :func:`~mmcsa_sym.neighbourhoods.find_neighbourhoods`.
+    steps : (K,) float
+        Candidate radii relative to the base radius, increasing.
+    gamma : float, optional
+        Half width of the intervals in standard errors; default :func:`ici_gamma`.
+
+    Returns
+    -------
+    choice : AdaptiveRadius
+    solutions : LocalSolutions
+        Row i from the candidate ball chosen at reference point i.
+    neighbourhoods : Neighbourhoods
+        The chosen balls (``thickness`` is the base pass's slab estimate).
+    """
+    refs = np.asarray(references, dtype=float)
+    nrm = np.asarray(normals, dtype=float)
+    steps = np.asarray(steps, dtype=float)
+    m, d = refs.shape
+    K = len(steps)
+    if gamma is None:
+        gamma = ici_gamma(tuple(steps.tolist()), s)
+    need = _POINTS_PER_COEFFICIENT * _n_features(d - 1, degree)
+    heights = np.full((m, K, s), np.nan)
+    std = np.full((m, K, s), np.nan)
+    cand = np.empty((m, K))
+    trusted = np.zeros((m, K), dtype=bool)
+    sols = []
+    for k, f in enumerate(steps):
+        nb = adapted_neighbourhoods(points, refs, f * base.radius, base, tree=tree, max_k=max_k,
+                                    min_k=min_k)
+        cand[:, k] = nb.radius
+        sol = pilot if (pilot is not None and f == 1.0) else solve(nb)
+        sols.append(sol)
+        with np.errstate(invalid="ignore"):
+            h = np.sort(np.einsum("msd,md->ms", sol.targets - refs[:, None, :], nrm), axis=1)
+        w = neighbourhood_weights(points, refs, nb, weight)
+        jets = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=degree)
+        full = jets.count >= need  # a jet of lower degree has another variance: no interval
+        se = np.where(full, np.sqrt(np.maximum(jets.cov[:, :, 0, 0], 0.0)), np.nan)
+        # The model's solve must agree with the linear fit of the same ball and labels: in a
+        # small noisy ball the product objective can land on another split of the points, an
+        # outlier that would stop the intersection at once; with the model error of a large
+        # ball it leaves the jet too. Either way the candidate neither constrains nor is chosen.
+        with np.errstate(invalid="ignore"):
+            agree = np.all(np.abs(h - jets.coef[:, :, 0]) <= gamma * se, axis=1)
+        trusted[:, k] = sol.success & agree
+        heights[:, k] = np.where(trusted[:, k, None], h, np.nan)
+        std[:, k] = se
+    choice = ici_choice(heights, std, gamma)
+    # An untrusted candidate is never the answer: the nearest smaller radius that is, else the
+    # first pass.
+    solved = trusted
+    one = int(np.argmin(np.abs(np.log(steps))))
+    for i in np.flatnonzero(~solved[np.arange(m), choice]):
+        ok = np.flatnonzero(solved[i, : choice[i] + 1])
+        choice[i] = ok[-1] if len(ok) else one
+    keep = ~np.isfinite(nrm).all(axis=1)
+    choice[keep] = one
+    nb = adapted_neighbourhoods(points, refs, cand[np.arange(m), choice], base, tree=tree,
+                                max_k=max_k, min_k=min_k)
+    result = AdaptiveRadius(radius=nb.radius, candidates=cand, heights=heights, std=std,
+                            choice=choice)
+    return result, take_rows(sols, choice), nb
+
+
+def take_rows(solutions: list[LocalSolutions], choice: np.ndarray) -> LocalSolutions:
+    """Row i of ``solutions[choice[i]]`` for every reference point i.
+
+    Parameters
+    ----------
+    solutions : list of K LocalSolutions of the same m reference points and model
+    choice : (m,) int
+
+    Returns
+    -------
+    LocalSolutions
+    """
+    rows = np.arange(len(choice))
+    out = {}
+    for f in fields(LocalSolutions):
+        vals = [getattr(sol, f.name) for sol in solutions]
+        if f.name == "steps":
+            out[f.name] = vals[0]
+        elif f.name == "timings":
+            out[f.name] = {k: sum(v.get(k, 0.0) for v in vals) for k in vals[0]}
+        elif any(v is None for v in vals):
+            out[f.name] = None
+        elif isinstance(vals[0], np.ndarray):
+            out[f.name] = np.stack(vals, axis=0)[choice, rows]
+        else:
+            out[f.name] = [vals[c][i] for i, c in enumerate(choice)]
+    return LocalSolutions(**out)
+
+
+def adapted_neighbourhoods(
+    points: np.ndarray,
+    references: np.ndarray,
+    radius: np.ndarray,
+    base: Neighbourhoods,
+    *,
+    tree: cKDTree,
+    max_k: int | None = None,
+    min_k: int | None = None,
+) -> Neighbourhoods:
+    """The balls of the given radii (m,); ``thickness`` stays the base pass's slab estimate."""
+    nb = find_neighbourhoods(points, references, radius_factor=1.0, thickness=radius, tree=tree,
+                             max_k=max_k, min_k=min_k)
+    return replace(nb, thickness=base.thickness)

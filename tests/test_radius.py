@@ -1,0 +1,107 @@
+"""The adaptive neighbourhood radius (issue 14): Lepski's ICI rule, and radius= in the fit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench.datasets import plane_pair
+from mmcsa_sym.bench.reproduce.experiments import score
+from mmcsa_sym.errors import InputError
+from mmcsa_sym.radius import ICI_ALPHA, RADIUS_STEPS, ici_choice, ici_gamma
+
+GAMMA = ici_gamma(tuple(RADIUS_STEPS), 2)
+
+
+def _estimates(bias_from: int | None, seed: int = 0, m: int = 400, K: int = 9):
+    """Heights at K radii: noise σ_k halving every two steps, plus a bias that starts at
+    ``bias_from`` and grows as r² (4 σ_k one step after it starts)."""
+    rng = np.random.default_rng(seed)
+    r = RADIUS_STEPS[:K]
+    se = 0.01 / r  # se ∝ 1/r (points ∝ r²)
+    bias = np.zeros(K)
+    if bias_from is not None:
+        grow = np.maximum(r**2 - r[bias_from] ** 2, 0.0)
+        bias = 4 * se[bias_from + 1] * grow / grow[bias_from + 1]
+    # Nested balls: the noise of a larger ball is mostly that of the smaller one's points.
+    z = rng.normal(size=(m, 1, 2)) * se[None, -1:, None]
+    h = bias[None, :, None] + z + rng.normal(size=(m, K, 2)) * np.sqrt(
+        np.maximum(se**2 - se[-1] ** 2, 0.0))[None, :, None]
+    return h, np.broadcast_to(se[None, :, None], h.shape).copy()
+
+
+def test_ici_grows_to_the_largest_radius_without_bias():
+    h, se = _estimates(None)
+    choice = ici_choice(h, se, GAMMA)
+    # Γ is calibrated so that noise alone stops at most ICI_ALPHA early (here on other draws).
+    assert np.mean(choice < 8) < 2 * ICI_ALPHA
+    assert 2.2 < GAMMA < 2.8
+
+
+@pytest.mark.parametrize("start", [2, 4, 6])
+def test_ici_stops_where_the_bias_exceeds_the_noise(start):
+    h, se = _estimates(start)
+    choice = ici_choice(h, se, GAMMA)
+    # The bias is 4 σ one step after it starts: the choice is at most that step ...
+    assert np.mean(choice <= start + 1) > 0.97
+    # ... and noise alone stops few before the bias starts.
+    assert np.mean(choice >= start - 1) > 0.9
+
+
+def test_ici_ignores_undetermined_radii_and_never_chooses_below_the_first_determined():
+    h, se = _estimates(None, m=50)
+    h[:, :3, 0] = np.nan  # sheet 0 undetermined at the three smallest radii
+    h[:, 0, 1] = np.nan  # and sheet 1 at the smallest
+    choice = ici_choice(h, se, GAMMA)
+    assert np.all(choice >= 3)
+    none = ici_choice(np.full((3, 4, 2), np.nan), np.full((3, 4, 2), np.nan), GAMMA)
+    assert np.all(none == 3)  # nothing constrains: the largest radius
+
+
+def test_ici_is_invariant_to_the_units():
+    h, se = _estimates(4, seed=3)
+    np.testing.assert_array_equal(ici_choice(h, se, GAMMA),
+                                  ici_choice(1e3 * h - 7, 1e3 * se, GAMMA))
+
+
+def test_the_calibrated_gamma_grows_with_what_is_compared():
+    g = [ici_gamma(tuple(RADIUS_STEPS[:k]), s) for k, s in ((5, 1), (9, 1), (9, 2), (9, 4))]
+    assert g == sorted(g) and g[0] < g[-1]
+    assert ici_gamma(tuple(RADIUS_STEPS), 2) == GAMMA  # deterministic
+
+
+def test_adaptive_radius_grows_on_a_noisy_plane_pair_and_recovers_a_clean_one():
+    noisy = plane_pair(n=6000, noise_fraction=0.225, grid=4, seed=2)
+    fixed = MMCSA("two-planes", mesh=False, fit_sheets=False).fit(noisy.points,
+                                                                  noisy.references)
+    est = MMCSA("two-planes", mesh=False, fit_sheets=False, radius="adaptive").fit(
+        noisy.points, noisy.references)
+    assert est.success_.all()
+    assert np.median(est.radius_) > 1.9 * np.median(fixed.radius_)
+    err = lambda e: score(e.targets_, e.success_, [], noisy)["err"]  # noqa: E731
+    assert err(est) < 0.8 * err(fixed)
+    c = est.radius_choice_
+    assert c.candidates.shape == (len(noisy.references), len(RADIUS_STEPS))
+    np.testing.assert_allclose(est.radius_ / est.radius_choice_.candidates[
+        np.arange(len(c.choice)), c.choice], est.radius_[0] / c.candidates[0, c.choice[0]])
+
+    clean = plane_pair(n=3000, grid=3, seed=1)
+    est = MMCSA("two-planes", mesh=False, fit_sheets=False, radius="adaptive").fit(
+        clean.points, clean.references)
+    assert est.success_.all()
+    assert score(est.targets_, est.success_, [], clean)["err"] < 1e-9
+
+
+def test_a_given_radius_is_used_where_the_ball_holds_enough_points():
+    ds = plane_pair(n=4000, noise_fraction=0.1, grid=3, seed=4)
+    est = MMCSA("two-planes", mesh=False, fit_sheets=False, radius=0.12).fit(ds.points,
+                                                                            ds.references)
+    np.testing.assert_allclose(est.radius_, 0.12)
+    assert est.radius_choice_ is None
+
+
+def test_an_adaptive_radius_needs_a_fixed_model():
+    ds = plane_pair(n=500, seed=1)
+    with pytest.raises(InputError, match=r"'radius' parameter.*model='auto'"):
+        MMCSA("auto", radius="adaptive").fit(ds.points)
