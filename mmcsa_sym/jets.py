@@ -167,7 +167,8 @@ class SheetJets:
     @property
     def height_std(self) -> np.ndarray:
         """(m, s) standard error of :attr:`heights`."""
-        return np.sqrt(self.cov[:, :, 0, 0])
+        # A variance a rounding below 0 is 0; NaN (no jet) stays NaN.
+        return np.sqrt(np.clip(self.cov[:, :, 0, 0], 0.0, None))
 
     def _tree(self) -> tuple[cKDTree, np.ndarray]:
         return self._prepared[:2]

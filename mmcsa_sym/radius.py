@@ -233,32 +233,48 @@ def adaptive_radius(
     cand = np.empty((m, K))
     trusted = np.zeros((m, K), dtype=bool)
     sols = []
+    one = int(np.argmin(np.abs(np.log(steps))))
+    estimate = np.full((m, K, s), np.nan)
+    intercept = np.full((m, K, s), np.nan)
+    design = np.full((m, K, s), np.nan)
+    sigma = np.full((m, K, s), np.nan)
     for k, f in enumerate(steps):
         nb = adapted_neighbourhoods(points, refs, f * base.radius, base, tree=tree, max_k=max_k,
                                     min_k=min_k)
         cand[:, k] = nb.radius
-        sol = pilot if (pilot is not None and f == 1.0) else solve(nb)
+        sol = pilot if (pilot is not None and k == one and f == 1.0) else solve(nb)
         sols.append(sol)
         with np.errstate(invalid="ignore"):
             h = np.sort(np.einsum("msd,md->ms", sol.targets - refs[:, None, :], nrm), axis=1)
+        estimate[:, k] = np.where(sol.success[:, None], h, np.nan)
         w = neighbourhood_weights(points, refs, nb, weight)
         jets = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=degree)
         full = jets.count >= need  # a jet of lower degree has another variance: no interval
-        se = np.where(full, np.sqrt(np.maximum(jets.cov[:, :, 0, 0], 0.0)), np.nan)
-        # The model's solve must agree with the linear fit of the same ball and labels: in a
-        # small noisy ball the product objective can land on another split of the points, an
-        # outlier that would stop the intersection at once; with the model error of a large
-        # ball it leaves the jet too. Either way the candidate neither constrains nor is chosen.
-        with np.errstate(invalid="ignore"):
-            agree = np.all(np.abs(h - jets.coef[:, :, 0]) <= gamma * se, axis=1)
-        trusted[:, k] = sol.success & agree
-        heights[:, k] = np.where(trusted[:, k, None], h, np.nan)
-        std[:, k] = se
+        intercept[:, k] = np.where(full, jets.coef[:, :, 0], np.nan)
+        sigma[:, k] = np.where(full, jets.sigma, np.nan)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            design[:, k] = np.where(full, jets.cov[:, :, 0, 0] / jets.sigma**2, np.nan)
+    # Lepski's rule takes the noise level as known: it is the residual level of the base ball,
+    # where the model holds. Each ball's own residuals would count its model error as noise
+    # and widen its interval just where the bias grows (seen: balls 17 d wide across a bend
+    # of radius 3 d).
+    noise = sigma[:, one]
+    fill = np.nanmedian(np.where(np.isfinite(noise), noise, np.nan), axis=0) \
+        if np.isfinite(noise).any() else np.zeros(s)
+    noise = np.where(np.isfinite(noise), noise, np.nan_to_num(fill)[None, :])
+    std[:] = noise[:, None, :] * np.sqrt(np.maximum(design, 0.0))
+    # The model's solve must agree with the linear fit of the same ball and labels: in a small
+    # noisy ball the product objective can land on another split of the points, an outlier that
+    # would stop the intersection at once; with the model error of a large ball it leaves the
+    # jet too. Either way the candidate neither constrains nor is chosen.
+    with np.errstate(invalid="ignore"):
+        agree = np.all(np.abs(estimate - intercept) <= gamma * std, axis=2)
+    trusted[:] = agree & np.isfinite(estimate).all(axis=2)
+    heights[:] = np.where(trusted[..., None], estimate, np.nan)
     choice = ici_choice(heights, std, gamma)
     # An untrusted candidate is never the answer: the nearest smaller radius that is, else the
     # first pass.
     solved = trusted
-    one = int(np.argmin(np.abs(np.log(steps))))
     for i in np.flatnonzero(~solved[np.arange(m), choice]):
         ok = np.flatnonzero(solved[i, : choice[i] + 1])
         choice[i] = ok[-1] if len(ok) else one

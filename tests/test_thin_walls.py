@@ -1,0 +1,50 @@
+"""Labels on sparse, strongly curved and unevenly noisy walls (issue 14)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench import walls
+
+D = 0.02
+SPACING = D / 1.2  # the wall is 1.2 point spacings thick
+
+
+def _right(labels, side):
+    return max(np.mean(labels == side), np.mean(labels == 1 - side))  # -1 counts as wrong
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("bend", [3, 5])
+def test_a_sparse_wall_bent_at_a_few_wall_thicknesses_is_labelled_right(bend, seed):
+    # Flanges joined by a 90° bend of radius 3 d or 5 d (to the middle), noise 0.2 d, each side
+    # sampled at the point spacing: about 1000 points. Bayes' rate for the flat parts is 99.4 %.
+    rb = bend * D
+    length = 2 * 0.15 + np.pi / 2 * rb
+    n = int(2 * length * 0.3 / SPACING**2)
+    w = walls.bent_sheet(n=n, bend_radius=rb, flange=0.15, width=0.3, d=D, noise=0.2,
+                         density=1.0, seed=seed)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False).fit(w.points)
+    assert _right(est.labels_, w.side) >= 0.97
+
+
+def test_each_side_keeps_its_own_noise_in_the_labels():
+    # One side scanned 3.5 times noisier than the other: the likelihood with each sheet's own σ
+    # puts the boundary nearer the quiet side, where the midway rule loses 3 % of the points.
+    rng = np.random.default_rng(5)
+    n = 6000
+    s0, s1 = 0.1 * D, 0.35 * D
+    side = np.r_[np.zeros(n, int), np.ones(n, int)]
+    z = np.where(side == 0, rng.normal(0, s0, 2 * n), D + rng.normal(0, s1, 2 * n))
+    pts = np.c_[rng.uniform(0, 1, (2 * n, 2)), z]
+    est = MMCSA("two-planes", mesh=False, fit_sheets=False).fit(pts)
+    right = _right(est.labels_, side)
+    ll0 = -0.5 * (z / s0) ** 2 - np.log(s0)
+    ll1 = -0.5 * ((z - D) / s1) ** 2 - np.log(s1)
+    bayes = np.mean((ll1 > ll0) == side)  # knows the true sheets and noise levels
+    midway = np.mean((z > D / 2) == side)
+    assert right >= bayes - 0.005
+    assert right > midway + 0.02
+    assert np.mean(est.labels_ < 0) < 0.002
