@@ -34,6 +34,7 @@ def _auto(points, **kwargs):
     return est
 
 
+@pytest.mark.slow
 def test_a_single_noisy_plane_is_one_sheet():
     rng = np.random.default_rng(SEED)
     xy = rng.uniform(-0.5, 0.5, (1500, 2))
@@ -43,6 +44,7 @@ def test_a_single_noisy_plane_is_one_sheet():
     assert set(est.n_sheets_[est.success_].tolist()) == {1}
 
 
+@pytest.mark.slow
 def test_a_clean_plane_pair_is_two_sheets_everywhere():
     ds = datasets.plane_pair(n=3000, noise_fraction=0.0, seed=SEED)
     est = _auto(ds.points)
@@ -52,6 +54,7 @@ def test_a_clean_plane_pair_is_two_sheets_everywhere():
     assert est.targets_.shape[1] == 2
 
 
+@pytest.mark.slow
 def test_three_layers_are_three_sheets():
     ds = datasets.three_layers(n=3000, seed=SEED)
     est = _auto(ds.points)
@@ -60,6 +63,7 @@ def test_three_layers_are_three_sheets():
     assert np.mean(est.n_sheets_[ok] == 3) > 0.9 and est.n_sheets_.max() == 3
 
 
+@pytest.mark.slow
 def test_four_parabolas_are_four_curves():
     ds = datasets.four_curves(n=400, seed=SEED)
     est = _auto(ds.points)
