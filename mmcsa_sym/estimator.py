@@ -48,10 +48,12 @@ _FITTED = (
     "labels_",
     "thickness_",
     "thickness_std_",
+    "crossed_",
     "target_std_",
     "slab_width_",
     "mesh_spacing_",
     "radius_",
+    "radius_choice_",
     "n_neighbours_",
     "sheets_",
     "timings_",
@@ -281,6 +283,10 @@ default "batch"
         along the normal line, |T_{j+1} − T_j|.
     thickness_std_ : (m, s - 1) float
         Standard error of ``thickness_``.
+    crossed_ : (m, s - 1) bool
+        Where adjacent sheets cross on the normal line of a reference point: a thickness below
+        zero by more than twice its standard error is a failed local model, and ``thickness_``
+        is NaN there (counted as ``thickness.crossed`` in the summary).
     slab_width_ : (m,) float
         Width of the noisy slab of points (wall + about 3.3 noise σ) that set the radius.
     mesh_spacing_ : float
@@ -710,6 +716,7 @@ default "batch"
         self.target_std_ = stage.target_std * rms_radius
         self.thickness_ = stage.thickness * rms_radius
         self.thickness_std_ = stage.thickness_std * rms_radius
+        self.crossed_ = stage.crossed
         self.mesh_spacing_ = stage.spacing * rms_radius
         self.sheets_ = stage.sheets
         timings["meshes"] = time.perf_counter() - t0
@@ -794,7 +801,8 @@ default "batch"
 
     def _thickness_summary(self) -> dict[str, Any]:
         t = self.thickness_[np.isfinite(self.thickness_)]
-        out: dict[str, Any] = {"count": int(t.size)}
+        out: dict[str, Any] = {"count": int(t.size),
+                               "crossed": int(np.count_nonzero(self.crossed_))}
         if t.size:
             out.update(_stats(t))
             out["std_median"] = float(np.nanmedian(self.thickness_std_))

@@ -76,6 +76,8 @@ class SurfaceStage:
         Vertex spacing of the meshes.
     sheets : list of Sheet
         In world units.
+    crossed : (m, s - 1) bool
+        Where adjacent sheets cross on the normal line (their thickness is NaN).
     """
 
     jets: SheetJets
@@ -85,6 +87,7 @@ class SurfaceStage:
     thickness_std: np.ndarray
     spacing: float
     sheets: list[Sheet]
+    crossed: np.ndarray
 
 
 def default_spacing(thickness: np.ndarray, slab: np.ndarray,
@@ -285,6 +288,14 @@ def sheet_surfaces(
         thickness_std = np.where(use, joint_std, np.hypot(target_std[:, 1:], target_std[:, :-1]))
     else:
         thickness_std = np.full_like(thickness, np.nan)
+    # Sheets that cross on the normal line (a thickness below zero by more than twice its
+    # standard error, or below zero without one) are a failed local model, not a wall: no
+    # value. A thickness just below zero, within its error, is an honest estimate of a wall
+    # thinner than the noise and is kept, since truncating it would bias thin walls upwards.
+    with np.errstate(invalid="ignore"):
+        crossed = (thickness < -2.0 * np.where(np.isfinite(thickness_std), thickness_std, 0.0))
+    thickness = np.where(crossed, np.nan, thickness)
+    thickness_std = np.where(crossed, np.nan, thickness_std)
     h = default_spacing(thickness, slab, references) if spacing is None else float(spacing)
     h = grid_spacing(points, h)
     sheets: list[Sheet]
@@ -309,4 +320,4 @@ def sheet_surfaces(
         for sh in sheets:
             sh._jets = None
     return SurfaceStage(jets=jets, labels=labels, target_std=target_std, thickness=thickness,
-                        thickness_std=thickness_std, spacing=h, sheets=sheets)
+                        thickness_std=thickness_std, spacing=h, sheets=sheets, crossed=crossed)

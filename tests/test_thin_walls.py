@@ -48,3 +48,25 @@ def test_each_side_keeps_its_own_noise_in_the_labels():
     assert right >= bayes - 0.005
     assert right > midway + 0.02
     assert np.mean(est.labels_ < 0) < 0.002
+
+
+def test_sheets_that_cross_are_a_failure_not_a_negative_thickness(monkeypatch):
+    import mmcsa_sym.surfaces as surfaces
+    from mmcsa_sym.bench.datasets import plane_pair
+
+    real = surfaces.fit_wall_thickness
+
+    def crossing(*args, **kwargs):
+        t, sd = real(*args, **kwargs)
+        t, sd = t.copy(), sd.copy()
+        t[0], sd[0] = -10 * sd[0], sd[0]  # sheets crossed: 10 standard errors below zero
+        t[1], sd[1] = -0.5 * sd[1], sd[1]  # a wall thinner than its error: kept
+        return t, sd
+
+    monkeypatch.setattr(surfaces, "fit_wall_thickness", crossing)
+    ds = plane_pair(n=3000, noise_fraction=0.1, grid=3, seed=2)
+    est = MMCSA("two-planes", mesh=False, fit_sheets=False).fit(ds.points, ds.references)
+    assert est.crossed_[0, 0] and not est.crossed_[1:].any()
+    assert np.isnan(est.thickness_[0, 0]) and np.isnan(est.thickness_std_[0, 0])
+    assert est.thickness_[1, 0] < 0 and np.isfinite(est.thickness_std_[1, 0])
+    assert est.summary()["thickness"]["crossed"] == 1

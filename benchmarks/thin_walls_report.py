@@ -1,0 +1,219 @@
+"""Sparse and thin walls (issue 14): Tables 1-2 against point density, and strongly curved walls.
+
+Three variants of the local stage on the paper's protocol (``reports/paper``: d = 0.02, noise
+std 0.225 d, the 64 grid references on the true middle surface) at 1,000 to 20,000 points per
+sheet:
+
+* ``paper objective``: the product objective (3) alone (``refine=0``), fixed radius;
+* ``fixed radius``: the default (``refine=3``), radius 2.5 × the slab width;
+* ``adaptive radius``: ``radius="adaptive"`` (Lepski's ICI, :mod:`mmcsa_sym.radius`).
+
+Then sparse walls bent by 90° at a radius of 3 d and 5 d, 1.2 point spacings thick, noise
+0.2 d: the share of points on the right side with the default model, and a tube of the same
+curvature, which fails (see the README this writes).
+
+Run:  python benchmarks/thin_walls_report.py [--out reports/thin-walls] [--seeds 5]
+Writes results.json, README.md and density.png into --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench import walls
+from mmcsa_sym.bench.datasets import DATASETS
+from mmcsa_sym.bench.reproduce.experiments import FULL, TABLE_EXPERIMENTS, score
+
+VARIANTS = {
+    "paper objective": {"refine": 0},
+    "fixed radius": {},
+    "adaptive radius": {"radius": "adaptive"},
+}
+DENSITIES = (1000, 2000, 5000, 10000, 20000)
+D = 0.02
+
+
+def table_err(exp, n: int, seed: int, opts: dict) -> tuple[float, float]:
+    prot = dataclasses.replace(FULL, n_per_sheet=n)
+    ds = DATASETS[exp.dataset](**exp.dataset_kwargs(prot, seed))
+    est = MMCSA(exp.model, mesh=False, fit_sheets=False, **opts).fit(ds.points, ds.references)
+    return score(est.targets_, est.success_, [], ds)["err"], float(np.median(est.radius_))
+
+
+def curved(kind: str, bend: float, seed: int) -> dict:
+    h = D / 1.2
+    if kind == "bent sheet":
+        rb = bend * D
+        n = int(2 * (2 * 0.15 + np.pi / 2 * rb) * 0.3 / h**2)
+        w = walls.bent_sheet(n=n, bend_radius=rb, flange=0.15, width=0.3, d=D, noise=0.2,
+                             density=1.0, seed=seed)
+    else:
+        n = int(2 * 2 * np.pi * bend * D * 0.6 / h**2)
+        w = walls.tube(n=n, radius=bend * D, length=0.6, d=D, noise=0.2, density=1.0, seed=seed)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False).fit(w.points)
+    lab = est.labels_
+    right = max(np.mean(lab == w.side), np.mean(lab == 1 - w.side))
+    return {"points": len(w.points), "right": float(right), "undecided": float(np.mean(lab < 0)),
+            "solved": float(est.success_.mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="reports/thin-walls")
+    ap.add_argument("--seeds", type=int, default=5, help="seeds of the 5,000-point tables")
+    ap.add_argument("--sweep-seeds", type=int, default=2)
+    ap.add_argument("--from-json", action="store_true",
+                    help="only redraw the figure and README from --out/results.json")
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.from_json:
+        res = json.loads((out / "results.json").read_text())
+        figure(res, out / "density.png")
+        write_readme(res, out / "README.md")
+        return
+    t0 = time.perf_counter()
+    res: dict = {"tables_5000": {}, "density": {}, "curved": {}}
+    for exp in TABLE_EXPERIMENTS:
+        row = {"paper": exp.paper, "table": exp.table, "row": exp.row}
+        for name, opts in VARIANTS.items():
+            errs = [table_err(exp, 5000, s, opts)[0] for s in range(args.seeds)]
+            row[name] = {"mean": float(np.mean(errs)), "std": float(np.std(errs))}
+        res["tables_5000"][exp.key] = row
+        print(f"[{time.perf_counter() - t0:6.0f} s] 5000 {exp.key}", flush=True)
+        sweep = {}
+        for name, opts in VARIANTS.items():
+            sweep[name] = [float(np.mean([table_err(exp, n, s, opts)[0]
+                                          for s in range(args.sweep_seeds)]))
+                           for n in DENSITIES]
+        res["density"][exp.key] = {"paper": exp.paper, **sweep}
+        print(f"[{time.perf_counter() - t0:6.0f} s] sweep {exp.key}", flush=True)
+    for kind in ("bent sheet", "tube"):
+        for bend in (3, 5):
+            res["curved"][f"{kind}, R = {bend} d"] = [curved(kind, bend, s) for s in range(3)]
+    res["seconds"] = time.perf_counter() - t0
+    res["command"] = (f"python benchmarks/thin_walls_report.py --out {args.out} --seeds "
+                      f"{args.seeds} --sweep-seeds {args.sweep_seeds}")
+    (out / "results.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
+    figure(res, out / "density.png")
+    write_readme(res, out / "README.md")
+    print(f"done in {res['seconds']:.0f} s")
+
+
+def _e(v: float) -> str:
+    return f"{v:.3g}"
+
+
+def write_readme(res: dict, path: Path) -> None:
+    lines = [
+        "# Sparse and thin walls",
+        "",
+        "Generated by `" + res["command"] + f"` in {res['seconds'] / 60:.0f} min (one core).",
+        "The protocol is the paper reproduction's ([../paper](../paper/README.md)): d = 0.02, "
+        "noise std 0.225 d on the noisy rows, the 64 grid references on the true middle surface, "
+        "Gauss weights; only the number of points per sheet changes. err (14) is the RMS "
+        "distance of the target points to the true sheets.",
+        "",
+        "Variants: **paper objective** = the product objective (3) alone, `refine=0`; **fixed "
+        "radius** = the default (`refine=3`, radius 2.5 × the slab width); **adaptive radius** = "
+        "`radius=\"adaptive\"`, Lepski's intersection of confidence intervals over 0.25–4 × "
+        "that radius (`mmcsa_sym/radius.py`).",
+        "",
+        "## Tables 1–2 at 5,000 points per sheet",
+        "",
+        f"Mean ± std over {len(next(iter(res['tables_5000'].values())))} seeds "
+        "(ratio to the paper in brackets).",
+        "",
+        "| row | paper | " + " | ".join(VARIANTS) + " |",
+        "|---|---|" + "---|" * len(VARIANTS),
+    ]
+    for key, row in res["tables_5000"].items():
+        cells = [f"{_e(row[v]['mean'])} ± {row[v]['std']:.1g} ({row[v]['mean'] / row['paper']:.2f})"
+                 for v in VARIANTS]
+        lines.append(f"| {key} | {_e(row['paper'])} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "## err (14) against density",
+        "",
+        "![err against density](density.png)",
+        "",
+        "| row | variant | " + " | ".join(f"{n:,}" for n in DENSITIES) + " |",
+        "|---|---|" + "---|" * len(DENSITIES),
+    ]
+    for key, row in res["density"].items():
+        for v in VARIANTS:
+            lines.append(f"| {key} | {v} | " + " | ".join(_e(x) for x in row[v]) + " |")
+    lines += [
+        "",
+        "## Strongly curved walls, 1.2 point spacings thick",
+        "",
+        "Noise 0.2 d, both sides sampled alike, the default `two-paraboloids` model and options; "
+        "share of the points on the right side (−1 counts as wrong), per seed 0, 1, 2.",
+        "",
+        "| wall | points | right side | undecided | local models solved |",
+        "|---|---|---|---|---|",
+    ]
+    for key, runs in res["curved"].items():
+        lines.append(
+            f"| {key} | {runs[0]['points']} | "
+            + ", ".join(f"{r['right']:.2%}" for r in runs) + " | "
+            + ", ".join(f"{r['undecided']:.2%}" for r in runs) + " | "
+            + ", ".join(f"{r['solved']:.0%}" for r in runs) + " |"
+        )
+    path.write_text("\n".join(lines) + "\n" + NOTES)
+
+
+NOTES = """
+## Reading these numbers
+
+- **Where the adaptive radius helps.** On flat and gently curved noisy walls the error is
+  variance-bound, and the ball grows until its model error shows: the noisy plane pair at
+  5,000 points per sheet falls below the paper's value, and the noisy paraboloid pairs halve.
+- **Where it does not.** On the sphere with the two-planes model the error is the planes'
+  sagitta (∝ r²). ICI judges a ball by its own residual level, which on a clean or curved wall
+  is model error, not noise, so it tolerates a bias of about Γ standard errors: the noisy
+  sphere row is worse than with the fixed radius, and the clean sphere row does not shrink.
+  That is why the adaptive radius stays an option and the fixed radius the default.
+- **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
+  two-planes model: even the smallest ball that determines the model (the 16 nearest points)
+  leaves 1.85e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
+- **The tube fails.** A tube of radius 3–5 d is curved everywhere, with a curvature radius
+  below the ball (2.5 × the slab width ≈ 4 d): the thickness estimate sees the tube's diameter,
+  the reference points are pulled towards the axis, and the normals' orientation breaks, so
+  half of the reference points swap the sides. The bent walls, curved as strongly but only at
+  the bend, are labelled right.
+"""
+
+
+def figure(res: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = list(res["density"])
+    fig, axes = plt.subplots(2, 4, figsize=(15, 7), sharex=True)
+    for ax, key in zip(axes.ravel(), keys, strict=True):
+        row = res["density"][key]
+        for name, style in zip(VARIANTS, ("s:", "o--", "^-"), strict=True):
+            ax.loglog(DENSITIES, np.maximum(row[name], 1e-18), style, label=name)
+        ax.axhline(row["paper"], color="k", lw=0.8, label="paper")
+        ax.set_title(key, fontsize=9)
+        ax.set_xlabel("points per sheet")
+    axes[0, 0].set_ylabel("err (14)")
+    axes[1, 0].set_ylabel("err (14)")
+    axes[0, 0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()
