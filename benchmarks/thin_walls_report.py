@@ -80,7 +80,8 @@ def main() -> None:
         write_readme(res, out / "README.md")
         return
     t0 = time.perf_counter()
-    res: dict = {"tables_5000": {}, "density": {}, "curved": {}}
+    res: dict = {"tables_5000": {}, "density": {}, "curved": {}, "seeds": args.seeds,
+                 "sweep_seeds": args.sweep_seeds}
     for exp in TABLE_EXPERIMENTS:
         row = {"paper": exp.paper, "table": exp.table, "row": exp.row}
         for name, opts in VARIANTS.items():
@@ -128,7 +129,7 @@ def write_readme(res: dict, path: Path) -> None:
         "",
         "## Tables 1–2 at 5,000 points per sheet",
         "",
-        f"Mean ± std over {len(next(iter(res['tables_5000'].values())))} seeds "
+        f"Mean ± std over {res['seeds']} seeds (0 to {res['seeds'] - 1}), "
         "(ratio to the paper in brackets).",
         "",
         "| row | paper | " + " | ".join(VARIANTS) + " |",
@@ -143,6 +144,8 @@ def write_readme(res: dict, path: Path) -> None:
         "## err (14) against density",
         "",
         "![err against density](density.png)",
+        "",
+        f"Points per sheet; mean over {res['sweep_seeds']} seeds.",
         "",
         "| row | variant | " + " | ".join(f"{n:,}" for n in DENSITIES) + " |",
         "|---|---|" + "---|" * len(DENSITIES),
@@ -176,6 +179,12 @@ NOTES = """
 - **Where the adaptive radius helps.** On flat and gently curved noisy walls the error is
   variance-bound, and the ball grows until its model error shows: the noisy plane pair at
   5,000 points per sheet falls below the paper's value, and the noisy paraboloid pairs halve.
+  Its gain is largest where the cloud is sparsest (1,000–5,000 points per sheet).
+- **Where it stops helping.** From 10,000 points per sheet on, the noisy plane pair is better
+  with the fixed radius (5.9e-4 against 7.9e-4 at 20,000). The adaptive balls there reach
+  4 × the base radius, where a ball holds more than `max_neighbours` = 1,024 points and is
+  thinned to them, so it gains no points, and the grid references 0.06 from the cloud's edge
+  get mostly half balls. Which of the two costs more was not measured.
 - **Where it does not.** On the sphere with the two-planes model the error is the planes'
   sagitta (∝ r²). ICI judges a ball by its own residual level, which on a clean or curved wall
   is model error, not noise, so it tolerates a bias of about Γ standard errors: the noisy
