@@ -661,6 +661,8 @@ class _Builder:
         """Apply a SymPy constructor to checked arguments and check the result."""
         try:
             result = op(*args)
+            if result.is_number and not all(a.is_Number for a in args):
+                result = _checked_folding(op, args, result)
             _check_value(result, lambda what: self.error(what, node), deep=False)
         except SpecError:
             raise
@@ -670,6 +672,24 @@ class _Builder:
             # inside its cache); user input must still give a SpecError.
             raise self.error(f"cannot evaluate (SymPy raised {type(exc).__name__})", node) from None
         return result
+
+
+def _checked_folding(op: Callable[..., sympy.Expr], args, result: sympy.Expr) -> sympy.Expr:
+    """``result`` where SymPy's automatic evaluation of a constant kept its value, else the call
+    left unevaluated.
+
+    SymPy's rewrites of constants are not always exact: it evaluates sin(acos(tanh(10))) to 0,
+    where the value is 9.08e-5 (1 − tanh(10)² is lost in its simplification). A constant costs
+    two evaluations at 30 digits to check.
+    """
+    exact = op(*args, evaluate=False)
+    a, b = exact.evalf(30), result.evalf(30)
+    # Only a finite real value that moved is a lost value; a singular point (zoo, a complex
+    # value) is SymPy's exact answer, which the checks after this reject.
+    if not (a.is_real and b.is_real and a.is_finite and b.is_finite):
+        return result
+    scale = max(abs(float(a)), abs(float(b)), 1e-300)
+    return result if abs(float(a - b)) <= 1e-20 * scale else exact
 
 
 def _check_value(expr: sympy.Basic, fail: Callable[[str], SpecError], *, deep: bool) -> None:

@@ -8,7 +8,10 @@ ever run. Random ``expr`` strings, embedded verbatim in a generated TOML file, m
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import json
+import pkgutil
 import re
 import signal
 import time
@@ -23,10 +26,19 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_expr import install_execution_guards
 
-from mmcsa_sym.cli import main
+import mmcsa_sym
+from mmcsa_sym.cli import build_parser, main
 from mmcsa_sym.errors import SpecError
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import build_model
+
+# The package's modules are imported lazily, and their dataclasses compile __init__ from text
+# when they are: all of them here, before a test installs the guards that refuse any text
+# being run (the guards are for what a spec makes the package run, not for its imports).
+for _mod in pkgutil.walk_packages(mmcsa_sym.__path__, "mmcsa_sym."):
+    with contextlib.suppress(ImportError):  # an optional extra that is not installed
+        importlib.import_module(_mod.name)
+build_parser()
 
 PREFIX = "mmcsa-sym: error: "
 PLANE = 'kind = "surface"\n[[component]]\nfamily = "plane"\n[[component]]\n'
