@@ -192,7 +192,7 @@ NOTES = """
   That is why the adaptive radius stays an option and the fixed radius the default.
 - **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
   two-planes model: even the smallest ball that determines the model (the 16 nearest points)
-  leaves 1.85e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
+  leaves 1.84e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
 - **The tube fails.** A tube of radius 3–5 d is curved everywhere, with a curvature radius
   below the ball (2.5 × the slab width ≈ 4 d): the thickness estimate sees the tube's diameter,
   the reference points are pulled towards the axis, and the normals' orientation breaks, so

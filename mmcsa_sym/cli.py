@@ -409,8 +409,15 @@ class Interrupted(KeyboardInterrupt):
     """
 
 
+# Whether a signal reached this run. An Interrupted raised inside the initialisation of a C
+# extension module comes out as "ImportError: initialization failed", its cause lost; seen
+# once in 20 SIGINTs under load, where the documented outcome is exit 130.
+_signalled = {"hit": False}
+
+
 def _terminate(signum: int, frame: object) -> None:
     # Unwind like Ctrl-C so that staged outputs are removed, not left half-written.
+    _signalled["hit"] = True
     raise Interrupted
 
 
@@ -436,6 +443,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
     previous = None
     previous_int = None
+    _signalled["hit"] = False
     try:
         previous = signal.signal(signal.SIGTERM, _terminate)
         # Ctrl-C the same way, unless SIGINT is ignored (a job in the background of a shell).
@@ -461,6 +469,11 @@ def _main(argv: Sequence[str] | None) -> int:
         print(_INTERRUPTED, file=sys.stderr)
         return 130
     except Exception as exc:
+        if _signalled["hit"]:
+            # The signal's Interrupted was turned into another error on its way up (a C
+            # extension's init, a library's broad except): the run was interrupted all the same.
+            print(_INTERRUPTED, file=sys.stderr)
+            return 130
         if os.environ.get("MMCSA_SYM_DEBUG"):
             raise
         print(

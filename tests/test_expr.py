@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import builtins
+import math
 import os
 import sys
 import time
@@ -579,3 +580,11 @@ def test_payload_names_are_reported():
         "forbidden name '__class__' (names starting with '__' are never allowed) at column 4"
         in (rejected("().__class__.__bases__[0].__subclasses__()"))
     )
+
+
+def test_a_constant_sympy_would_fold_wrongly_keeps_its_value():
+    # SymPy evaluates sin(acos(tanh(10))) to 0; the value is sqrt(1 - tanh(10)^2) = 9.08e-5.
+    expr = parse_expression("sin(acos(tanh(10)))*t + t", CURVE, ("a",))
+    t = sympy.Symbol("t", real=True)
+    slope = float(sympy.diff(expr, t).evalf(30))
+    assert abs(slope - (1 + 1 / math.cosh(10.0))) < 1e-15

@@ -290,3 +290,53 @@ def test_a_signal_inside_a_string_exec_exits_130(tmp_path, setup, sig):
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
     assert not out.exists()
+
+
+# A signal inside the initialisation of a C extension module: the module's init fails and
+# Python reports "ImportError: initialization failed", the Interrupted lost (seen once in 20
+# SIGINTs under load, as exit 1). The run was interrupted all the same.
+SIGNAL_IN_EXTENSION_INIT = r"""
+import os, signal, sys, time
+import mmcsa_sym.estimator as estimator
+def fit(self, *args, **kwargs):
+    try:
+        os.kill(os.getpid(), int(os.environ["SIG"]))
+        time.sleep(30)
+    except BaseException:
+        raise ImportError("initialization failed") from None
+estimator.MMCSA.fit = fit
+from mmcsa_sym.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_turned_into_another_error_exits_130(tmp_path, setup, sig):
+    root, _ = setup
+    (tmp_path / "signal_in_init.py").write_text(SIGNAL_IN_EXTENSION_INIT)
+    out = tmp_path / "out"
+    argv = ["fit", str(root / "cloud.npy"), "--model", "two-planes", "--out", str(out),
+            "--quiet", "--no-preview"]  # fmt: skip
+    env = _env()
+    env["SIG"] = str(int(sig))
+    proc = subprocess.run(
+        [sys.executable, "-m", "signal_in_init", *argv],
+        capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
+    assert not out.exists()
+
+
+def test_an_internal_error_without_a_signal_is_still_exit_1(tmp_path, setup):
+    root, _ = setup
+    (tmp_path / "no_signal.py").write_text(SIGNAL_IN_EXTENSION_INIT.replace(
+        'os.kill(os.getpid(), int(os.environ["SIG"]))', 'raise RuntimeError'))
+    proc = subprocess.run(
+        [sys.executable, "-m", "no_signal", "fit", str(root / "cloud.npy"), "--model",
+         "two-planes", "--out", str(tmp_path / "out"), "--quiet"],
+        capture_output=True, text=True, cwd=tmp_path, env={**_env(), "SIG": "15"}, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 1, proc.stderr
+    assert "internal error: ImportError: initialization failed" in proc.stderr
