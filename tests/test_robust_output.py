@@ -273,20 +273,25 @@ sys.exit(main(sys.argv[1:]))
 """
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_inside_a_string_exec_exits_130(tmp_path, setup, sig):
-    root, _ = setup
-    (tmp_path / "signal_in_exec.py").write_text(SIGNAL_IN_EXEC)
+def _signalled_fit(tmp_path, root, name: str, script: str, sig: int):
+    """Run ``script`` (a fit with a patched step that signals itself) as module ``name``."""
+    (tmp_path / f"{name}.py").write_text(script)
     out = tmp_path / "out"
     argv = ["fit", str(root / "cloud.npy"), "--model", "two-planes", "--out", str(out),
             "--quiet", "--no-preview"]  # fmt: skip
     env = _env()
     env["SIG"] = str(int(sig))
     proc = subprocess.run(
-        [sys.executable, "-m", "signal_in_exec", *argv],
+        [sys.executable, "-m", name, *argv],
         capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120,
         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
+    return proc, out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_inside_a_string_exec_exits_130(tmp_path, setup, sig):
+    proc, out = _signalled_fit(tmp_path, setup[0], "signal_in_exec", SIGNAL_IN_EXEC, sig)
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
     assert not out.exists()
@@ -312,31 +317,16 @@ sys.exit(main(sys.argv[1:]))
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_turned_into_another_error_exits_130(tmp_path, setup, sig):
-    root, _ = setup
-    (tmp_path / "signal_in_init.py").write_text(SIGNAL_IN_EXTENSION_INIT)
-    out = tmp_path / "out"
-    argv = ["fit", str(root / "cloud.npy"), "--model", "two-planes", "--out", str(out),
-            "--quiet", "--no-preview"]  # fmt: skip
-    env = _env()
-    env["SIG"] = str(int(sig))
-    proc = subprocess.run(
-        [sys.executable, "-m", "signal_in_init", *argv],
-        capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120,
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-    )  # fmt: skip
+    proc, out = _signalled_fit(tmp_path, setup[0], "signal_in_init", SIGNAL_IN_EXTENSION_INIT,
+                               sig)
     assert proc.returncode == 130, proc.stderr
     assert proc.stderr.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
     assert not out.exists()
 
 
 def test_an_internal_error_without_a_signal_is_still_exit_1(tmp_path, setup):
-    root, _ = setup
-    (tmp_path / "no_signal.py").write_text(SIGNAL_IN_EXTENSION_INIT.replace(
-        'os.kill(os.getpid(), int(os.environ["SIG"]))', 'raise RuntimeError'))
-    proc = subprocess.run(
-        [sys.executable, "-m", "no_signal", "fit", str(root / "cloud.npy"), "--model",
-         "two-planes", "--out", str(tmp_path / "out"), "--quiet"],
-        capture_output=True, text=True, cwd=tmp_path, env={**_env(), "SIG": "15"}, timeout=120,
-    )  # fmt: skip
+    script = SIGNAL_IN_EXTENSION_INIT.replace('os.kill(os.getpid(), int(os.environ["SIG"]))',
+                                              "raise RuntimeError")
+    proc, _ = _signalled_fit(tmp_path, setup[0], "no_signal", script, signal.SIGTERM)
     assert proc.returncode == 1, proc.stderr
     assert "internal error: ImportError: initialization failed" in proc.stderr
