@@ -22,9 +22,9 @@ and the ball grows; once the model error of a ball exceeds about Γ of its stand
 interval leaves the intersection and the growth stops. No curvature or noise level has to be
 estimated, and the rule is the same for every family, since each radius is judged by the
 model's own fit. (A jet's intercept is not a substitute for it: on a clean paraboloid pair the
-jets of every radius agree, while the model, whose second sheet is a paraboloid and the true
-one its offset surface, is off by 20 times more at 4 r₀ than at r₀.) The cost is one local
-stage per candidate radius, K − 1 = 8 more than the fixed radius.
+jets of growing balls keep agreeing, while the model, whose second sheet is a paraboloid and
+the true one its offset surface, moves away from the truth as its ball grows.) The cost is one
+local stage per candidate radius, K − 1 = 8 more than the fixed radius.
 
 Γ is calibrated, not chosen (Spokoiny's "propagation condition"): it is the smallest value for
 which pure noise stops the growth before the largest radius at no more than
@@ -33,7 +33,7 @@ simulation of bias-free nested estimates (a ball holds all the points of the sma
 estimate k is estimate k + 1 plus independent noise of variance s_k² − s_{k+1}², with
 s_k ∝ 1/r_k as for points spread over a surface). It grows with the number of radii and sheets
 compared: Γ ≈ 2.45 for 9 radii and 2 sheets, where Γ = 2 would stop 17 % of noise-only
-references early. The largest radius
+references early (:func:`false_stop_rate`). The largest radius
 (4 × r₀) bounds the cost; the smallest candidate radius where a sheet has fewer than
 3 points per coefficient of its jet does not constrain the choice, and the chosen radius is
 never below the smallest one at which every sheet is determined.
@@ -58,6 +58,7 @@ __all__ = [
     "AdaptiveRadius",
     "adapted_neighbourhoods",
     "adaptive_radius",
+    "false_stop_rate",
     "ici_choice",
     "ici_gamma",
     "take_rows",
@@ -88,16 +89,33 @@ def ici_gamma(steps: tuple[float, ...], s: int, alpha: float = ICI_ALPHA) -> flo
     float
         The smallest Γ on a grid of step 0.05 that meets ``alpha`` (seeded, so deterministic).
     """
+    for gamma in np.arange(1.0, 6.0, 0.05):
+        if false_stop_rate(steps, s, float(gamma)) <= alpha:
+            return round(float(gamma), 2)
+    return 6.0
+
+
+def false_stop_rate(steps: tuple[float, ...], s: int, gamma: float) -> float:
+    """Share of bias-free nested estimates that ICI with ``gamma`` stops before the largest
+    radius (the seeded simulation :func:`ici_gamma` calibrates on).
+
+    Parameters
+    ----------
+    steps : tuple of K float
+    s : int
+    gamma : float
+
+    Returns
+    -------
+    float
+    """
     r = np.asarray(steps, dtype=float)
     se = r[0] / r
     inc = np.sqrt(np.maximum(se**2 - np.r_[se[1:], 0.0] ** 2, 0.0))
     z = np.random.default_rng(0).normal(size=(_CALIBRATION_DRAWS, len(r), s))
     h = np.cumsum((inc[None, :, None] * z)[:, ::-1], axis=1)[:, ::-1]
     e = np.broadcast_to(se[None, :, None], h.shape)
-    for gamma in np.arange(1.0, 6.0, 0.05):
-        if np.mean(ici_choice(h, e, float(gamma)) < len(r) - 1) <= alpha:
-            return round(float(gamma), 2)
-    return 6.0
+    return float(np.mean(ici_choice(h, e, gamma) < len(r) - 1))
 
 
 @dataclass(frozen=True)
@@ -228,16 +246,13 @@ def adaptive_radius(
     if gamma is None:
         gamma = ici_gamma(tuple(steps.tolist()), s)
     need = _POINTS_PER_COEFFICIENT * _n_features(d - 1, degree)
-    heights = np.full((m, K, s), np.nan)
-    std = np.full((m, K, s), np.nan)
-    cand = np.empty((m, K))
-    trusted = np.zeros((m, K), dtype=bool)
-    sols = []
     one = int(np.argmin(np.abs(np.log(steps))))
+    cand = np.empty((m, K))
     estimate = np.full((m, K, s), np.nan)
     intercept = np.full((m, K, s), np.nan)
     design = np.full((m, K, s), np.nan)
     sigma = np.full((m, K, s), np.nan)
+    sols = []
     for k, f in enumerate(steps):
         nb = adapted_neighbourhoods(points, refs, f * base.radius, base, tree=tree, max_k=max_k,
                                     min_k=min_k)
@@ -255,28 +270,28 @@ def adaptive_radius(
         with np.errstate(invalid="ignore", divide="ignore"):
             design[:, k] = np.where(full, jets.cov[:, :, 0, 0] / jets.sigma**2, np.nan)
     # Lepski's rule takes the noise level as known: it is the residual level of the base ball,
-    # where the model holds. Each ball's own residuals would count its model error as noise
-    # and widen its interval just where the bias grows (seen: balls 17 d wide across a bend
-    # of radius 3 d).
+    # where the model holds (the median over the references where a sheet has none there).
+    # Each ball's own residuals would count its model error as noise and widen its interval
+    # just where the bias grows.
     noise = sigma[:, one]
-    fill = np.nanmedian(np.where(np.isfinite(noise), noise, np.nan), axis=0) \
-        if np.isfinite(noise).any() else np.zeros(s)
-    noise = np.where(np.isfinite(noise), noise, np.nan_to_num(fill)[None, :])
-    std[:] = noise[:, None, :] * np.sqrt(np.maximum(design, 0.0))
+    with np.errstate(all="ignore"):
+        fill = np.nan_to_num(np.nanmedian(noise, axis=0)) if np.isfinite(noise).any() \
+            else np.zeros(s)
+    noise = np.where(np.isfinite(noise), noise, fill[None, :])
+    std = noise[:, None, :] * np.sqrt(np.maximum(design, 0.0))
     # The model's solve must agree with the linear fit of the same ball and labels: in a small
     # noisy ball the product objective can land on another split of the points, an outlier that
     # would stop the intersection at once; with the model error of a large ball it leaves the
     # jet too. Either way the candidate neither constrains nor is chosen.
     with np.errstate(invalid="ignore"):
         agree = np.all(np.abs(estimate - intercept) <= gamma * std, axis=2)
-    trusted[:] = agree & np.isfinite(estimate).all(axis=2)
-    heights[:] = np.where(trusted[..., None], estimate, np.nan)
+    trusted = agree & np.isfinite(estimate).all(axis=2)
+    heights = np.where(trusted[..., None], estimate, np.nan)
     choice = ici_choice(heights, std, gamma)
     # An untrusted candidate is never the answer: the nearest smaller radius that is, else the
     # first pass.
-    solved = trusted
-    for i in np.flatnonzero(~solved[np.arange(m), choice]):
-        ok = np.flatnonzero(solved[i, : choice[i] + 1])
+    for i in np.flatnonzero(~trusted[np.arange(m), choice]):
+        ok = np.flatnonzero(trusted[i, : choice[i] + 1])
         choice[i] = ok[-1] if len(ok) else one
     keep = ~np.isfinite(nrm).all(axis=1)
     choice[keep] = one

@@ -124,10 +124,9 @@ def sheet_noise(jets: SheetJets) -> np.ndarray:
     Scans rarely see both sides of a wall alike (range, incidence, reflectance), so each side
     keeps its own σ. Returns (s,) float; NaN where a sheet has no jet.
     """
-    sig = np.where(np.isfinite(jets.sigma), jets.sigma, np.nan)
-    out = np.full(sig.shape[1], np.nan)
-    have = np.isfinite(sig).any(axis=0)
-    out[have] = np.nanmedian(sig[:, have], axis=0)
+    out = np.full(jets.sigma.shape[1], np.nan)
+    have = np.isfinite(jets.sigma).any(axis=0)
+    out[have] = np.nanmedian(jets.sigma[:, have], axis=0)
     return out
 
 

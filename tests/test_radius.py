@@ -9,7 +9,7 @@ from mmcsa_sym import MMCSA
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.bench.reproduce.experiments import score
 from mmcsa_sym.errors import InputError
-from mmcsa_sym.radius import ICI_ALPHA, RADIUS_STEPS, ici_choice, ici_gamma
+from mmcsa_sym.radius import ICI_ALPHA, RADIUS_STEPS, false_stop_rate, ici_choice, ici_gamma
 
 GAMMA = ici_gamma(tuple(RADIUS_STEPS), 2)
 
@@ -69,6 +69,9 @@ def test_the_calibrated_gamma_grows_with_what_is_compared():
     g = [ici_gamma(tuple(RADIUS_STEPS[:k]), s) for k, s in ((5, 1), (9, 1), (9, 2), (9, 4))]
     assert g == sorted(g) and g[0] < g[-1]
     assert ici_gamma(tuple(RADIUS_STEPS), 2) == GAMMA  # deterministic
+    # Γ is the smallest grid value meeting the 5 % share; a value 0.05 below does not.
+    assert false_stop_rate(tuple(RADIUS_STEPS), 2, GAMMA) <= ICI_ALPHA
+    assert false_stop_rate(tuple(RADIUS_STEPS), 2, GAMMA - 0.05) > ICI_ALPHA
 
 
 def test_adaptive_radius_grows_on_a_noisy_plane_pair_and_recovers_a_clean_one():
