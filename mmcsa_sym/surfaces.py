@@ -267,8 +267,8 @@ def sheet_surfaces(
         # The jets follow each sheet's curvature between the reference points, which the
         # targets alone do not: labels from them, then jets from those labels. Farther than
         # half a wall plus 4 σ from every sheet is an outlier. The alternation is run to its
-        # fixed point: on a sparse wall (1.2 point spacings thick) two rounds left 2.6 % of
-        # the points on the wrong side where the fixed point, reached in 3-5 rounds, leaves 2 %.
+        # fixed point: on a sparse wall (1.2 point spacings thick, tests/test_thin_walls.py) a
+        # fixed number of two rounds stopped short of it, with points still changing sides.
         sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
         new = jet_labels(jets, points, labels, radius, max_offset=0.5 * wall + 4.0 * sigma)
         if np.array_equal(new, labels):
