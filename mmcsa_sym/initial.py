@@ -54,66 +54,6 @@ class InitialGuess:
     x0: np.ndarray
 
 
-def _weighted_kmeans_1d(values: np.ndarray, w: np.ndarray, s: int, n_iter: int = 50) -> np.ndarray:
-    """Sorted centres of s weighted clusters of scalars (Lloyd, quantile start)."""
-    if s == 1:
-        return np.array([np.average(values, weights=w)]) if w.sum() > 0 else np.zeros(1)
-    order = np.argsort(values, kind="stable")
-    cw = np.cumsum(w[order])
-    cw = cw / cw[-1] if cw[-1] > 0 else np.linspace(0, 1, len(values))
-    centres = np.interp((np.arange(s) + 0.5) / s, cw, values[order])
-    for _ in range(n_iter):
-        assign = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
-        new = centres.copy()
-        for j in range(s):
-            m = assign == j
-            if w[m].sum() > 0:
-                new[j] = np.average(values[m], weights=w[m])
-        if np.allclose(new, centres, rtol=0, atol=1e-14):
-            break
-        centres = new
-    return np.sort(centres)
-
-
-def _cluster_sheets(
-    design: np.ndarray, heights: np.ndarray, w: np.ndarray, init: np.ndarray, n_iter: int = 20
-) -> np.ndarray:
-    """Refine a 1-D clustering into one of s tilted lines/planes (k-planes).
-
-    Sheets tilted against each other overlap when projected on one normal,
-    so points are reassigned to the nearest of s weighted plane fits until the
-    assignment is stable.
-
-    Parameters
-    ----------
-    design : (k, 1 + nc) float   [1, tangent coordinates]
-    heights : (k,) float
-    w : (k,) float
-    init : (k,) int              initial cluster of each point (0..s-1)
-
-    Returns
-    -------
-    (k,) int   final cluster of each point; clusters ordered by height at the origin
-    """
-    assign = init.copy()
-    s = int(init.max()) + 1
-    sw = np.sqrt(w)
-    coef = np.zeros((s, design.shape[1]))
-    for _ in range(n_iter):
-        for c in range(s):
-            m = assign == c
-            if np.count_nonzero(w[m] > 0) < design.shape[1]:
-                return init  # a cluster too small to fit: keep the 1-D split
-            coef[c], *_ = np.linalg.lstsq(design[m] * sw[m, None], heights[m] * sw[m], rcond=None)
-        new = np.argmin(np.abs(heights[:, None] - design @ coef.T), axis=1)
-        if np.array_equal(new, assign):
-            break
-        assign = new
-    rank = np.empty(s, dtype=int)
-    rank[np.argsort(coef[:, 0], kind="stable")] = np.arange(s)
-    return rank[assign]
-
-
 def _graph_values(
     model: SymbolicModel, comp: int, coords: np.ndarray, theta: np.ndarray, length: float
 ) -> np.ndarray:
@@ -320,10 +260,11 @@ def initial_guess(
             target = offset + coords @ slopes
             x0[slices[j]] = _fit_component(model, j, coords, target, w, length)
     else:
-        centres = _weighted_kmeans_1d(resid, w, s)
+        # The batched k-means and k-planes on one row, so that the two paths agree.
+        centres = _kmeans_1d_batch(resid[None], w[None], s)[0]
         assign = np.argmin(np.abs(resid[:, None] - centres[None, :]), axis=1)
         if s > 1:
-            assign = _cluster_sheets(design, heights, w, assign)
+            assign = _cluster_sheets_batch(design[None], heights[None], w[None], assign[None], s)[0]
         if side < 0:
             # The anchored component (first in declaration order) starts on the
             # other end of the stack.
@@ -346,6 +287,13 @@ def initial_guess(
 # same steps as :func:`initial_guess`, each vectorised over the neighbourhoods (points of
 # zero weight, the padding among them, change nothing). Batched small solves replace
 # lstsq, so a guess agrees with :func:`initial_guess` to rounding, not bit for bit.
+#
+# A row's guess must not depend on its padding or on the other rows of its batch (results
+# are identical for any number of workers). The sums over the points are matrix products
+# (BLAS): each entry is one running sum over the points in order, which exact zeros at the
+# end do not change; ``tests/test_initial.py`` checks this on random paddings and groupings.
+# Products with a side of one column would go to BLAS's matrix-vector kernels, which split a
+# sum by its length, so those take the sequential :func:`_ksum` instead.
 
 
 def _ksum(a: np.ndarray) -> np.ndarray:
@@ -361,8 +309,24 @@ def _ksum(a: np.ndarray) -> np.ndarray:
     return np.cumsum(a, axis=1)[:, -1]
 
 
+def _gram(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Weighted sums of outer products over the points: a (m, K, p), b (m, K, q), w (m, K).
+
+    Returns
+    -------
+    (m, p, q) float
+        ``sum_k w[:, k] * a[:, k, :, None] * b[:, k, None, :]``.
+    """
+    if min(a.shape[2], b.shape[2]) < 2:
+        return _ksum((a * w[:, :, None])[:, :, :, None] * b[:, :, None, :])
+    return np.matmul((a * w[:, :, None]).transpose(0, 2, 1), b)
+
+
 def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a @ b[j].T`` for every row j: a (m, K, d), b (m, e, d) -> (m, K, e), terms in order."""
+    """``a @ b[j].T`` for every row j: a (m, K, d), b (m, e, d) -> (m, K, e), terms in order.
+
+    For the products with one column (see above); the others are :func:`numpy.matmul`.
+    """
     out = a[:, :, None, 0] * b[:, None, :, 0]
     for i in range(1, a.shape[2]):
         out = out + a[:, :, None, i] * b[:, None, :, i]
@@ -372,11 +336,11 @@ def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 0.0) -> np.ndarray:
     """Weighted least squares of m problems: design (m, K, p), y (m, K), w (m, K) -> (m, p)."""
     p = design.shape[-1]
-    wd = design * w[:, :, None]
-    a = _ksum(wd[:, :, :, None] * design[:, :, None, :])
+    # y as one more column of the right factor: one product gives the normal equations.
+    g = _gram(design, np.concatenate([design, y[:, :, None]], axis=2), w)
+    a, b = g[:, :, :p], g[:, :, p]
     if ridge:
         a = a + ridge * np.eye(p)
-    b = _ksum(wd * y[:, :, None])
     try:
         return np.linalg.solve(a, b[:, :, None])[:, :, 0]
     except np.linalg.LinAlgError:
@@ -386,17 +350,28 @@ def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 
 
 
 def _kmeans_1d_batch(values, w, s: int, n_iter: int = 50) -> np.ndarray:
-    """:func:`_weighted_kmeans_1d` of m rows: values, w (m, K) -> sorted centres (m, s)."""
+    """Weighted 1-D k-means (Lloyd, quantile start) of m rows: values, w (m, K) -> (m, s).
+
+    Returns sorted centres. On sorted values every cluster is an interval, so each Lloyd
+    step is a count per boundary (values at or below the midpoint of two centres go to the
+    lower one, as the nearest-centre rule with ties to the first) and differences of prefix
+    sums; a row stops when its intervals no longer change.
+    """
     m, size = values.shape
     wsum = _ksum(w)
     if s == 1:
         mean = _ksum(w * values) / np.where(wsum > 0, wsum, 1.0)
         return np.where(wsum > 0, mean, 0.0)[:, None]
     # Zero weights (the padding) sort last: they move no real point's cumulative weight.
-    order = np.argsort(np.where(w > 0, values, np.inf), axis=1, kind="stable")
+    key = np.where(w > 0, values, np.inf)
+    order = np.argsort(key, axis=1, kind="stable")
+    key = np.take_along_axis(key, order, axis=1)
     vs = np.take_along_axis(values, order, axis=1)
-    cw = np.cumsum(np.take_along_axis(w, order, axis=1), axis=1)
-    cw = cw / np.where(cw[:, -1:] > 0, cw[:, -1:], 1.0)
+    ws = np.take_along_axis(w, order, axis=1)
+    zero = np.zeros((m, 1))
+    cum_w = np.concatenate([zero, np.cumsum(ws, axis=1)], axis=1)  # (m, K + 1)
+    cum_wv = np.concatenate([zero, np.cumsum(ws * np.where(w > 0, vs, 0.0), axis=1)], axis=1)
+    cw = cum_w[:, 1:] / np.where(cum_w[:, -1:] > 0, cum_w[:, -1:], 1.0)
     # np.interp((j + 0.5) / s, cw, vs) of every row.
     t = (np.arange(s) + 0.5) / s
     hi = np.minimum(np.sum(cw[:, :, None] < t[None, None, :], axis=1), size - 1)  # (m, s)
@@ -406,26 +381,41 @@ def _kmeans_1d_batch(values, w, s: int, n_iter: int = 50) -> np.ndarray:
     gap = c_hi - c_lo
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(gap > 0, (t[None, :] - c_lo) / gap, 1.0)
-    centres = np.where(hi == 0, v_hi, v_lo + np.clip(frac, 0.0, 1.0) * (v_hi - v_lo))
-    active = np.ones(m, dtype=bool)
+    centres = np.sort(np.where(hi == 0, v_hi, v_lo + np.clip(frac, 0.0, 1.0) * (v_hi - v_lo)), 1)
+    n_real = np.count_nonzero(w > 0, axis=1)[:, None]
+    edges = np.full((m, s + 1), -1, dtype=np.int64)
+    rows = np.arange(m)
     for _ in range(n_iter):
-        rows = np.flatnonzero(active)
         if rows.size == 0:
             break
         c = centres[rows]
-        assign = np.argmin(np.abs(values[rows, :, None] - c[:, None, :]), axis=2)
-        onehot = (assign[:, :, None] == np.arange(s)) * w[rows, :, None]
-        tot = _ksum(onehot)
+        mids = 0.5 * (c[:, :-1] + c[:, 1:])
+        cut = np.sum(key[rows, :, None] <= mids[:, None, :], axis=1)  # (r, s - 1)
+        e = np.concatenate([np.zeros((len(rows), 1), dtype=np.int64), cut, n_real[rows]], 1)
+        moved = np.any(e != edges[rows], axis=1)
+        edges[rows] = e
+        rows, e, c = rows[moved], e[moved], c[moved]
+        tot = np.diff(np.take_along_axis(cum_w[rows], e, 1), axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
-            new = np.where(tot > 0, _ksum(onehot * values[rows, :, None]) / tot, c)
-        done = np.all(np.abs(new - c) <= 1e-14, axis=1)
-        centres[rows[~done]] = new[~done]
-        active[rows[done]] = False
-    return np.sort(centres, axis=1)
+            mean = np.diff(np.take_along_axis(cum_wv[rows], e, 1), axis=1) / tot
+        centres[rows] = np.sort(np.where(tot > 0, mean, c), axis=1)
+    return centres
 
 
 def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) -> np.ndarray:
-    """:func:`_cluster_sheets` of m rows (k-planes), (m, K) int assignments."""
+    """k-planes of m rows: (m, K) int assignments, clusters ordered by height at the origin.
+
+    Sheets tilted against each other overlap when projected on one normal, so points
+    are reassigned to the nearest of s weighted plane fits until the assignment is
+    stable. A row with a cluster too small to fit keeps ``init`` (the 1-D split).
+
+    Parameters
+    ----------
+    design : (m, K, 1 + nc) float   [1, tangent coordinates]
+    heights : (m, K) float
+    w : (m, K) float
+    init : (m, K) int              initial cluster of each point (0..s-1)
+    """
     m, _, p = design.shape
     assign = init.copy()
     coef = np.zeros((m, s, p))
@@ -446,7 +436,7 @@ def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) ->
             break
         for c in range(s):
             coef[rows, c] = _wls_batch(design[rows], heights[rows], w[rows] * member[:, :, c])
-        fit = _contract(design[rows], coef[rows])
+        fit = np.matmul(design[rows], coef[rows].transpose(0, 2, 1))  # (r, K, s)
         new = np.argmin(np.abs(heights[rows, :, None] - fit), axis=2)
         same = np.all((new == a) | (w[rows] == 0), axis=1)
         assign[rows[~same]] = new[~same]
@@ -455,7 +445,7 @@ def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) ->
     np.put_along_axis(rank, np.argsort(coef[:, :, 0], axis=1, kind="stable"),
                       np.broadcast_to(np.arange(s), (m, s)), axis=1)  # fmt: skip
     out = np.take_along_axis(rank, assign, axis=1)
-    out[small] = init[small]  # a cluster too small to fit: keep the 1-D split
+    out[small] = init[small]
     return out
 
 
@@ -520,7 +510,7 @@ def initial_guesses(
     wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
     centroid = _ksum(wn[:, :, None] * q)
     dq = q - centroid[:, None, :]
-    cov = _ksum((dq * wn[:, :, None])[:, :, :, None] * dq[:, :, None, :])
+    cov = _gram(dq, dq, wn)
     _, vecs = np.linalg.eigh(cov)
     axes = vecs[:, :, ::-1].transpose(0, 2, 1).copy()
     if normals is not None:
@@ -534,11 +524,11 @@ def initial_guesses(
     key[tie] = normal[tie, np.argmax(np.abs(normal[tie]), axis=1)] if np.any(tie) else key[tie]
     rot[key < 0, -1] *= -1.0
     rot[np.linalg.det(rot) < 0, 0] *= -1.0
-    qr = _contract(q, rot)
+    qr = np.matmul(q, rot.transpose(0, 2, 1))
     e_d = np.eye(d)[-1]
     frame_e = np.array(frame_vectors(e_d))  # (nc, d)
     heights = qr[:, :, -1]
-    coords = _contract(qr, np.broadcast_to(frame_e, (m, *frame_e.shape)))
+    coords = np.matmul(qr, frame_e.T)
     design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
     sol = _wls_batch(design, heights, w)
     resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
@@ -586,11 +576,10 @@ def initial_guesses(
             p = sl.stop - sl.start
             if p == 0:
                 continue
-            wj = w * members[:, :, order[j]]
-            wjac = jac[j] * wj[:, :, None]
-            a = _ksum(wjac[:, :, :, None] * jac[j][:, :, None, :]) + ridge * np.eye(p)
             # The fit of g(c; theta) to the heights h - xi0: J theta ~ r at theta = 0.
-            b = _ksum(wjac * r0[:, :, j, None])
+            g = _gram(jac[j], np.concatenate([jac[j], r0[:, :, j, None]], axis=2),
+                      w * members[:, :, order[j]])  # fmt: skip
+            a, b = g[:, :, :p] + ridge * np.eye(p), g[:, :, p]
             x0[:, sl] = _ridge_solve(a, b, ridge)
         lo = np.arange(m, dtype=np.int64) * size
         f = kernels.value(lo, lo + size, x0, qr.reshape(m * size, d), w.reshape(-1), length)

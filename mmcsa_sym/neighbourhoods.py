@@ -61,6 +61,7 @@ __all__ = [
     "local_frames",
     "neighbourhood_radius",
     "neighbourhood_weights",
+    "padded_weights",
 ]
 
 # 2.5 %–97.5 % quantile range: for a clean two-sheet wall every inner quantile pair falls on the
@@ -877,6 +878,63 @@ def _rho(p: np.ndarray) -> float:
     return 0.5 * float(pdist(p).mean())
 
 
+def _running_sum(a: np.ndarray) -> np.ndarray:
+    """Sums of the rows of a (m, K) in point order: zero padding changes no bit."""
+    return np.cumsum(a, axis=1)[:, -1] if a.shape[1] else np.zeros(len(a))
+
+
+def padded_weights(
+    name: str,
+    points: np.ndarray,
+    centers: np.ndarray,
+    count: np.ndarray,
+    *,
+    rho: np.ndarray | None = None,
+    eps: float = INVERSE_SQUARE_EPS,
+) -> np.ndarray:
+    """The weights ``name`` of m neighbourhoods at once, zero-padded.
+
+    Parameters
+    ----------
+    name : {"gauss", "inverse-square"}
+    points : (m, K, d) float
+        Row i holds the ``count[i]`` points of its neighbourhood first; the rest is padding.
+    centers : (m, d) float
+        The reference points.
+    count : (m,) int
+    rho : (m,) float, optional
+        Default: half the mean pairwise distance of each neighbourhood (the paper).
+    eps : float
+        Floor distance of the inverse-square weights, relative to rho.
+
+    Returns
+    -------
+    weights : (m, K) float
+        Each row as :func:`gauss_weights` or :func:`inverse_square_weights` of its points
+        (sums in point order, so a row does not depend on its padding), 0 on the padding.
+    """
+    if name not in WEIGHTS:
+        raise InputError(f"weight: expected one of {sorted(WEIGHTS)}, got {name!r}")
+    size = points.shape[1]
+    count = np.asarray(count, dtype=np.int64)
+    real = np.arange(size)[None, :] < count[:, None]
+    if rho is None:
+        rho = np.array([_rho(points[i, :k]) if k > 1 else 0.0 for i, k in enumerate(count)])
+    rho = np.asarray(rho, dtype=float)
+    d2 = np.sum((points - centers[:, None, :]) ** 2, axis=2)
+    uniform = real / np.maximum(count, 1)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        if name == "gauss":
+            # Shifting by the smallest d2 leaves the normalised weights unchanged and avoids
+            # underflow.
+            low = np.min(np.where(real, d2, np.inf), axis=1, initial=np.inf)
+            e = np.where(real, np.exp(-(d2 - low[:, None]) / rho[:, None] ** 2), 0.0)
+        else:
+            e = np.where(real, 1.0 / np.maximum(d2, (eps * rho[:, None]) ** 2), 0.0)
+        w = e / _running_sum(e)[:, None]
+    return np.where((rho > 0)[:, None], w, uniform)
+
+
 def gauss_weights(points_local: Any, center: Any, *, rho: float | None = None) -> np.ndarray:
     """Normalised Gauss weights (4): exp(−‖P_i − X‖²/ρ²) / Σ_j exp(−‖P_j − X‖²/ρ²).
 
@@ -895,18 +953,15 @@ def gauss_weights(points_local: Any, center: Any, *, rho: float | None = None) -
         Positive, sum 1, decreasing with ‖P_i − X‖. Uniform if all points coincide (ρ = 0).
     """
     p, c = _check_local(points_local, center)
+    return _one_row("gauss", p, c, rho)
+
+
+def _one_row(name: str, p: np.ndarray, c: np.ndarray, rho: float | None, **kw) -> np.ndarray:
     k = len(p)
-    if k == 0:
-        return np.empty(0)
-    if k == 1:
-        return np.ones(1)
-    rho = _rho(p) if rho is None else float(rho)
-    d2 = np.sum((p - c) ** 2, axis=1)
-    if rho <= 0:
-        return np.full(k, 1.0 / k)
-    # Shifting by the smallest d2 leaves the normalised weights unchanged and avoids underflow.
-    e = np.exp(-(d2 - d2.min()) / rho**2)
-    return e / e.sum()
+    if k <= 1:
+        return np.ones(k)
+    r = None if rho is None else np.array([float(rho)])
+    return padded_weights(name, p[None], c[None], np.array([k]), rho=r, **kw)[0]
 
 
 def inverse_square_weights(
@@ -935,17 +990,7 @@ def inverse_square_weights(
     p, c = _check_local(points_local, center)
     if not (np.isfinite(eps) and eps > 0):
         raise InputError(f"eps: expected a positive number, got {eps!r}")
-    k = len(p)
-    if k == 0:
-        return np.empty(0)
-    if k == 1:
-        return np.ones(1)
-    rho = _rho(p) if rho is None else float(rho)
-    if rho <= 0:
-        return np.full(k, 1.0 / k)
-    d2 = np.maximum(np.sum((p - c) ** 2, axis=1), (eps * rho) ** 2)
-    w = 1.0 / d2
-    return w / w.sum()
+    return _one_row("inverse-square", p, c, rho, eps=eps)
 
 
 WEIGHTS = {"gauss": gauss_weights, "inverse-square": inverse_square_weights}
@@ -978,10 +1023,6 @@ def neighbourhood_weights(
         raise InputError(
             f"neighbourhoods: {len(nb)} neighbourhoods for {len(refs)} reference points"
         )
-    fn = WEIGHTS[weight]
-    out = np.zeros(nb.index.shape)
-    for i in range(len(refs)):
-        k = int(nb.count[i])
-        if k:
-            out[i, :k] = fn(pts[nb.index[i, :k]], refs[i])
-    return out
+    count = np.asarray(nb.count, dtype=np.int64)
+    real = np.arange(nb.index.shape[1])[None, :] < count[:, None]
+    return padded_weights(weight, pts[np.where(real, nb.index, 0)], refs, count)

@@ -212,7 +212,9 @@ def make_chunks(
     for lo, hi in itertools.pairwise(bounds):
         if hi <= lo:
             continue
-        used = np.unique(np.concatenate([index[i] for i in range(lo, hi)]))
+        seen = np.zeros(len(points), dtype=bool)
+        seen[np.concatenate([index[i] for i in range(lo, hi)])] = True
+        used = np.flatnonzero(seen)  # sorted, as np.unique, in O(n) rather than a sort
         remap = np.full(len(points), -1, dtype=np.int64)
         remap[used] = np.arange(len(used))
         chunks.append(
@@ -429,16 +431,97 @@ def _call_backend(backend: Backend, problem: LocalProblem) -> ProblemResult:
     return out
 
 
-def _padded(model, qs, ws, rotations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows laid into (m, K, d) rotated coordinates, (m, K) weights and counts (m,)."""
-    counts = np.array([len(q) for q in qs], dtype=np.int64)
-    size = int(counts.max(initial=1))
-    q = np.zeros((len(qs), size, model.dim))
-    w = np.zeros((len(qs), size))
-    for j, (qj, wj) in enumerate(zip(qs, ws, strict=True)):
-        q[j, : len(qj)] = qj @ rotations[j].T
-        w[j, : len(wj)] = wj
-    return q, w, counts
+@dataclass(frozen=True)
+class Prepared:
+    """The normalised neighbourhoods of r rows, zero-padded to K points.
+
+    Attributes
+    ----------
+    q : (r, K, d) float       (P_i - X') / L, 0 on the padding
+    w : (r, K) float          weights normalised to sum 1, 0 on the padding
+    count : (r,) int          points of each row
+    length : (r,) float       L
+    origin : (r, D) float     X' (X, or its projection for space curves)
+    basis : (r, d, D) float or None   rows span the projection plane (space curves)
+    """
+
+    q: np.ndarray
+    w: np.ndarray
+    count: np.ndarray
+    length: np.ndarray
+    origin: np.ndarray
+    basis: np.ndarray | None
+
+    def take(self, sel: np.ndarray) -> Prepared:
+        """The rows ``sel``, padded to their own largest count."""
+        count = self.count[sel]
+        size = max(int(count.max(initial=0)), 1)
+        basis = None if self.basis is None else self.basis[sel]
+        return Prepared(self.q[sel, :size], self.w[sel, :size], count, self.length[sel],
+                        self.origin[sel], basis)  # fmt: skip
+
+    def row(self, a: int) -> tuple[np.ndarray, np.ndarray]:
+        """(q (k, d), w (k,)) of row a without its padding."""
+        k = int(self.count[a])
+        return self.q[a, :k], self.w[a, :k]
+
+
+def _pad(rows: Sequence[np.ndarray], count: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
+    """Arrays of shape (count[j], *tail) laid into one zero-padded (m, K, *tail) array."""
+    out = np.zeros((len(rows), max(int(count.max(initial=0)), 1), *tail))
+    for j, r in enumerate(rows):
+        out[j, : count[j]] = r
+    return out
+
+
+def _prepare_padded(model, references, points, weights, count, scales):
+    """:func:`prepare_neighbourhood` and :func:`_check` of m rows at once (no projection).
+
+    Returns (Prepared of all m rows, status (m,) int with -1 where the row can be solved,
+    details (m,) of the failed checks).
+    """
+    m, size, dim = points.shape
+    real = np.arange(size)[None, :] < count[:, None]
+    rel = np.where(real[:, :, None], points - references[:, None, :], 0.0)
+    if scales is None:
+        length = np.max(np.sqrt(np.sum(rel * rel, axis=2)), axis=1, initial=0.0)
+    else:
+        length = np.asarray(scales, dtype=float)
+    w = np.where(real, weights, 0.0)
+    wsum = np.cumsum(w, axis=1)[:, -1]  # in point order: the padding changes no bit
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where((wsum > 0)[:, None], w / wsum[:, None], w)
+        q = np.where((length > 0)[:, None, None], rel / length[:, None, None], rel)
+    status = np.full(m, -1, dtype=np.int64)
+    detail = [""] * m
+    k_eff = np.count_nonzero(w > 0, axis=1)
+    few = k_eff < model.n_variables
+    flat = ~few & ~((length > 0) & np.all(np.isfinite(q), axis=(1, 2)))
+    rows = np.flatnonzero(~few & ~flat)
+    spread = np.zeros((m, dim))
+    if rows.size:
+        qa, wa = q[rows], w[rows]
+        centroid = np.sum(wa[:, :, None] * qa, axis=1) / np.sum(wa, axis=1)[:, None]
+        dq = np.where(real[rows][:, :, None], qa - centroid[:, None, :], 0.0)
+        cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
+        spread[rows] = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, ::-1], 0.0))
+    coincide = np.zeros(m, dtype=bool)
+    coincide[rows] = ~(spread[rows, 0] > 0)
+    line = np.zeros(m, dtype=bool)
+    if model.dim == 3:
+        line[rows] = ~coincide[rows] & (spread[rows, 1] < MIN_SURFACE_SPREAD * spread[rows, 0])
+    for j in np.flatnonzero(few):
+        status[j] = Status.TOO_FEW_NEIGHBOURS
+        detail[j] = f"{k_eff[j]} weighted neighbours for {model.n_variables} unknowns"
+    for j, why in ((j, "all neighbours coincide with X") for j in np.flatnonzero(flat)):
+        status[j], detail[j] = Status.DEGENERATE, why
+    for j in np.flatnonzero(coincide):
+        status[j], detail[j] = Status.DEGENERATE, "the weighted neighbours coincide"
+    for j in np.flatnonzero(line):
+        status[j], detail[j] = Status.DEGENERATE, "the weighted neighbours are collinear"
+    prep = Prepared(q=q, w=w, count=count, length=length, origin=np.array(references, float),
+                    basis=None)  # fmt: skip
+    return prep, status, detail
 
 
 def _refit(model, backend, problem, x, ok, refine, strict, kernels):
@@ -514,23 +597,21 @@ def _thin_sheets(model, kernels, problem, x, rows):
     free parameters (20 points of two planes split 2/18 "succeeded" before this check)."""
     lo, hi, qf, _ = problem.flat()
     r = np.abs(kernels.residuals(lo[rows], hi[rows], x[rows], qf, problem.length[rows]))
-    size = problem.q.shape[1]
     need = sheet_parameters(model)
-    bounds = np.concatenate([[0], np.cumsum(problem.count[rows])])
+    count = problem.count[rows]
+    owner = np.repeat(np.arange(len(rows)), count)
+    col = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)  # point in its row
+    live = problem.w[rows[owner], col] > 0
+    # A point as near to two sheets (coincident sheets: a single wall) counts for both.
+    near = (r <= r.min(axis=1, keepdims=True) + TIE_TOLERANCE) & live[:, None]
+    counts = np.zeros((len(rows), model.s), dtype=np.int64)
+    np.add.at(counts, owner, near.astype(np.int64))
+    has_points = np.bincount(owner[live], minlength=len(rows)) > 0
     out = []
-    for a, j in enumerate(rows):
-        rj = r[bounds[a]:bounds[a + 1]]
-        wj = problem.w[j, : min(size, len(rj))]
-        rj = rj[: len(wj)][wj > 0]
-        if not len(rj):
-            continue
-        # A point as near to two sheets (coincident sheets: a single wall) counts for both.
-        near = rj <= rj.min(axis=1, keepdims=True) + TIE_TOLERANCE
-        counts = near.sum(axis=0)
-        thin = [f"sheet {i} has {counts[i]} points for {need[i]} parameters"
-                for i in range(model.s) if counts[i] < need[i]]
-        if thin:
-            out.append((j, "; ".join(thin)))
+    for a in np.flatnonzero(np.any(counts < need, axis=1) & has_points):
+        thin = [f"sheet {i} has {counts[a, i]} points for {need[i]} parameters"
+                for i in range(model.s) if counts[a, i] < need[i]]  # fmt: skip
+        out.append((rows[a], "; ".join(thin)))
     return out
 
 
@@ -546,11 +627,11 @@ def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, option
                     timings=None):  # fmt: skip
     """Solve prepared rows with one backend; see :func:`solve_rows`."""
     t0 = time.process_time()
-    qs, ws, length, origin, basis = prep
-    m = len(qs)
+    length, origin, basis, counts, w = prep.length, prep.origin, prep.basis, prep.count, prep.w
+    m = len(length)
     dim = origin.shape[1]
     out = RowResults.empty(m, model, dim)
-    q, w, counts = _padded(model, qs, ws, rot)
+    q = np.matmul(prep.q, rot.transpose(0, 2, 1))
     problem = LocalProblem(model=model, q=q, w=w, length=length, x0=x0, count=counts,
                            objective="product", options=options, index=index)  # fmt: skip
     res = _call_backend(backend, problem)
@@ -649,8 +730,8 @@ def _guesses(model, prep, hints, given, init, side, options):
     once (:func:`mmcsa_sym.initial.initial_guesses`); anything else, row by row.
     ``failures`` maps a row to why its guess raised.
     """
-    qs, ws, length, _, basis = prep
-    r = len(qs)
+    length, basis = prep.length, prep.basis
+    r = len(length)
     d = model.dim
     rot = np.zeros((r, d, d))
     x0 = np.zeros((r, model.n_variables))
@@ -662,8 +743,8 @@ def _guesses(model, prep, hints, given, init, side, options):
     mixed = len({c.expr for c in model.spec.components}) > 1
     if todo and init == "cluster" and linear_in_parameters(model) and not (mixed and model.s > 4):
         sel = np.array(todo)
-        eye = np.broadcast_to(np.eye(d), (len(sel), d, d))
-        q, w, _ = _padded(model, [qs[a] for a in sel], [ws[a] for a in sel], eye)
+        sub = prep.take(sel)
+        q, w = sub.q, sub.w
         kernels = options.get("kernels") or model_kernels(model, compiled=options.get("compiled"))
         try:
             rot[sel], x0[sel] = initial_guesses(
@@ -677,12 +758,61 @@ def _guesses(model, prep, hints, given, init, side, options):
         hint = None if hints is None or basis is not None else hints[a]
         try:
             guess = initial_guess(
-                model, qs[a], ws[a], scheme=init, side=side, length=length[a], normal=hint
+                model, *prep.row(a), scheme=init, side=side, length=length[a], normal=hint
             )
             rot[a], x0[a] = guess.rotation, guess.x0
         except Exception as exc:  # one failing model must not stop the run
             failed[a] = one_line(exc)
     return rot, x0, failed
+
+
+def _prepare(model, references, neighbours, weights, scales, counts):
+    """The rows of :func:`solve_rows`, normalised and checked.
+
+    Returns (Prepared of all m rows, status (m,) int with -1 where the row can be
+    solved, details (m,) of the failed checks).
+    """
+    refs = np.asarray(references, dtype=float)
+    m, dim = refs.shape
+    if dim == model.dim:
+        try:
+            if counts is None:
+                counts = np.array([len(nb) for nb in neighbours], dtype=np.int64)
+                neighbours = _pad([np.asarray(nb, dtype=float) for nb in neighbours], counts,
+                                  (dim,))  # fmt: skip
+                weights = _pad([np.asarray(wj, dtype=float) for wj in weights], counts, ())
+            return _prepare_padded(
+                model, refs, np.asarray(neighbours, dtype=float),
+                np.asarray(weights, dtype=float), np.asarray(counts, dtype=np.int64), scales,
+            )  # fmt: skip
+        except Exception:  # row by row below, so that only the failing rows fail
+            pass
+    status = np.full(m, -1, dtype=np.int64)
+    detail = [""] * m
+    d = model.dim
+    qs, ws, lengths, origins, bases = [], [], np.zeros(m), refs.copy(), np.zeros((m, d, dim))
+    for j in range(m):
+        nb, wj = neighbours[j], weights[j]
+        if counts is not None:
+            nb, wj = nb[: counts[j]], wj[: counts[j]]
+        q, w = np.zeros((0, d)), np.zeros(0)
+        try:
+            q, w, lengths[j], origins[j], basis = prepare_neighbourhood(
+                model, refs[j], nb, wj, None if scales is None else scales[j]
+            )
+            if basis is not None:
+                bases[j] = basis
+            why = _check(model, q, w, lengths[j])
+            if why is not None:
+                status[j], detail[j] = why
+        except Exception as exc:  # one failing model must not stop the run
+            status[j], detail[j] = Status.ERROR, one_line(exc)
+        qs.append(q)
+        ws.append(w)
+    count = np.array([len(q) for q in qs], dtype=np.int64)
+    prep = Prepared(q=_pad(qs, count, (d,)), w=_pad(ws, count, ()), count=count,
+                    length=lengths, origin=origins, basis=None if dim == d else bases)  # fmt: skip
+    return prep, status, detail
 
 
 def solve_rows(
@@ -703,6 +833,7 @@ def solve_rows(
     reference: str | Backend | None = REFERENCE,
     index: np.ndarray | None = None,
     timings: dict | None = None,
+    counts: np.ndarray | None = None,
 ) -> RowResults:
     """One step of the fallback chain for m reference points.
 
@@ -743,6 +874,9 @@ def solve_rows(
     timings : dict, optional
         Seconds spent are added to its keys "prepare", "guess", "solve",
         "refit" and "targets" (the stage-by-stage profile of the benchmarks).
+    counts : (m,) int, optional
+        When given, ``neighbours`` (m, K, D) and ``weights`` (m, K) are zero-padded
+        arrays whose row j holds counts[j] points.
 
     Returns
     -------
@@ -755,35 +889,18 @@ def solve_rows(
     out = RowResults.empty(m, model, dim)
     if keep_residuals:
         out.residuals = [None] * m
-    t0 = time.process_time()
-    qs, ws, lengths, origins, bases, live = [], [], [], [], [], []
-    use_hints = normal_hints is not None
-    for j in range(m):
-        try:
-            q, w, length, origin, basis = prepare_neighbourhood(
-                model, references[j], neighbours[j], weights[j],
-                None if scales is None else scales[j],
-            )  # fmt: skip
-            why = _check(model, q, w, length)
-            if why is not None:
-                out.status[j] = why[0]
-                out.message[j] = f"{STATUS_MESSAGES[why[0]]}: {why[1]}"
-                continue
-        except Exception as exc:  # one failing model must not stop the run
-            out.status[j] = Status.ERROR
-            out.message[j] = f"{STATUS_MESSAGES[Status.ERROR]}: {one_line(exc)}"
-            continue
-        qs.append(q)
-        ws.append(w)
-        lengths.append(length)
-        origins.append(origin)
-        bases.append(basis)
-        live.append(j)
-    if not live:
+    if m == 0:
         return out
-    live = np.array(live)
-    basis = None if bases[0] is None else np.stack(bases)
-    prep = (qs, ws, np.array(lengths), np.stack(origins), basis)
+    t0 = time.process_time()
+    use_hints = normal_hints is not None
+    prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts)
+    for j in np.flatnonzero(status >= 0):
+        out.status[j] = status[j]
+        out.message[j] = f"{STATUS_MESSAGES[Status(status[j])]}: {detail[j]}"
+    live = np.flatnonzero(status < 0)
+    if not live.size:
+        return out
+    prep = prep.take(live)
     hints = None if not use_hints else np.asarray(normal_hints, dtype=float)[live]
     given = [None] * len(live) if guesses is None else [guesses[j] for j in live]
     t0 = _tick(timings, "prepare", t0)
@@ -796,11 +913,8 @@ def solve_rows(
         keep = np.array([a not in failed for a in range(len(live))])
         if not keep.any():
             return out
-        idx = np.flatnonzero(keep)
         live, rot, x0 = live[keep], rot[keep], x0[keep]
-        qs, ws = [qs[a] for a in idx], [ws[a] for a in idx]
-        prep = (qs, ws, prep[2][keep], prep[3][keep], None if basis is None else basis[keep])
-        basis = prep[4]
+        prep = prep.take(np.flatnonzero(keep))
         hints = None if hints is None else hints[keep]
     rows_index = live if index is None else np.asarray(index)[live]
     args = (hints, refine, options, keep_residuals)
@@ -814,10 +928,8 @@ def solve_rows(
         # The reference backend solves what the other one did not vouch for.
         again = np.flatnonzero(retry)
         if again.size:
-            sub = ([qs[a] for a in again], [ws[a] for a in again], prep[2][again],
-                   prep[3][again], None if basis is None else basis[again])  # fmt: skip
             redo, _ = _solve_prepared(
-                model, ref_backend, False, sub, rot[again], x0[again],
+                model, ref_backend, False, prep.take(again), rot[again], x0[again],
                 None if hints is None else hints[again], *args[1:], rows_index[again], timings,
             )  # fmt: skip
             out.put(live[again], redo)
@@ -965,7 +1077,7 @@ def solve_chunk(
     progress : callable, optional
         Called with the number of reference points done.
     """
-    from mmcsa_sym.neighbourhoods import WEIGHTS
+    from mmcsa_sym.neighbourhoods import padded_weights
 
     get_backend(solver)  # an unknown name fails before any work
     spec = load_model(spec)
@@ -984,12 +1096,13 @@ def solve_chunk(
         if pending.size == 0:
             break
         t0 = time.process_time()
-        nbs = [chunk.points[chunk.index[i]] for i in pending]
         refs = chunk.references[pending]
-        ws = [WEIGHTS[wname](nb, x) for nb, x in zip(nbs, refs, strict=True)]
+        count = np.array([len(chunk.index[i]) for i in pending], dtype=np.int64)
+        nbs = chunk.points[_pad([chunk.index[i] for i in pending], count, ()).astype(np.int64)]
+        ws = padded_weights(wname, nbs, refs, count)
         _tick(timings, "prepare", t0)
         res = solve_rows(
-            model, refs, nbs, ws, scales=chunk.scale[pending],
+            model, refs, nbs, ws, counts=count, scales=chunk.scale[pending],
             normal_hints=None if chunk.normals is None else chunk.normals[pending],
             side=side, init=init, refine=refine, solver=solver, options=opts,
             keep_residuals=keep_residuals, index=chunk.start + pending, timings=timings,

@@ -1,0 +1,129 @@
+"""The batched initial guess and weights: invariant to padding and grouping, and right."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mmcsa_sym.initial import (
+    _gram,
+    _kmeans_1d_batch,
+    initial_guess,
+    initial_guesses,
+    linear_in_parameters,
+)
+from mmcsa_sym.local.kernels import model_kernels
+from mmcsa_sym.neighbourhoods import gauss_weights, inverse_square_weights, padded_weights
+from mmcsa_sym.spec import builtin_model_names
+from mmcsa_sym.symbolic import build_model
+
+LINEAR = [n for n in builtin_model_names() if linear_in_parameters(build_model(n))]
+
+
+def _rows(rng, dim: int, s: int, m: int = 7):
+    """m noisy stacks of s sheets, 20-300 points each (uneven sizes, in a unit ball)."""
+    out = []
+    for _ in range(m):
+        k = int(rng.integers(20, 300))
+        q = rng.uniform(-1.0, 1.0, (k, dim))
+        q[:, -1] = 0.15 * rng.integers(0, s, k) + 0.01 * rng.normal(size=k)
+        tilt = rng.normal(size=dim) * 0.3
+        tilt[-1] = 1.0
+        basis = np.linalg.qr(np.column_stack([tilt, rng.normal(size=(dim, dim - 1))]))[0]
+        out.append((q @ basis.T * 0.5, rng.uniform(0.1, 1.0, k)))
+    return out
+
+
+def _padded(rows, extra: int = 0):
+    size = max(len(q) for q, _ in rows) + extra
+    dim = rows[0][0].shape[1]
+    q = np.zeros((len(rows), size, dim))
+    w = np.zeros((len(rows), size))
+    for j, (qj, wj) in enumerate(rows):
+        q[j, : len(qj)], w[j, : len(wj)] = qj, wj
+    return q, w
+
+
+@pytest.mark.parametrize("name", LINEAR)
+def test_batched_guesses_do_not_depend_on_padding_or_grouping(name, rng):
+    model = build_model(name)
+    kernels = model_kernels(model)
+    rows = _rows(rng, model.dim, model.s)
+    length = np.ones(len(rows))
+
+    def guess(sel, extra=0):
+        q, w = _padded([rows[j] for j in sel], extra)
+        return initial_guesses(model, q, w, length=length[sel], kernels=kernels)
+
+    rot, x0 = guess(np.arange(len(rows)))
+    for j in range(len(rows)):
+        for extra in (0, 1, 37, 300):
+            r1, x1 = guess(np.array([j]), extra)
+            assert np.array_equal(r1[0], rot[j]) and np.array_equal(x1[0], x0[j]), (j, extra)
+    back = np.arange(len(rows))[::-1]
+    r2, x2 = guess(back, 5)
+    assert np.array_equal(r2, rot[back]) and np.array_equal(x2, x0[back])
+
+
+@pytest.mark.parametrize("name", ["two-planes", "two-paraboloids", "four-parabolas"])
+def test_batched_guess_agrees_with_the_one_row_guess(name, rng):
+    model = build_model(name)
+    kernels = model_kernels(model)
+    rows = _rows(rng, model.dim, model.s)
+    q, w = _padded(rows, 3)
+    rot, x0 = initial_guesses(model, q, w, length=np.ones(len(rows)), kernels=kernels)
+    for j, (qj, wj) in enumerate(rows):
+        one = initial_guess(model, qj, wj)
+        np.testing.assert_allclose(one.rotation, rot[j], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(one.x0, x0[j], rtol=0, atol=1e-8)
+
+
+def test_kmeans_1d_batch_is_a_weighted_lloyd_fixed_point(rng):
+    m, s = 40, 3
+    values = np.zeros((m, 400))
+    w = np.zeros((m, 400))
+    for j in range(m):
+        k = int(rng.integers(30, 400))
+        values[j, :k] = rng.normal(size=k) + 4.0 * rng.integers(0, s, k)
+        w[j, :k] = rng.uniform(0.1, 1.0, k)
+    centres = _kmeans_1d_batch(values, w, s)
+    assert np.all(np.diff(centres, axis=1) >= 0)
+    for j in range(m):
+        real = w[j] > 0
+        v, wj = values[j, real], w[j, real]
+        nearest = np.argmin(np.abs(v[:, None] - centres[j][None, :]), axis=1)
+        for c in range(s):
+            got = nearest == c
+            if got.any():
+                assert centres[j, c] == pytest.approx(np.average(v[got], weights=wj[got]),
+                                                      abs=1e-12)  # fmt: skip
+    # Three groups 4 apart with unit noise: the centres are near 0, 4 and 8.
+    np.testing.assert_allclose(np.median(centres, axis=0), [0.0, 4.0, 8.0], atol=0.3)
+
+
+@pytest.mark.parametrize(("p", "q"), [(1, 1), (1, 3), (3, 1), (3, 4)])
+def test_gram_is_the_weighted_sum_of_outer_products(p, q, rng):
+    a, b = rng.normal(size=(5, 50, p)), rng.normal(size=(5, 50, q))
+    w = rng.uniform(size=(5, 50))
+    np.testing.assert_allclose(_gram(a, b, w), np.einsum("mk,mkp,mkq->mpq", w, a, b),
+                               rtol=1e-13, atol=1e-13)  # fmt: skip
+
+
+@pytest.mark.parametrize("name", ["gauss", "inverse-square"])
+def test_padded_weights_match_the_one_row_weights_and_ignore_padding(name, rng):
+    one = {"gauss": gauss_weights, "inverse-square": inverse_square_weights}[name]
+    counts = np.array([0, 1, 2, 17, 250, 3])
+    pts = np.zeros((len(counts), 260, 3))
+    for j, k in enumerate(counts):
+        pts[j, :k] = rng.normal(size=(k, 3))
+    pts[5, :3] = 0.5  # three coincident points: rho = 0, uniform weights
+    centers = rng.normal(size=(len(counts), 3)) * 0.1
+    w = padded_weights(name, pts, centers, counts)
+    for j, k in enumerate(counts):
+        np.testing.assert_allclose(w[j, :k], one(pts[j, :k], centers[j]), rtol=1e-14, atol=0)
+        assert np.all(w[j, k:] == 0)
+        if k:
+            assert w[j, :k].sum() == pytest.approx(1.0, abs=1e-14)
+        alone = padded_weights(name, pts[j : j + 1, : max(k, 1)], centers[j : j + 1], counts[j:j+1])
+        assert np.array_equal(alone[0, :k], w[j, :k])
+    np.testing.assert_allclose(w[5, :3], 1 / 3, rtol=1e-15)
