@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from mmcsa_sym.sheets import tangent_basis
 
 __all__ = [
+    "BlendPlan",
     "SheetJets",
     "blend_values",
     "fit_jets",
@@ -97,21 +98,41 @@ def wls_intercepts(
     """
     p = A.shape[2]
     Aw = A * w[..., None]
-    M = np.einsum("bkp,bkq->bpq", Aw, A)
-    rhs = np.einsum("bkp,bk->bp", Aw, h)
+    # Matrix products, not einsum: its generic loops cost several times more here.
+    Awt = Aw.transpose(0, 2, 1)
+    M = Awt @ A
+    rhs = (Awt @ h[..., None])[..., 0]
     # Relative ridge: keeps singular rows finite; they are flagged NaN below.
-    scale = np.maximum(np.einsum("bpp->b", M) / p, np.finfo(float).tiny)
+    scale = np.maximum(np.trace(M, axis1=1, axis2=2) / p, np.finfo(float).tiny)
     Minv = np.linalg.inv(M + 1e-12 * scale[:, None, None] * np.eye(p))
-    beta = np.einsum("bpq,bq->bp", Minv, rhs)
-    r = h - np.einsum("bkp,bp->bk", A, beta)
-    lev = np.einsum("bkp,bpq,bkq->bk", A, Minv, A) * w  # H_ii
+    beta = (Minv @ rhs[..., None])[..., 0]
+    r = h - (A @ beta[..., None])[..., 0]
+    lev = np.sum((A @ Minv) * A, axis=2) * w  # H_ii
     dof = w.sum(axis=1) - (w * lev).sum(axis=1)  # tr W(I − H)
     n_eff = np.count_nonzero(w > 0, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         var = np.where((n_eff > p) & (dof > 0), (w * r * r).sum(axis=1) / dof, np.nan)
-    meat = np.einsum("bkp,bkq->bpq", Aw * w[..., None], A)
+    meat = (Aw * w[..., None]).transpose(0, 2, 1) @ A
     cov = var[:, None, None] * (Minv @ meat @ Minv)
     return beta, cov, np.sqrt(var)
+
+
+@dataclass(frozen=True)
+class BlendPlan:
+    """The reference-only part of a blend at q points (:meth:`SheetJets.plan`).
+
+    Attributes
+    ----------
+    nb : (q, k) int32      the blended references (indices among those with a jet)
+    w : (q, k) float       their Wendland weights
+    cosine : (q, k) float  cosine between each n_i and the blended normal (at least 0.5)
+    psi : (q, F) float     monomials of the query point
+    """
+
+    nb: np.ndarray
+    w: np.ndarray
+    cosine: np.ndarray
+    psi: np.ndarray
 
 
 @dataclass
@@ -181,11 +202,91 @@ class SheetJets:
         The jets are not changed after they are fitted.
         """
         ok = np.flatnonzero(self.valid.any(axis=1))
-        return (cKDTree(self.references[ok]), ok, np.nan_to_num(self.coef[ok]),
-                np.nan_to_num(self.cov[ok]), self.valid[ok])
+        coef = np.nan_to_num(self.coef[ok])
+        return (cKDTree(self.references[ok]), ok, coef, np.nan_to_num(self.cov[ok]),
+                self.valid[ok], _global_quadratics(coef, self.references[ok],
+                                                   self.normals[ok], self.basis[ok]))
 
-    def blend(self, query: np.ndarray, *, full: bool = True,
-              chunk: int = 1 << 15) -> dict[str, np.ndarray]:
+    @staticmethod
+    def _offset_features(query: np.ndarray) -> np.ndarray:
+        """(q, F) monomials of the query coordinates that :func:`_global_quadratics` weighs."""
+        d = query.shape[1]
+        cols = [np.ones(len(query))] + [query[:, a] for a in range(d)]
+        cols += [query[:, a] * query[:, b] for a in range(d) for b in range(a, d)]
+        return np.stack(cols, axis=1)
+
+    def _query(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        tree, ok = self._tree()
+        k = min(self.k, len(ok))
+        dist, nb = tree.query(Q, k=k)
+        if k == 1:
+            dist, nb = dist[:, None], nb[:, None]
+        return dist, nb
+
+    def _plan_block(self, Q: np.ndarray, dist: np.ndarray, nb: np.ndarray) -> tuple:
+        """What a blend at Q takes from the references alone: weights (c, k), their normals
+        (c, k, d), the blended normal (c, d), the cosines (c, k) and the monomials (c, F)."""
+        _, ok = self._tree()
+        # Wendland C2 weights on each reference's own ball: continuous in Q, and 0 where the
+        # jet was not fitted.
+        r = np.clip(dist / self.radius[ok][nb], 0.0, 1.0)
+        w = (1 - r) ** 4 * (4 * r + 1)
+        Nn = self.normals[ok][nb]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            # The offsets are along each n_i; their direction is blended the same way.
+            normal = np.sum(w[:, :, None] * Nn, axis=1)
+            normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+            # A step δ along the blended normal rises δ·cos along n_i.
+            cosine = np.maximum(_dot_last(Nn, normal[:, None, :]), 0.5)
+        return w, Nn, normal, cosine, self._offset_features(Q)
+
+    def _offset_block(self, nb, w, cosine, psi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Blended offsets (c, s), NaN without a jet, with the weights ws (c, k, s), wsum."""
+        _, _, _, _, valid, quad = self._prepared
+        # a − h of every jet at Q, from its quadratic in the global coordinates.
+        a_h = np.einsum("cksf,cf->cks", quad[nb], psi)
+        ws = w[:, :, None] * valid[nb]
+        wsum = ws.sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            off = np.sum(ws * (a_h / cosine[:, :, None]), axis=1) / wsum
+        return np.where(wsum > 0, off, np.nan), ws, wsum
+
+    def plan(self, query: np.ndarray, chunk: int = 1 << 14) -> BlendPlan:
+        """The part of a blend at ``query`` that depends on the references only.
+
+        Reused by :meth:`offsets` for other jets of the same references, normals, radii
+        and valid set (the rounds of a relabelling), it saves the tree queries and the
+        weights.
+        """
+        query = np.asarray(query, dtype=float)
+        parts = []
+        _, ok = self._tree()
+        for start in range(0, len(query), chunk):
+            Q = query[start:start + chunk]
+            dist, nb = self._query(Q) if len(ok) else (None, None)
+            if nb is None:
+                break
+            w, _, _, cosine, psi = self._plan_block(Q, dist, nb)
+            parts.append((nb.astype(np.int32), w, cosine, psi))
+        if not parts:
+            return BlendPlan(np.zeros((len(query), 0), np.int32), np.zeros((len(query), 0)),
+                             np.zeros((len(query), 0)), np.zeros((len(query), 0)))
+        return BlendPlan(*(np.concatenate(a) for a in zip(*parts, strict=True)))
+
+    def offsets(self, plan: BlendPlan, chunk: int = 1 << 14) -> np.ndarray:
+        """``blend(query)["offset"]`` from a :meth:`plan` of the query points: (q, s)."""
+        q = len(plan.nb)
+        out = np.full((q, self.s), np.nan)
+        if plan.nb.shape[1] == 0:
+            return out
+        for start in range(0, q, chunk):
+            sl = slice(start, start + chunk)
+            out[sl] = self._offset_block(plan.nb[sl], plan.w[sl], plan.cosine[sl],
+                                         plan.psi[sl])[0]  # fmt: skip
+        return out
+
+    def blend(self, query: np.ndarray, *, full: bool = True, std: bool = True,
+              chunk: int = 1 << 14) -> dict[str, np.ndarray]:
         """Evaluate every sheet at the points ``query`` by blending the nearby jets.
 
         Parameters
@@ -193,6 +294,8 @@ class SheetJets:
         query : (q, d) float
         full : bool
             Also compute ``sheet_normal`` and ``std`` (else they stay NaN).
+        std : bool
+            With ``full``, also ``std`` (it reads every jet's covariance: the costliest part).
 
         Returns
         -------
@@ -216,58 +319,96 @@ class SheetJets:
             "std": np.full((q, s), np.nan),
             "weight": np.zeros((q, s)),
         }
-        tree, ok, coef, cov, valid = self._prepared
+        _, ok, coef, cov, _, _ = self._prepared
         if len(ok) == 0 or q == 0:
             return out
-        X, N, B = self.references[ok], self.normals[ok], self.basis[ok]
-        R = self.radius[ok]
-        k = min(self.k, len(ok))
+        X, B = self.references[ok], self.basis[ok]
         p = coef.shape[2]
         qdim = d - 1
         degree = {1: 0, 1 + qdim: 1}.get(p, 2)
         for start in range(0, q, chunk):
             Q = query[start:start + chunk]
-            dist, nb = tree.query(Q, k=k)
-            if k == 1:
-                dist, nb = dist[:, None], nb[:, None]
-            # Wendland C2 weights on each reference's own ball: continuous in Q, and 0 where
-            # the jet was not fitted.
-            r = np.clip(dist / R[nb], 0.0, 1.0)
-            w = (1 - r) ** 4 * (4 * r + 1)
-            rel = Q[:, None, :] - X[nb]  # (c, k, d)
-            t = np.einsum("ckqd,ckd->ckq", B[nb], rel)
-            phi = jet_features(t, degree)  # (c, k, p)
-            h = np.einsum("ckd,ckd->ck", rel, N[nb])
-            a = np.einsum("ckp,cksp->cks", phi, coef[nb])
-            ws = w[:, :, None] * valid[nb]  # (c, k, s)
-            wsum = ws.sum(axis=1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                # Offsets along each n_i, blended; their direction is blended the same way.
-                normal = np.einsum("ck,ckd->cd", w, N[nb])
-                normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-                # A step δ along the blended normal rises δ·cos along n_i.
-                cosine = np.maximum(np.einsum("ckd,cd->ck", N[nb], normal), 0.5)
-                off = np.einsum("cks,cks->cs", ws, (a - h[:, :, None]) / cosine[:, :, None])
-                off /= wsum
+            dist, nb = self._query(Q)
+            w, Nn, normal, cosine, psi = self._plan_block(Q, dist, nb)
+            off, ws, wsum = self._offset_block(nb, w, cosine, psi)
             have = wsum > 0
             sl = slice(start, start + len(Q))
-            out["offset"][sl] = np.where(have, off, np.nan)
+            out["offset"][sl] = off
             out["normal"][sl] = normal
             with np.errstate(invalid="ignore", divide="ignore"):
                 out["weight"][sl] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
                 continue
+            Bn = B[nb]
+            t = _dot_last(Bn, (Q[:, None, :] - X[nb])[:, :, None, :])  # (c, k, q)
+            phi = jet_features(t, degree)  # (c, k, p)
             with np.errstate(invalid="ignore", divide="ignore"):
-                var = np.einsum("ckp,ckspq,ckq->cks", phi, cov[nb], phi)
-                std = np.einsum("cks,cks->cs", ws, np.sqrt(np.maximum(var, 0))) / wsum
+                if std:
+                    # φᵀ Cov φ as (Cov φ)·φ: two products instead of einsum's triple loop.
+                    cphi = np.einsum("ckspq,ckq->cksp", cov[nb], phi)
+                    var = np.einsum("cksp,ckp->cks", cphi, phi)
+                    sd = np.sum(ws * np.sqrt(np.maximum(var, 0)), axis=1) / wsum
+                    out["std"][sl] = np.where(have, sd, np.nan)
                 grad = _jet_gradient(t, coef[nb], degree)  # (c, k, s, q)
-                sn = N[nb][:, :, None, :] - np.einsum("cksq,ckqd->cksd", grad, B[nb])
+                sn = np.repeat(Nn[:, :, None, :], s, axis=2)
+                for i in range(qdim):
+                    sn -= grad[..., i, None] * Bn[:, :, None, i, :]
                 sn /= np.linalg.norm(sn, axis=3, keepdims=True)
-                sn = np.einsum("cks,cksd->csd", ws, sn)
+                sn = np.sum(ws[..., None] * sn, axis=1)
                 sn /= np.linalg.norm(sn, axis=2, keepdims=True)
-            out["std"][sl] = np.where(have, std, np.nan)
             out["sheet_normal"][sl] = np.where(have[:, :, None], sn, np.nan)
         return out
+
+
+def _global_quadratics(coef: np.ndarray, references: np.ndarray, normals: np.ndarray,
+                       basis: np.ndarray) -> np.ndarray:
+    """Every jet's a(t) − h as a quadratic in the global coordinates Q.
+
+    With y = Q − X_i, t = B_i y and h = n_i·y, the jet c0 + l·t + ½ tᵀHt gives
+    a − h = c0 + (B_iᵀl − n_i)·y + yᵀAy, A = ½ B_iᵀHB_i: one set of coefficients per jet, so
+    a blend weighs the same monomials of Q for every reference instead of computing each
+    reference's coordinates.
+
+    Parameters
+    ----------
+    coef : (m, s, p) float       jets (:func:`jet_features` order), no NaN
+    references, normals : (m, d) float
+    basis : (m, d − 1, d) float
+
+    Returns
+    -------
+    (m, s, F) float
+        Coefficients of 1, Q_a, Q_a Q_b (a <= b), the order of ``SheetJets._offset_features``.
+    """
+    m, s, p = coef.shape
+    d = references.shape[1]
+    q = d - 1
+    lin = np.zeros((m, s, q))
+    hess = np.zeros((m, s, q, q))
+    if p > 1:
+        lin = coef[..., 1:1 + q]
+    if p > 1 + q:
+        if q == 1:
+            hess[..., 0, 0] = coef[..., 2]
+        else:
+            hess[..., 0, 0], hess[..., 1, 1] = coef[..., 3], coef[..., 5]
+            hess[..., 0, 1] = hess[..., 1, 0] = coef[..., 4]
+    g_y = np.einsum("mqd,msq->msd", basis, lin) - normals[:, None, :]  # (m, s, d)
+    a = 0.5 * np.einsum("mqd,msqr,mre->msde", basis, hess, basis)  # (m, s, d, d)
+    x = references[:, None, :]
+    ax = np.einsum("msde,mse->msd", a, np.broadcast_to(x, (m, s, d)))
+    const = coef[..., 0] - np.sum(g_y * x, axis=2) + np.sum(ax * x, axis=2)
+    grad = g_y - 2.0 * ax
+    quad = [a[..., i, j] * (1.0 if i == j else 2.0) for i in range(d) for j in range(i, d)]
+    return np.concatenate([const[..., None], grad, np.stack(quad, axis=-1)], axis=2)
+
+
+def _dot_last(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Σ_i a[..., i] b[..., i] with broadcasting, term by term."""
+    out = a[..., 0] * b[..., 0]
+    for i in range(1, a.shape[-1]):
+        out = out + a[..., i] * b[..., i]
+    return out
 
 
 def blend_values(jets: SheetJets, query: np.ndarray, values: np.ndarray,

@@ -91,7 +91,7 @@ class Sheet:
     _center: np.ndarray | None = field(default=None, repr=False)
     _scale: float = field(default=1.0, repr=False)
 
-    def _blend(self, points: np.ndarray) -> dict[str, np.ndarray] | None:
+    def _blend(self, points: np.ndarray, **kw) -> dict[str, np.ndarray] | None:
         pts = np.asarray(points, dtype=float)
         if pts.ndim != 2 or pts.shape[1] != self.mesh.vertices.shape[1]:
             raise ValueError(f"points must be (q, {self.mesh.vertices.shape[1]}), got {pts.shape}")
@@ -100,7 +100,7 @@ class Sheet:
                 raise ValueError(f"sheet {self.index} has no local models or B-spline to "
                                  "evaluate")
             return None
-        return self._jets.blend((pts - self._center) / self._scale)
+        return self._jets.blend((pts - self._center) / self._scale, **kw)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Closest points on the sheet, along the local normal.
@@ -115,7 +115,7 @@ class Sheet:
         (q, d) float
             NaN where no local model of this sheet is near.
         """
-        b = self._blend(points)
+        b = self._blend(points, full=False)
         if b is None:  # a space curve: its B-spline
             curve = self.patches[0]
             return curve(curve.project(np.asarray(points, dtype=float)))
@@ -134,7 +134,7 @@ class Sheet:
         (q,) float
             Unsigned for a space curve (it has no normal side).
         """
-        b = self._blend(points)
+        b = self._blend(points, full=False)
         if b is None:
             return self.patches[0].distance(np.asarray(points, dtype=float))
         return -b["offset"][:, self.index] * self._scale
@@ -142,10 +142,24 @@ class Sheet:
     def normals_at(self, points: np.ndarray) -> np.ndarray:
         """(q, d) unit normal of the sheet near every point (NaN where none is near, and for
         a space curve, which has no normal direction)."""
-        b = self._blend(points)
+        b = self._blend(points, std=False)
         if b is None:
             return np.full(np.shape(points), np.nan)
         return b["sheet_normal"][:, self.index]
+
+    def distance_and_normals(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`distance` and :meth:`normals_at` of the same points from one evaluation.
+
+        Returns
+        -------
+        distance : (q,) float
+        normals : (q, d) float
+        """
+        b = self._blend(points, std=False)
+        if b is None:
+            pts = np.asarray(points, dtype=float)
+            return self.patches[0].distance(pts), np.full(pts.shape, np.nan)
+        return -b["offset"][:, self.index] * self._scale, b["sheet_normal"][:, self.index]
 
     def sample(self, spacing: float | None = None) -> np.ndarray:
         """An even sample of the sheet: its mesh vertices, thinned to ``spacing`` if given.

@@ -131,7 +131,8 @@ def sheet_noise(jets: SheetJets) -> np.ndarray:
 
 
 def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: np.ndarray, *,
-               margin: float = LABEL_MARGIN, max_offset: float = np.inf) -> np.ndarray:
+               margin: float = LABEL_MARGIN, max_offset: float = np.inf,
+               cache: dict | None = None) -> np.ndarray:
     """Label every point by the sheet of the largest likelihood under the blended jets.
 
     Point P at offset D_j from the blended jet of sheet j has log-likelihood
@@ -154,6 +155,10 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
     margin : float
         Log-likelihood margin of an undecided point.
     max_offset : float
+    cache : dict, optional
+        Filled with the blend plan of the points (:meth:`SheetJets.plan`) and reused by the
+        next call with jets of the same references, points and valid set (the rounds of a
+        relabelling).
 
     Returns
     -------
@@ -162,19 +167,26 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
     tree, ok = jets._tree()
     if len(ok) == 0:
         return np.array(labels, copy=True)
-    dist_ref, near = tree.query(points)
-    inside = dist_ref <= np.asarray(radius)[ok][near]
+    key = (ok.tobytes(), jets.k, len(points))
+    if cache is not None and cache.get("key") == key:
+        inside, plan = cache["inside"], cache["plan"]
+    else:
+        dist_ref, near = tree.query(points)
+        inside = dist_ref <= np.asarray(radius)[ok][near]
+        plan = jets.plan(points[inside])
+        if cache is not None:
+            cache.update(key=key, inside=inside, plan=plan)
     out = np.array(labels, copy=True)
     if not inside.any():
         return out
-    new = _likeliest_sheet(jets, points[inside], sheet_noise(jets), margin, max_offset)
+    new = _likeliest_sheet(jets, plan, sheet_noise(jets), margin, max_offset)
     out[inside] = new
     return out
 
 
-def _likeliest_sheet(jets: SheetJets, points: np.ndarray, sigma: np.ndarray, margin: float,
+def _likeliest_sheet(jets: SheetJets, plan, sigma: np.ndarray, margin: float,
                      max_offset: float) -> np.ndarray:
-    off = np.abs(jets.blend(points, full=False)["offset"])
+    off = np.abs(jets.offsets(plan))
     have = np.isfinite(off)
     dist = np.where(have, off, np.inf)
     sig = np.where(np.isfinite(sigma) & (sigma > 0), sigma, np.nan)
@@ -263,19 +275,35 @@ def sheet_surfaces(
     level[~ok_t] = np.nan
     thickness = np.diff(level, axis=1)
     wall = float(np.nanmedian(thickness)) if np.isfinite(thickness).any() else 0.0
+    # The jets follow each sheet's curvature between the reference points, which the targets
+    # alone do not: labels from them, then jets from those labels. Farther than half a wall
+    # plus 4 σ from every sheet is an outlier. The alternation is run to its fixed point: on a
+    # sparse wall (1.2 point spacings thick, tests/test_thin_walls.py) a fixed number of two
+    # rounds stopped short of it, with points still changing sides. The jets read the labels
+    # of the balls' points only, so the rounds relabel those, and the points outside every
+    # ball take their labels once, from the jets of the last round: the same labels as
+    # relabelling every point in every round, at a fraction of the cost on a large cloud.
+    in_balls = np.zeros(len(points), dtype=bool)
+    in_balls[index[index >= 0]] = True
+    sub = np.flatnonzero(in_balls)
+    cache: dict = {}
+    labels = np.array(labels, copy=True)
+    last = None
     for _ in range(relabel):
-        # The jets follow each sheet's curvature between the reference points, which the
-        # targets alone do not: labels from them, then jets from those labels. Farther than
-        # half a wall plus 4 σ from every sheet is an outlier. The alternation is run to its
-        # fixed point: on a sparse wall (1.2 point spacings thick, tests/test_thin_walls.py) a
-        # fixed number of two rounds stopped short of it, with points still changing sides.
         sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
-        new = jet_labels(jets, points, labels, radius, max_offset=0.5 * wall + 4.0 * sigma)
-        if np.array_equal(new, labels):
+        max_offset = 0.5 * wall + 4.0 * sigma
+        new = jet_labels(jets, points[sub], labels[sub], radius, max_offset=max_offset,
+                         cache=cache)  # fmt: skip
+        last = (jets, max_offset)
+        if np.array_equal(new, labels[sub]):
             break
-        labels = new
+        labels[sub] = new
         jets = fit_jets(points, labels, references, normals, index, weights, s, radius,
                         present=ok_t)
+    if last is not None and len(sub) < len(points):
+        rest = np.flatnonzero(~in_balls)
+        labels[rest] = jet_labels(last[0], points[rest], labels[rest], radius,
+                                  max_offset=last[1])  # fmt: skip
     tjets = jets if degree == 2 else fit_jets(points, labels, references, normals, index,
                                              weights, s, radius, degree=degree, present=ok_t)
     target_std = np.where(ok_t & (not space_curve), tjets.height_std, np.nan)

@@ -102,8 +102,7 @@ def write_sheet(path: Path, sheet: Any, neighbour_thickness: np.ndarray | None =
 def write_side_points(path: Path, sheet: Any, points: np.ndarray) -> None:
     """The input points labelled with ``sheet``: normals and signed distance to the sheet."""
     if len(points):
-        nrm = sheet.normals_at(points)
-        dist = sheet.distance(points)
+        dist, nrm = sheet.distance_and_normals(points)
     else:
         nrm = np.zeros((0, points.shape[1]))
         dist = np.zeros(0)

@@ -135,6 +135,16 @@ def write_csv(
     if isinstance(rows, np.ndarray):
         if rows.ndim != 2:
             raise ValueError(f"write_csv: rows must be a 2-D array, got shape {rows.shape}")
+        if fmt is None and rows.dtype.kind in "iu" and rows.shape[1] == k:
+            # An integer table (labels.csv has a row per input point): one join of the
+            # decimal strings, the same text as the row loop, many times faster.
+            with atomic_write(path, "w") as fh:
+                fh.write(",".join(names) + "\n")
+                line = ",".join(["%d"] * k) + "\n"
+                for start in range(0, len(rows), 1 << 16):  # bounded temporaries
+                    block = rows[start:start + (1 << 16)]
+                    fh.write((line * len(block)) % tuple(block.ravel().tolist()))
+            return
         rows = rows.tolist()  # Python scalars format several times faster than numpy ones
     with atomic_write(path, "w") as fh:
         fh.write(",".join(names) + "\n")
