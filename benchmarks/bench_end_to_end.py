@@ -5,8 +5,14 @@ Run:  python benchmarks/bench_end_to_end.py [--sizes 250000,500000,1000000] [--w
 Each size is the noisy plane pair of the paper (d = 0.02, noise 22.5 % of d, (x, y) in
 [-0.5, 0.5]^2), written to a .npy file and fitted by the command line in a fresh process
 with automatic reference points; the peak resident memory of that process is read from
-getrusage. Prints seconds per stage (from summary.json), the total, the peak memory and
-the time ratio between consecutive sizes (linear cost: doubling n costs <= 2.2x).
+getrusage. Prints seconds per stage (from summary.json), the rest of the command (reading,
+writing every output file, start-up), the total, the peak memory and the time ratio between
+consecutive sizes (linear cost: doubling n costs <= 2.2x).
+
+The floor of issue 11 is timed in this process right before each fit: ``np.load`` of the
+cloud, ``cKDTree`` of its points and a k = 16 query of all of them (one thread), the least
+any method that looks at every point's neighbours must spend; ``vs floor`` is the fit's wall
+time over it.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.bench.metrics import label_accuracy, target_error
@@ -32,6 +39,11 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
     src = tmp / f"cloud-{n_points}.npy"
     np.save(src, data.points)
     out = tmp / f"out-{n_points}"
+    t0 = time.perf_counter()
+    pts = np.load(src)
+    cKDTree(pts).query(pts, k=16)
+    floor = time.perf_counter() - t0
+    del pts
     before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
     t0 = time.perf_counter()
     subprocess.run(
@@ -62,6 +74,7 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
     return {
         "n": n_points,
         "wall": wall,
+        "floor": floor,
         "peak_gib": max(peak, before) / 2**20,
         "stages": summary["run"]["timings"],
         "references": m,
@@ -82,10 +95,12 @@ def main() -> None:
             rows.append(run(n, args.workers, Path(tmp)))
             r = rows[-1]
             stages = "  ".join(f"{k} {v:.2f}" for k, v in r["stages"].items())
+            rest = r["wall"] - sum(r["stages"].values())
             print(
-                f"n={n:>8d}  wall {r['wall']:.1f} s  peak {r['peak_gib']:.2f} GiB  "
+                f"n={n:>8d}  wall {r['wall']:.1f} s  floor {r['floor']:.1f} s  "
+                f"vs floor {r['wall'] / r['floor']:.1f}x  peak {r['peak_gib']:.2f} GiB  "
                 f"refs {r['references']}  err/d {r['err_over_d']:.3f}  "
-                f"labels {100 * r['labels']:.2f} %  | {stages}",
+                f"labels {100 * r['labels']:.2f} %  | {stages}  rest {rest:.2f}",
                 flush=True,
             )
     for a, b in itertools.pairwise(rows):

@@ -215,6 +215,20 @@ class SheetJets:
         cols += [query[:, a] * query[:, b] for a in range(d) for b in range(a, d)]
         return np.stack(cols, axis=1)
 
+    @staticmethod
+    def _offset_gradients(query: np.ndarray) -> np.ndarray:
+        """(q, F, d) derivatives of :meth:`_offset_features` in the query coordinates."""
+        q, d = query.shape
+        out = np.zeros((q, 1 + d + d * (d + 1) // 2, d))
+        out[:, 1:1 + d, :] = np.eye(d)
+        f = 1 + d
+        for a in range(d):
+            for b in range(a, d):
+                out[:, f, a] += query[:, b]
+                out[:, f, b] += query[:, a]
+                f += 1
+        return out
+
     def _query(self, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tree, ok = self._tree()
         k = min(self.k, len(ok))
@@ -224,8 +238,8 @@ class SheetJets:
         return dist, nb
 
     def _plan_block(self, Q: np.ndarray, dist: np.ndarray, nb: np.ndarray) -> tuple:
-        """What a blend at Q takes from the references alone: weights (c, k), their normals
-        (c, k, d), the blended normal (c, d), the cosines (c, k) and the monomials (c, F)."""
+        """What a blend at Q takes from the references alone: weights (c, k), the blended
+        normal (c, d), the cosines (c, k) and the monomials (c, F)."""
         _, ok = self._tree()
         # Wendland C2 weights on each reference's own ball: continuous in Q, and 0 where the
         # jet was not fitted.
@@ -238,7 +252,7 @@ class SheetJets:
             normal /= np.linalg.norm(normal, axis=1, keepdims=True)
             # A step δ along the blended normal rises δ·cos along n_i.
             cosine = np.maximum(_dot_last(Nn, normal[:, None, :]), 0.5)
-        return w, Nn, normal, cosine, self._offset_features(Q)
+        return w, normal, cosine, self._offset_features(Q)
 
     def _offset_block(self, nb, w, cosine, psi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Blended offsets (c, s), NaN without a jet, with the weights ws (c, k, s), wsum."""
@@ -266,7 +280,7 @@ class SheetJets:
             dist, nb = self._query(Q) if len(ok) else (None, None)
             if nb is None:
                 break
-            w, _, _, cosine, psi = self._plan_block(Q, dist, nb)
+            w, _, cosine, psi = self._plan_block(Q, dist, nb)
             parts.append((nb.astype(np.int32), w, cosine, psi))
         if not parts:
             return BlendPlan(np.zeros((len(query), 0), np.int32), np.zeros((len(query), 0)),
@@ -319,7 +333,7 @@ class SheetJets:
             "std": np.full((q, s), np.nan),
             "weight": np.zeros((q, s)),
         }
-        _, ok, coef, cov, _, _ = self._prepared
+        _, ok, coef, cov, _, quad = self._prepared
         if len(ok) == 0 or q == 0:
             return out
         X, B = self.references[ok], self.basis[ok]
@@ -329,7 +343,7 @@ class SheetJets:
         for start in range(0, q, chunk):
             Q = query[start:start + chunk]
             dist, nb = self._query(Q)
-            w, Nn, normal, cosine, psi = self._plan_block(Q, dist, nb)
+            w, normal, cosine, psi = self._plan_block(Q, dist, nb)
             off, ws, wsum = self._offset_block(nb, w, cosine, psi)
             have = wsum > 0
             sl = slice(start, start + len(Q))
@@ -339,23 +353,23 @@ class SheetJets:
                 out["weight"][sl] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
                 continue
-            Bn = B[nb]
-            t = _dot_last(Bn, (Q[:, None, :] - X[nb])[:, :, None, :])  # (c, k, q)
-            phi = jet_features(t, degree)  # (c, k, p)
             with np.errstate(invalid="ignore", divide="ignore"):
                 if std:
+                    t = _dot_last(B[nb], (Q[:, None, :] - X[nb])[:, :, None, :])  # (c, k, q)
+                    phi = jet_features(t, degree)  # (c, k, p)
                     # φᵀ Cov φ as (Cov φ)·φ: two products instead of einsum's triple loop.
                     cphi = np.einsum("ckspq,ckq->cksp", cov[nb], phi)
                     var = np.einsum("cksp,ckp->cks", cphi, phi)
                     sd = np.sum(ws * np.sqrt(np.maximum(var, 0)), axis=1) / wsum
                     out["std"][sl] = np.where(have, sd, np.nan)
-                grad = _jet_gradient(t, coef[nb], degree)  # (c, k, s, q)
-                sn = np.repeat(Nn[:, :, None, :], s, axis=2)
-                for i in range(qdim):
-                    sn -= grad[..., i, None] * Bn[:, :, None, i, :]
-                sn /= np.linalg.norm(sn, axis=3, keepdims=True)
-                sn = np.sum(ws[..., None] * sn, axis=1)
-                sn /= np.linalg.norm(sn, axis=2, keepdims=True)
+                # The normal of jet i's sheet, n_i − B_iᵀ ∂a/∂t, is −∇_Q (a − h): the gradient
+                # of its quadratic in Q.
+                c, k = nb.shape
+                qn = quad[nb].reshape(c, k * s, -1)
+                sn = -np.matmul(qn, self._offset_gradients(Q)).reshape(c, k, s, d)
+                sn /= np.sqrt(np.einsum("ckse,ckse->cks", sn, sn))[..., None]
+                sn = np.einsum("cks,ckse->cse", ws, sn)
+                sn /= np.sqrt(np.einsum("cse,cse->cs", sn, sn))[..., None]
             out["sheet_normal"][sl] = np.where(have[:, :, None], sn, np.nan)
         return out
 
