@@ -483,6 +483,12 @@ default "batch"
         -------
         self
         """
+        from mmcsa_sym.parallel import threads
+
+        with threads(self.n_jobs if isinstance(self.n_jobs, int) else 1):
+            return self._fit(points, references)
+
+    def _fit(self, points: np.ndarray, references: np.ndarray | None) -> MMCSA:
         from mmcsa_sym.io import validate_points
         from mmcsa_sym.local import solve_local_models
         from mmcsa_sym.neighbourhoods import find_neighbourhoods, global_thickness, local_frames

@@ -35,6 +35,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
+from mmcsa_sym.parallel import map_blocks
 from mmcsa_sym.sheets import tangent_basis
 
 __all__ = [
@@ -273,18 +274,18 @@ class SheetJets:
         weights.
         """
         query = np.asarray(query, dtype=float)
-        parts = []
         _, ok = self._tree()
-        for start in range(0, len(query), chunk):
-            Q = query[start:start + chunk]
-            dist, nb = self._query(Q) if len(ok) else (None, None)
-            if nb is None:
-                break
-            w, _, cosine, psi = self._plan_block(Q, dist, nb)
-            parts.append((nb.astype(np.int32), w, cosine, psi))
-        if not parts:
+        if len(ok) == 0 or len(query) == 0:
             return BlendPlan(np.zeros((len(query), 0), np.int32), np.zeros((len(query), 0)),
                              np.zeros((len(query), 0)), np.zeros((len(query), 0)))
+
+        def block(sl: slice) -> tuple:
+            Q = query[sl]
+            dist, nb = self._query(Q)
+            w, _, cosine, psi = self._plan_block(Q, dist, nb)
+            return nb.astype(np.int32), w, cosine, psi
+
+        parts = map_blocks(block, len(query), chunk)
         return BlendPlan(*(np.concatenate(a) for a in zip(*parts, strict=True)))
 
     def offsets(self, plan: BlendPlan, chunk: int = 1 << 14) -> np.ndarray:
@@ -293,10 +294,13 @@ class SheetJets:
         out = np.full((q, self.s), np.nan)
         if plan.nb.shape[1] == 0:
             return out
-        for start in range(0, q, chunk):
-            sl = slice(start, start + chunk)
+        self._prepared  # built once here, not by every thread  # noqa: B018
+
+        def block(sl: slice) -> None:
             out[sl] = self._offset_block(plan.nb[sl], plan.w[sl], plan.cosine[sl],
                                          plan.psi[sl])[0]  # fmt: skip
+
+        map_blocks(block, q, chunk)
         return out
 
     def blend(self, query: np.ndarray, *, full: bool = True, std: bool = True,
@@ -340,19 +344,19 @@ class SheetJets:
         p = coef.shape[2]
         qdim = d - 1
         degree = {1: 0, 1 + qdim: 1}.get(p, 2)
-        for start in range(0, q, chunk):
-            Q = query[start:start + chunk]
+
+        def block(sl: slice) -> None:
+            Q = query[sl]
             dist, nb = self._query(Q)
             w, normal, cosine, psi = self._plan_block(Q, dist, nb)
             off, ws, wsum = self._offset_block(nb, w, cosine, psi)
             have = wsum > 0
-            sl = slice(start, start + len(Q))
             out["offset"][sl] = off
             out["normal"][sl] = normal
             with np.errstate(invalid="ignore", divide="ignore"):
                 out["weight"][sl] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
-                continue
+                return
             with np.errstate(invalid="ignore", divide="ignore"):
                 if std:
                     t = _dot_last(B[nb], (Q[:, None, :] - X[nb])[:, :, None, :])  # (c, k, q)
@@ -371,6 +375,8 @@ class SheetJets:
                 sn = np.einsum("cks,ckse->cse", ws, sn)
                 sn /= np.sqrt(np.einsum("cse,cse->cs", sn, sn))[..., None]
             out["sheet_normal"][sl] = np.where(have[:, :, None], sn, np.nan)
+
+        map_blocks(block, q, chunk)
         return out
 
 

@@ -40,6 +40,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets
+from mmcsa_sym.parallel import n_threads
 
 __all__ = [
     "MAX_CELLS",
@@ -198,7 +199,8 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
                        axis=-1).reshape(-1, 3)
     centers = lo + (corners * B + B / 2) * h
     half_diag = np.sqrt(3) * B * h / 2
-    near_block, _ = tree.query(centers, distance_upper_bound=half_diag + tau + 2 * h)
+    near_block, _ = tree.query(centers, distance_upper_bound=half_diag + tau + 2 * h,
+                               workers=n_threads())
     ok = np.flatnonzero(mid.valid[:, 0])
     ref_tree = cKDTree(mid.references[ok])
     far = 10.0 * h
@@ -229,7 +231,7 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
         near = cand & (np.abs(f1) < _NEAR * h)
         if not near.any():
             continue
-        dist, _ = tree.query(nodes[near], distance_upper_bound=tau)
+        dist, _ = tree.query(nodes[near], distance_upper_bound=tau, workers=n_threads())
         vol = np.where(f1 < 0, -far, far)
         fn = _implicit(mid, nodes[near])
         vol[near] = np.where(np.isfinite(fn), fn, far)
@@ -292,7 +294,8 @@ def _contour_2d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
 
     idx = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), axis=-1)
     nodes = lo + idx.reshape(-1, 2) * h
-    dist, _ = tree.query(nodes, distance_upper_bound=tau + 2 * np.sqrt(2) * h)
+    dist, _ = tree.query(nodes, distance_upper_bound=tau + 2 * np.sqrt(2) * h,
+                         workers=n_threads())
     vol = np.full(len(nodes), np.nan)
     ev = np.isfinite(dist)
     vol[ev] = _implicit(mid, nodes[ev])

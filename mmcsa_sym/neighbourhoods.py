@@ -49,6 +49,7 @@ from scipy.spatial.distance import pdist
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.geometry import canonical_sign, fit_graphs, quadratic_design, weighted_pca
 from mmcsa_sym.io import validate_points
+from mmcsa_sym.parallel import n_threads
 
 __all__ = [
     "WEIGHTS",
@@ -172,7 +173,7 @@ def k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray
     copy of the cloud would get other balls (and another thickness).
     """
     k = min(k, tree.n)
-    dist, _ = tree.query(centers, k=[k])
+    dist, _ = tree.query(centers, k=[k], workers=n_threads())
     return dist[:, 0] * (1 + 1e-9)
 
 
@@ -509,7 +510,7 @@ def local_frames(
     tree = tree_for(pts, tree)
     if isinstance(radius_or_k, int | np.integer) and not isinstance(radius_or_k, bool):
         k = min(_check_positive_int(radius_or_k, "radius_or_k"), n)
-        _, idx = tree.query(ctr, k=[*range(1, k + 1)])
+        _, idx = tree.query(ctr, k=[*range(1, k + 1)], workers=n_threads())
     else:
         radii = np.broadcast_to(np.asarray(radius_or_k, dtype=float), (len(ctr),)).copy()
         if not np.all(np.isfinite(radii) & (radii > 0)):
@@ -807,7 +808,8 @@ def find_neighbourhoods(
     # Counts on slightly larger balls (a ball of radius 0 finds nothing in cKDTree); the exact
     # ball |P - X| <= r is cut from the query below.
     counts = np.asarray(
-        tree.query_ball_point(refs, _search_bound(radius), return_length=True),
+        tree.query_ball_point(refs, _search_bound(radius), return_length=True,
+                              workers=n_threads()),
         dtype=np.intp,
     ).reshape(m)
     kmax = int(counts.max(initial=0))
@@ -827,7 +829,8 @@ def find_neighbourhoods(
         if k_chunk == 0:
             continue
         bound = float(_search_bound(radius[rows].max()))
-        _, idx = tree.query(refs[rows], k=[*range(1, k_chunk + 1)], distance_upper_bound=bound)
+        _, idx = tree.query(refs[rows], k=[*range(1, k_chunk + 1)], distance_upper_bound=bound,
+                            workers=n_threads())
         # Exact distances and a deterministic (distance, index) order; the ball is |P - X| <= r.
         safe = np.minimum(idx, n - 1)
         exact = np.linalg.norm(pts[safe] - refs[rows, None, :], axis=2)

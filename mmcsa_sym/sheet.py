@@ -15,6 +15,7 @@ import numpy as np
 
 from mmcsa_sym.jets import SheetJets
 from mmcsa_sym.meshing import MiddleMesh, large_components
+from mmcsa_sym.parallel import n_threads
 
 __all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 
@@ -294,7 +295,7 @@ def _near_own_points(vertices: np.ndarray, normals: np.ndarray, own: np.ndarray,
     gap = float(np.median(tree.query(sample, k=2)[0][:, 1]))
     reach = spacing + 2.0 * gap + 2.0 * (sigma if np.isfinite(sigma) else 0.0)
     kk = min(k, len(own))
-    dist, idx = tree.query(vertices, k=kk, distance_upper_bound=reach)
+    dist, idx = tree.query(vertices, k=kk, distance_upper_bound=reach, workers=n_threads())
     if kk == 1:
         dist, idx = dist[:, None], idx[:, None]
     found = np.isfinite(dist)

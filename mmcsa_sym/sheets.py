@@ -38,6 +38,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.geometry import tangent_basis
+from mmcsa_sym.parallel import map_blocks
 
 __all__ = [
     "collapsed_sheets",
@@ -568,8 +569,8 @@ def label_points(
     level = np.einsum("isd,id->is", T, N)  # T_ij·n_i
     coef = _sheet_jets(tree, X, N, T, basis) if curvature else None
 
-    for start in range(0, n, chunk):
-        P = points[start:start + chunk]
+    def block(sl: slice) -> None:
+        P = points[sl]
         finite = np.isfinite(P).all(axis=1)
         P = np.where(finite[:, None], P, X[0])  # placeholder rows, labelled −1 below
         dist, nb = tree.query(P, k=k)
@@ -586,7 +587,9 @@ def label_points(
             two = np.partition(blend, 1, axis=1)[:, :2]
             lab[two[:, 1] - two[:, 0] < margin * two[:, 1]] = -1
         lab[(dist[:, 0] > max_distance) | ~finite] = -1
-        labels[start:start + chunk] = lab
+        labels[sl] = lab
+
+    map_blocks(block, n, chunk)
     return labels
 
 

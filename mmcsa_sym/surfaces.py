@@ -35,6 +35,7 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets, fit_jets, fit_wall_thickness
 from mmcsa_sym.meshing import grid_spacing, mesh_middle
+from mmcsa_sym.parallel import n_threads
 from mmcsa_sym.sheet import Sheet, build_sheets
 from mmcsa_sym.spec import ModelSpec
 
@@ -171,7 +172,7 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
     if cache is not None and cache.get("key") == key:
         inside, plan = cache["inside"], cache["plan"]
     else:
-        dist_ref, near = tree.query(points)
+        dist_ref, near = tree.query(points, workers=n_threads())
         inside = dist_ref <= np.asarray(radius)[ok][near]
         plan = jets.plan(points[inside])
         if cache is not None:

@@ -1,0 +1,73 @@
+"""Threads after the local solves (mmcsa_sym.parallel): the same results on any number of them."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+
+from mmcsa_sym import MMCSA
+from mmcsa_sym.bench.datasets import plane_pair
+from mmcsa_sym.parallel import map_blocks, n_threads, threads
+from mmcsa_sym.sheets import label_points
+
+
+def test_map_blocks_runs_every_slice_once_in_order_on_the_threads_asked_for():
+    seen = []
+
+    def fn(sl):
+        seen.append(threading.get_ident())
+        assert n_threads() == 1  # a block starts no threads of its own
+        return (sl.start, sl.stop)
+
+    assert n_threads() == 1
+    with threads(3):
+        assert n_threads() == 3
+        got = map_blocks(fn, 10, 3)
+    assert n_threads() == 1
+    assert got == [(0, 3), (3, 6), (6, 9), (9, 10)]
+    assert threading.get_ident() not in seen  # the blocks ran on the pool's threads
+    assert map_blocks(fn, 0, 4) == []
+    with threads(0):  # at least one
+        assert n_threads() == 1
+
+
+def test_blends_and_labels_do_not_depend_on_the_threads():
+    data = plane_pair(n=4000, noise_fraction=0.2, grid=4, seed=5)
+    est = MMCSA("two-planes").fit(data.points)
+    sheet = est.sheets_[0]
+    jets = sheet._jets
+    rng = np.random.default_rng(0)
+    # Query points in many blocks of the blend (16384 points each).
+    query = np.concatenate([(data.points - sheet._center) / sheet._scale] * 10)
+    query += rng.normal(scale=1e-3, size=query.shape)
+    one = jets.blend(query)
+    plan1 = jets.plan(query)
+    off1 = jets.offsets(plan1)
+    lab1 = label_points(data.points, est.references_, est.normals_, est.targets_, chunk=512)
+    with threads(2):
+        two = jets.blend(query)
+        plan2 = jets.plan(query)
+        off2 = jets.offsets(plan2)
+        lab2 = label_points(data.points, est.references_, est.normals_, est.targets_, chunk=512)
+    for key in one:
+        assert np.array_equal(one[key], two[key], equal_nan=True), key
+    for a, b in zip(vars(plan1).values(), vars(plan2).values(), strict=True):
+        assert np.array_equal(a, b)
+    assert np.array_equal(off1, off2, equal_nan=True)
+    assert np.array_equal(off1, one["offset"], equal_nan=True)  # the plan is the blend's
+    assert np.array_equal(lab1, lab2)
+
+
+@pytest.mark.slow
+def test_a_fit_on_two_threads_equals_the_fit_on_one():
+    data = plane_pair(n=20000, noise_fraction=0.2, grid=4, seed=6)
+    one = MMCSA("two-planes", n_jobs=1).fit(data.points)
+    two = MMCSA("two-planes", n_jobs=2).fit(data.points)
+    assert np.array_equal(one.labels_, two.labels_)
+    assert np.array_equal(one.targets_, two.targets_, equal_nan=True)
+    assert np.array_equal(one.thickness_, two.thickness_, equal_nan=True)
+    for a, b in zip(one.sheets_, two.sheets_, strict=True):
+        assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
+        assert np.array_equal(a.mesh.faces, b.mesh.faces)
