@@ -532,8 +532,12 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels):
     too far out at sigma = 0.225 d. Starting from the product solution, each
     point is assigned to its nearest component and each component is refitted
     by weighted least squares to its own points (same variables, same
-    constraint), until the assignment is stable. The truncation bias left is
-    about 0.002 d at sigma = 0.225 d. Where a refit fails, ``strict`` (a
+    constraint), until the assignment is stable. With weights of the distance in
+    the tangent plane the refit is unbiased (sheets within 0.002 d at sigma =
+    0.225 d); the Gauss weights (4) of the 3-D distance favour, within each sheet,
+    the points nearer the middle, which pulls the refitted sheets inward (0.04 d
+    each on k = 200 balls, 0.013 d with the estimator's balls) while it roughly
+    cancels the product's outward bias. Where a refit fails, ``strict`` (a
     backend other than the reference) marks the row not ok, so that the
     reference solves it again; otherwise the row keeps its last x.
     """
