@@ -260,8 +260,9 @@ def plot_fit(
         ax_mesh.set_title("sheet meshes", fontsize=9)
         ax_t = fig.add_subplot(1, 3, 2, projection="3d")
         _draw_thickness_3d(fig, ax_t, est, max_faces, units, norm, cmap)
+        # The 3-D axes' z label sits outside their box: the bar keeps clear of it.
         fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax_t, shrink=0.6,
-                     label=_units("wall thickness", units))
+                     pad=0.14, label=_units("wall thickness", units))
         ax_t.set_title("thickness over the middle surface", fontsize=9)
         ax = fig.add_subplot(1, 3, 3)
         c, t, n = _section_frame(est)
