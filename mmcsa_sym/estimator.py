@@ -485,7 +485,7 @@ default "batch"
         """
         from mmcsa_sym.parallel import threads
 
-        with threads(self.n_jobs if isinstance(self.n_jobs, int) else 1):
+        with threads(self.n_jobs):
             return self._fit(points, references)
 
     def _fit(self, points: np.ndarray, references: np.ndarray | None) -> MMCSA:

@@ -255,16 +255,18 @@ class SheetJets:
             cosine = np.maximum(_dot_last(Nn, normal[:, None, :]), 0.5)
         return w, normal, cosine, self._offset_features(Q)
 
-    def _offset_block(self, nb, w, cosine, psi) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Blended offsets (c, s), NaN without a jet, with the weights ws (c, k, s), wsum."""
+    def _offset_block(self, nb, w, cosine, psi) -> tuple[np.ndarray, ...]:
+        """Blended offsets (c, s), NaN without a jet, with the weights ws (c, k, s), wsum and
+        the blended jets' quadratics (c, k, s, F)."""
         _, _, _, _, valid, quad = self._prepared
         # a − h of every jet at Q, from its quadratic in the global coordinates.
-        a_h = np.einsum("cksf,cf->cks", quad[nb], psi)
+        qn = quad[nb]
+        a_h = np.einsum("cksf,cf->cks", qn, psi)
         ws = w[:, :, None] * valid[nb]
         wsum = ws.sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             off = np.sum(ws * (a_h / cosine[:, :, None]), axis=1) / wsum
-        return np.where(wsum > 0, off, np.nan), ws, wsum
+        return np.where(wsum > 0, off, np.nan), ws, wsum, qn
 
     def plan(self, query: np.ndarray, chunk: int = 1 << 14) -> BlendPlan:
         """The part of a blend at ``query`` that depends on the references only.
@@ -337,7 +339,7 @@ class SheetJets:
             "std": np.full((q, s), np.nan),
             "weight": np.zeros((q, s)),
         }
-        _, ok, coef, cov, _, quad = self._prepared
+        _, ok, coef, cov, _, _ = self._prepared
         if len(ok) == 0 or q == 0:
             return out
         X, B = self.references[ok], self.basis[ok]
@@ -349,7 +351,7 @@ class SheetJets:
             Q = query[sl]
             dist, nb = self._query(Q)
             w, normal, cosine, psi = self._plan_block(Q, dist, nb)
-            off, ws, wsum = self._offset_block(nb, w, cosine, psi)
+            off, ws, wsum, qn = self._offset_block(nb, w, cosine, psi)
             have = wsum > 0
             out["offset"][sl] = off
             out["normal"][sl] = normal
@@ -369,7 +371,7 @@ class SheetJets:
                 # The normal of jet i's sheet, n_i − B_iᵀ ∂a/∂t, is −∇_Q (a − h): the gradient
                 # of its quadratic in Q.
                 c, k = nb.shape
-                qn = quad[nb].reshape(c, k * s, -1)
+                qn = qn.reshape(c, k * s, -1)
                 sn = -np.matmul(qn, self._offset_gradients(Q)).reshape(c, k, s, d)
                 sn /= np.sqrt(np.einsum("ckse,ckse->cks", sn, sn))[..., None]
                 sn = np.einsum("cks,ckse->cse", ws, sn)
@@ -466,22 +468,6 @@ def blend_values(jets: SheetJets, query: np.ndarray, values: np.ndarray,
         with np.errstate(invalid="ignore", divide="ignore"):
             out[start:start + len(Q)] = (w * np.nan_to_num(V[nb])).sum(axis=1) / w.sum(axis=1)
     return out
-
-
-def _jet_gradient(t: np.ndarray, coef: np.ndarray, degree: int) -> np.ndarray:
-    """∂a/∂t of every jet: t (c, k, q), coef (c, k, s, p) -> (c, k, s, q)."""
-    c, k, q = t.shape
-    s = coef.shape[2]
-    if degree == 0:
-        return np.zeros((c, k, s, q))
-    lin = coef[..., 1:1 + q]
-    if degree == 1:
-        return lin
-    if q == 1:
-        return lin + coef[..., 2:3] * t[:, :, None, :]
-    u, v = t[:, :, None, 0], t[:, :, None, 1]
-    cuu, cuv, cvv = coef[..., 3], coef[..., 4], coef[..., 5]
-    return lin + np.stack([cuu * u + cuv * v, cuv * u + cvv * v], axis=-1)
 
 
 def _ball_coordinates(points: np.ndarray, labels: np.ndarray, references: np.ndarray,

@@ -18,6 +18,8 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any
 
+import numpy as np
+
 __all__ = ["map_blocks", "n_threads", "threads"]
 
 _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_threads", default=1)
@@ -25,8 +27,13 @@ _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_thread
 
 @contextmanager
 def threads(n: int) -> Iterator[None]:
-    """Run the block loops of :func:`map_blocks` (and the KD-tree queries) on ``n`` threads."""
-    token = _THREADS.set(max(1, int(n)))
+    """Run the block loops of :func:`map_blocks` (and the KD-tree queries) on ``n`` threads.
+
+    ``n`` is an estimator's ``n_jobs`` as given: anything but an integer >= 1 (not validated
+    yet, or a bool) means one thread.
+    """
+    ok = isinstance(n, int | np.integer) and not isinstance(n, bool) and n >= 1
+    token = _THREADS.set(int(n) if ok else 1)
     try:
         yield
     finally:

@@ -29,8 +29,9 @@ def test_map_blocks_runs_every_slice_once_in_order_on_the_threads_asked_for():
     assert got == [(0, 3), (3, 6), (6, 9), (9, 10)]
     assert threading.get_ident() not in seen  # the blocks ran on the pool's threads
     assert map_blocks(fn, 0, 4) == []
-    with threads(0):  # at least one
-        assert n_threads() == 1
+    for bad in (0, -2, True, "2", None):  # n_jobs before validation: one thread
+        with threads(bad):
+            assert n_threads() == 1
 
 
 def test_blends_and_labels_do_not_depend_on_the_threads():

@@ -154,58 +154,65 @@ def write_fit(
     from mmcsa_sym.parallel import threads
 
     # The side points' blends run on the fit's threads (results do not depend on them).
-    n_jobs = getattr(est, "n_jobs", 1)
-    with threads(n_jobs if isinstance(n_jobs, int) else 1):
-        if mesh_format not in MESH_FORMATS:
-            raise ValueError(f"mesh_format must be one of {', '.join(MESH_FORMATS)}, "
-                             f"got {mesh_format!r}")
+    with threads(getattr(est, "n_jobs", 1)):
+        return _write_fit(est, out_dir, overwrite=overwrite, preview=preview, points=points,
+                          extra=extra, step=step, step_unit=step_unit,
+                          mesh_format=mesh_format)
+
+
+def _write_fit(est, out_dir, *, overwrite, preview, points, extra, step, step_unit,
+               mesh_format) -> list[Path]:
+    """:func:`write_fit` on the threads it set."""
+    if mesh_format not in MESH_FORMATS:
+        raise ValueError(f"mesh_format must be one of {', '.join(MESH_FORMATS)}, "
+                         f"got {mesh_format!r}")
+    if step:
+        from mmcsa_sym.io.step import require_cad
+
+        require_cad()
+    names = []
+    with staged_output(out_dir, overwrite=overwrite) as stage:
+        header, rows = targets_table(est)
+        write_csv(stage / "targets.csv", header, rows)
+        names.append("targets.csv")
+        labels = np.column_stack([np.arange(len(est.labels_)), est.labels_])
+        write_csv(stage / "labels.csv", ["index", "sheet"], labels)
+        names.append("labels.csv")
+        d = est.targets_.shape[2]
+        ext = mesh_format if d == 3 else "csv"
+        pext = "ply" if d == 3 else "csv"
+        sheets = est.sheets_
+        for j, sheet in enumerate(sheets):
+            wall = None
+            if j == len(sheets) - 1 and j > 0 and d == 3:
+                # The last sheet has no next one; its wall thickness is the previous pair's,
+                # seen from this side.
+                wall = -sheets[j - 1].distance(sheet.mesh.vertices) if sheet.mesh.n_vertices \
+                    else np.zeros(0)
+            write_sheet(stage / f"sheet-{j}.{ext}", sheet, wall)
+            names.append(f"sheet-{j}.{ext}")
+            if points is not None:
+                write_side_points(stage / f"points-{j}.{pext}", sheet, points[est.labels_ == j])
+                names.append(f"points-{j}.{pext}")
         if step:
-            from mmcsa_sym.io.step import require_cad
+            from mmcsa_sym.atlas import sheet_patches
+            from mmcsa_sym.io.step import write_step
 
-            require_cad()
-        names = []
-        with staged_output(out_dir, overwrite=overwrite) as stage:
-            header, rows = targets_table(est)
-            write_csv(stage / "targets.csv", header, rows)
-            names.append("targets.csv")
-            labels = np.column_stack([np.arange(len(est.labels_)), est.labels_])
-            write_csv(stage / "labels.csv", ["index", "sheet"], labels)
-            names.append("labels.csv")
-            d = est.targets_.shape[2]
-            ext = mesh_format if d == 3 else "csv"
-            pext = "ply" if d == 3 else "csv"
-            sheets = est.sheets_
-            for j, sheet in enumerate(sheets):
-                wall = None
-                if j == len(sheets) - 1 and j > 0 and d == 3:
-                    # The last sheet has no next one; its wall thickness is the previous pair's,
-                    # seen from this side.
-                    wall = -sheets[j - 1].distance(sheet.mesh.vertices) if sheet.mesh.n_vertices \
-                        else np.zeros(0)
-                write_sheet(stage / f"sheet-{j}.{ext}", sheet, wall)
-                names.append(f"sheet-{j}.{ext}")
-                if points is not None:
-                    write_side_points(stage / f"points-{j}.{pext}", sheet, points[est.labels_ == j])
-                    names.append(f"points-{j}.{pext}")
-            if step:
-                from mmcsa_sym.atlas import sheet_patches
-                from mmcsa_sym.io.step import write_step
+            for j, sheet in enumerate(est.sheets_):
+                patches = sheet_patches(sheet)
+                if patches:
+                    write_step(stage / f"sheet-{j}.step", patches, unit=step_unit)
+                    names.append(f"sheet-{j}.step")
+        summary = est.summary()
+        if extra:
+            summary.update(extra)
+        write_json(stage / "summary.json", summary)
+        names.append("summary.json")
+        if preview and points is not None:
+            from mmcsa_sym.plotting import plot_fit, plot_thickness
 
-                for j, sheet in enumerate(est.sheets_):
-                    patches = sheet_patches(sheet)
-                    if patches:
-                        write_step(stage / f"sheet-{j}.step", patches, unit=step_unit)
-                        names.append(f"sheet-{j}.step")
-            summary = est.summary()
-            if extra:
-                summary.update(extra)
-            write_json(stage / "summary.json", summary)
-            names.append("summary.json")
-            if preview and points is not None:
-                from mmcsa_sym.plotting import plot_fit, plot_thickness
-
-                plot_fit(est, points, stage / "preview.png")
-                names.append("preview.png")
-                plot_thickness(est, stage / "thickness.png")
-                names.append("thickness.png")
-        return [Path(out_dir) / n for n in names]
+            plot_fit(est, points, stage / "preview.png")
+            names.append("preview.png")
+            plot_thickness(est, stage / "thickness.png")
+            names.append("thickness.png")
+    return [Path(out_dir) / n for n in names]

@@ -136,8 +136,8 @@ def write_csv(
         if rows.ndim != 2:
             raise ValueError(f"write_csv: rows must be a 2-D array, got shape {rows.shape}")
         if fmt is None and rows.dtype.kind in "iu" and rows.shape[1] == k:
-            # An integer table (labels.csv has a row per input point): one join of the
-            # decimal strings, the same text as the row loop, many times faster.
+            # An integer table (labels.csv has a row per input point): one %-format per
+            # block of rows, the same text as the row loop, many times faster.
             with atomic_write(path, "w") as fh:
                 fh.write(",".join(names) + "\n")
                 line = ",".join(["%d"] * k) + "\n"

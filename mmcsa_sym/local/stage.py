@@ -337,13 +337,6 @@ class RowResults:
                 self.residuals[r] = other.residuals[j]
 
 
-def _spreads(q: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Weighted standard deviations (d,) of q (k, d) along its principal directions, descending."""
-    centroid = w @ q / w.sum()
-    dq = q - centroid
-    return np.sqrt(np.maximum(np.linalg.eigvalsh((dq * w[:, None]).T @ dq)[::-1], 0.0))
-
-
 def prepare_neighbourhood(
     model: SymbolicModel,
     reference: np.ndarray,
@@ -387,19 +380,58 @@ def prepare_neighbourhood(
 
 
 def _check(model: SymbolicModel, q, w, length) -> tuple[Status, str] | None:
-    """Why a prepared neighbourhood cannot be solved, or None."""
-    k_eff = int(np.count_nonzero(w > 0))
-    if k_eff < model.n_variables:
-        detail = f"{k_eff} weighted neighbours for {model.n_variables} unknowns"
-        return Status.TOO_FEW_NEIGHBOURS, detail
-    if not (length > 0) or not np.all(np.isfinite(q)):
-        return Status.DEGENERATE, "all neighbours coincide with X"
-    spread = _spreads(q, w)
-    if not spread[0] > 0:
-        return Status.DEGENERATE, "the weighted neighbours coincide"
-    if model.dim == 3 and spread[1] < MIN_SURFACE_SPREAD * spread[0]:
-        return Status.DEGENERATE, "the weighted neighbours are collinear"
-    return None
+    """Why a prepared neighbourhood cannot be solved, or None (:func:`_checks` of one row)."""
+    status, detail = _checks(model, np.asarray(q, dtype=float)[None],
+                             np.asarray(w, dtype=float)[None], np.array([float(length)]),
+                             np.array([len(q)]))  # fmt: skip
+    return None if status[0] < 0 else (Status(status[0]), detail[0])
+
+
+def _checks(model: SymbolicModel, q, w, length, count) -> tuple[np.ndarray, list[str]]:
+    """Why each of m prepared, zero-padded rows cannot be solved.
+
+    Parameters
+    ----------
+    q : (m, K, d) float
+    w : (m, K) float        0 on the padding
+    length : (m,) float
+    count : (m,) int
+
+    Returns
+    -------
+    status : (m,) int       -1 where the row can be solved, else a :class:`Status`
+    detail : list of m str
+    """
+    m, size, dim = q.shape
+    real = np.arange(size)[None, :] < np.asarray(count)[:, None]
+    status = np.full(m, -1, dtype=np.int64)
+    detail = [""] * m
+    k_eff = np.count_nonzero(w > 0, axis=1)
+    few = k_eff < model.n_variables
+    flat = ~few & ~((length > 0) & np.all(np.isfinite(q), axis=(1, 2)))
+    rows = np.flatnonzero(~few & ~flat)
+    spread = np.zeros((m, dim))
+    if rows.size:
+        # Weighted standard deviations along the principal directions, descending.
+        qa, wa = q[rows], w[rows]
+        centroid = np.sum(wa[:, :, None] * qa, axis=1) / np.sum(wa, axis=1)[:, None]
+        dq = np.where(real[rows][:, :, None], qa - centroid[:, None, :], 0.0)
+        cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
+        spread[rows] = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, ::-1], 0.0))
+    coincide = np.zeros(m, dtype=bool)
+    coincide[rows] = ~(spread[rows, 0] > 0)
+    line = np.zeros(m, dtype=bool)
+    if model.dim == 3:
+        line[rows] = ~coincide[rows] & (spread[rows, 1] < MIN_SURFACE_SPREAD * spread[rows, 0])
+    for j in np.flatnonzero(few):
+        status[j] = Status.TOO_FEW_NEIGHBOURS
+        detail[j] = f"{k_eff[j]} weighted neighbours for {model.n_variables} unknowns"
+    for mask, why in ((flat, "all neighbours coincide with X"),
+                      (coincide, "the weighted neighbours coincide"),
+                      (line, "the weighted neighbours are collinear")):  # fmt: skip
+        for j in np.flatnonzero(mask):
+            status[j], detail[j] = Status.DEGENERATE, why
+    return status, detail
 
 
 def _offsets_table(model: SymbolicModel, x: np.ndarray, length: np.ndarray) -> np.ndarray:
@@ -480,7 +512,7 @@ def _prepare_padded(model, references, points, weights, count, scales):
     Returns (Prepared of all m rows, status (m,) int with -1 where the row can be solved,
     details (m,) of the failed checks).
     """
-    m, size, dim = points.shape
+    size = points.shape[1]
     real = np.arange(size)[None, :] < count[:, None]
     rel = np.where(real[:, :, None], points - references[:, None, :], 0.0)
     if scales is None:
@@ -492,33 +524,7 @@ def _prepare_padded(model, references, points, weights, count, scales):
     with np.errstate(invalid="ignore", divide="ignore"):
         w = np.where((wsum > 0)[:, None], w / wsum[:, None], w)
         q = np.where((length > 0)[:, None, None], rel / length[:, None, None], rel)
-    status = np.full(m, -1, dtype=np.int64)
-    detail = [""] * m
-    k_eff = np.count_nonzero(w > 0, axis=1)
-    few = k_eff < model.n_variables
-    flat = ~few & ~((length > 0) & np.all(np.isfinite(q), axis=(1, 2)))
-    rows = np.flatnonzero(~few & ~flat)
-    spread = np.zeros((m, dim))
-    if rows.size:
-        qa, wa = q[rows], w[rows]
-        centroid = np.sum(wa[:, :, None] * qa, axis=1) / np.sum(wa, axis=1)[:, None]
-        dq = np.where(real[rows][:, :, None], qa - centroid[:, None, :], 0.0)
-        cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
-        spread[rows] = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, ::-1], 0.0))
-    coincide = np.zeros(m, dtype=bool)
-    coincide[rows] = ~(spread[rows, 0] > 0)
-    line = np.zeros(m, dtype=bool)
-    if model.dim == 3:
-        line[rows] = ~coincide[rows] & (spread[rows, 1] < MIN_SURFACE_SPREAD * spread[rows, 0])
-    for j in np.flatnonzero(few):
-        status[j] = Status.TOO_FEW_NEIGHBOURS
-        detail[j] = f"{k_eff[j]} weighted neighbours for {model.n_variables} unknowns"
-    for j, why in ((j, "all neighbours coincide with X") for j in np.flatnonzero(flat)):
-        status[j], detail[j] = Status.DEGENERATE, why
-    for j in np.flatnonzero(coincide):
-        status[j], detail[j] = Status.DEGENERATE, "the weighted neighbours coincide"
-    for j in np.flatnonzero(line):
-        status[j], detail[j] = Status.DEGENERATE, "the weighted neighbours are collinear"
+    status, detail = _checks(model, q, w, length, count)
     prep = Prepared(q=q, w=w, count=count, length=length, origin=np.array(references, float),
                     basis=None)  # fmt: skip
     return prep, status, detail
