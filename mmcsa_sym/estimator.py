@@ -701,7 +701,9 @@ default "batch"
             normals,
             targets,
             nb.index,
-            neighbourhood_weights(pn, refs, nb, self.weight),
+            # Of the distance in each tangent plane: the sides' fits are then unbiased (see
+            # padded_weights).
+            neighbourhood_weights(pn, refs, nb, self.weight, normals=normals),
             nb.thickness,
             nb.radius,
             kind=spec.kind,

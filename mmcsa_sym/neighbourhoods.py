@@ -62,6 +62,7 @@ __all__ = [
     "local_frames",
     "neighbourhood_radius",
     "neighbourhood_weights",
+    "padded_rho",
     "padded_weights",
 ]
 
@@ -886,6 +887,18 @@ def _running_sum(a: np.ndarray) -> np.ndarray:
     return np.cumsum(a, axis=1)[:, -1] if a.shape[1] else np.zeros(len(a))
 
 
+def padded_rho(points: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """ρ of (4) of m zero-padded neighbourhoods: (m,) float, 0 below two points.
+
+    Parameters
+    ----------
+    points : (m, K, d) float
+        Row i holds the ``count[i]`` points of its neighbourhood first; the rest is padding.
+    count : (m,) int
+    """
+    return np.array([_rho(points[i, :k]) if k > 1 else 0.0 for i, k in enumerate(count)])
+
+
 def padded_weights(
     name: str,
     points: np.ndarray,
@@ -894,6 +907,7 @@ def padded_weights(
     *,
     rho: np.ndarray | None = None,
     eps: float = INVERSE_SQUARE_EPS,
+    normals: np.ndarray | None = None,
 ) -> np.ndarray:
     """The weights ``name`` of m neighbourhoods at once, zero-padded.
 
@@ -909,6 +923,12 @@ def padded_weights(
         Default: half the mean pairwise distance of each neighbourhood (the paper).
     eps : float
         Floor distance of the inverse-square weights, relative to rho.
+    normals : (m, d) float, optional
+        Unit normals at the centers. Given, the weights are of the distance in the tangent
+        plane, ‖(I − nnᵀ)(P − X)‖, instead of ‖P − X‖ (rows whose normal is not finite keep
+        the latter). The fits of one sheet in a ball of a wall use them: the centre X lies
+        between the sides, so the 3-D distance would favour the points that noise moved
+        towards the middle and pull each fitted side inward.
 
     Returns
     -------
@@ -922,9 +942,15 @@ def padded_weights(
     count = np.asarray(count, dtype=np.int64)
     real = np.arange(size)[None, :] < count[:, None]
     if rho is None:
-        rho = np.array([_rho(points[i, :k]) if k > 1 else 0.0 for i, k in enumerate(count)])
+        rho = padded_rho(points, count)
     rho = np.asarray(rho, dtype=float)
-    d2 = np.sum((points - centers[:, None, :]) ** 2, axis=2)
+    rel = points - centers[:, None, :]
+    d2 = np.sum(rel**2, axis=2)
+    if normals is not None:
+        normals = np.asarray(normals, dtype=float)
+        fine = np.all(np.isfinite(normals), axis=1)
+        h = np.einsum("mkd,md->mk", rel, np.where(fine[:, None], normals, 0.0))
+        d2 = np.maximum(d2 - h * h, 0.0)
     uniform = real / np.maximum(count, 1)[:, None]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         if name == "gauss":
@@ -1000,7 +1026,11 @@ WEIGHTS = {"gauss": gauss_weights, "inverse-square": inverse_square_weights}
 
 
 def neighbourhood_weights(
-    points: Any, references: Any, neighbourhoods: Neighbourhoods, weight: str = "gauss"
+    points: Any,
+    references: Any,
+    neighbourhoods: Neighbourhoods,
+    weight: str = "gauss",
+    normals: np.ndarray | None = None,
 ) -> np.ndarray:
     """Weights of every neighbourhood, zero-padded like ``neighbourhoods.index``.
 
@@ -1010,6 +1040,8 @@ def neighbourhood_weights(
     references : (m, d) float
     neighbourhoods : Neighbourhoods
     weight : {"gauss", "inverse-square"}
+    normals : (m, d) float, optional
+        Weights of the distance in the tangent plane (see :func:`padded_weights`).
 
     Returns
     -------
@@ -1028,4 +1060,4 @@ def neighbourhood_weights(
         )
     count = np.asarray(nb.count, dtype=np.int64)
     real = np.arange(nb.index.shape[1])[None, :] < count[:, None]
-    return padded_weights(weight, pts[np.where(real, nb.index, 0)], refs, count)
+    return padded_weights(weight, pts[np.where(real, nb.index, 0)], refs, count, normals=normals)

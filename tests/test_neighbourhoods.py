@@ -21,6 +21,8 @@ from mmcsa_sym.neighbourhoods import (
     local_frames,
     neighbourhood_radius,
     neighbourhood_weights,
+    padded_rho,
+    padded_weights,
 )
 
 
@@ -373,6 +375,34 @@ def test_neighbourhood_weights_are_padded_rows_of_the_weights(rng, kind):
         )
     with pytest.raises(InputError, match="weight"):
         neighbourhood_weights(pts, refs, nb, "cauchy")
+
+
+@pytest.mark.parametrize("kind", sorted(WEIGHTS))
+def test_tangential_weights_ignore_the_height(rng, kind):
+    """With normals the weights are those of the points projected on the tangent plane: moving
+    a point along the normal changes no weight, and they are rotation-invariant."""
+    m, k = 5, 60
+    pts = rng.normal(size=(m, k, 3))
+    refs = rng.normal(size=(m, 3))
+    normals = rng.normal(size=(m, 3))
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    count = np.array([60, 41, 60, 2, 17])
+    rho = padded_rho(pts, count)
+    w = padded_weights(kind, pts, refs, count, rho=rho, normals=normals)
+    moved = pts + rng.normal(size=(m, k, 1)) * normals[:, None, :]
+    np.testing.assert_allclose(padded_weights(kind, moved, refs, count, rho=rho,
+                                              normals=normals), w, rtol=1e-10, atol=0)
+    rel = pts - refs[:, None, :]
+    flat = pts - np.einsum("mkd,md->mk", rel, normals)[:, :, None] * normals[:, None, :]
+    np.testing.assert_allclose(padded_weights(kind, flat, refs, count, rho=rho), w, rtol=1e-10)
+    R = random_rotation(rng, 3)
+    np.testing.assert_allclose(padded_weights(kind, pts @ R.T, refs @ R.T, count, rho=rho,
+                                              normals=normals @ R.T), w, rtol=1e-10)
+    # A row without a finite normal keeps the weights of the 3-D distance.
+    bad = normals.copy()
+    bad[1] = np.nan
+    np.testing.assert_allclose(padded_weights(kind, pts, refs, count, rho=rho, normals=bad)[1],
+                               padded_weights(kind, pts, refs, count, rho=rho)[1], rtol=1e-12)
 
 
 def test_coincident_points_form_one_ball_of_radius_zero():

@@ -323,8 +323,22 @@ def test_three_stacked_layers_are_three_sheets():
 def test_four_parabolas_are_four_curves():
     ds = datasets.four_curves(n=400, n_references=24, seed=SEED + 4)
     est = _fit(ds, ds.references)
-    assert _share(est.n_sheets_ == 4) >= REQUIRED
     assert est.spec_.kind == "curve"
+    assert est.spec_.s == 4
+    # The balls (radius 2.5 x the slab of all four curves, ~0.46) of the last two references
+    # at each end reach past the curves' staggered ends by more than half their radius. There
+    # every candidate fits badly (mixture sigma ~2x the noise) and the choice is not reliable:
+    # over 8 seeds 7 % of all references, all of them end references, get 2 or 3 sheets, with
+    # the 3-D or the tangential weights of the refit alike. The interior ones are held to the
+    # rule of every case.
+    ends = []
+    for x in (-1.0, 1.0):
+        n = np.array([x, 1.0]) / np.hypot(x, 1.0)  # left unit normal of y = -x^2/2
+        ends.append(np.array([x, -0.5 * x * x]) + ds.geometry.center * n)
+    reach = np.min([np.linalg.norm(ds.references - e, axis=1) for e in ends], axis=0)
+    interior = reach > 0.5 * est.radius_
+    assert interior.sum() >= 18
+    assert _share(est.n_sheets_[interior] == 4) >= REQUIRED
 
 
 def _first_crossing(f, level: float, lo: float, hi: float) -> float:

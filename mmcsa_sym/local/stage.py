@@ -28,7 +28,7 @@ from __future__ import annotations
 import itertools
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -54,6 +54,7 @@ from mmcsa_sym.local.problem import (
     one_line,
 )
 from mmcsa_sym.local.registry import REFERENCE, Backend, get_backend
+from mmcsa_sym.neighbourhoods import padded_rho, padded_weights
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import SymbolicModel, build_model
 
@@ -475,6 +476,8 @@ class Prepared:
     length : (r,) float       L
     origin : (r, D) float     X' (X, or its projection for space curves)
     basis : (r, d, D) float or None   rows span the projection plane (space curves)
+    weight : str or None      the kind of w (:data:`~mmcsa_sym.neighbourhoods.WEIGHTS`), if known
+    rho : (r,) float or None  the ρ of w, if known
     """
 
     q: np.ndarray
@@ -483,14 +486,17 @@ class Prepared:
     length: np.ndarray
     origin: np.ndarray
     basis: np.ndarray | None
+    weight: str | None = None
+    rho: np.ndarray | None = None
 
     def take(self, sel: np.ndarray) -> Prepared:
         """The rows ``sel``, padded to their own largest count."""
         count = self.count[sel]
         size = max(int(count.max(initial=0)), 1)
         basis = None if self.basis is None else self.basis[sel]
+        rho = None if self.rho is None else self.rho[sel]
         return Prepared(self.q[sel, :size], self.w[sel, :size], count, self.length[sel],
-                        self.origin[sel], basis)  # fmt: skip
+                        self.origin[sel], basis, self.weight, rho)  # fmt: skip
 
     def row(self, a: int) -> tuple[np.ndarray, np.ndarray]:
         """(q (k, d), w (k,)) of row a without its padding."""
@@ -530,7 +536,7 @@ def _prepare_padded(model, references, points, weights, count, scales):
     return prep, status, detail
 
 
-def _refit(model, backend, problem, x, ok, refine, strict, kernels):
+def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=None):
     """Assignment refit (hard-assignment EM) of the rows ``ok``: returns (x, extra nit, ok).
 
     The product objective (3) is biased under noise: for two Gaussian sheets at
@@ -538,15 +544,20 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels):
     too far out at sigma = 0.225 d. Starting from the product solution, each
     point is assigned to its nearest component and each component is refitted
     by weighted least squares to its own points (same variables, same
-    constraint), until the assignment is stable. With weights of the distance in
-    the tangent plane the refit is unbiased (sheets within 0.002 d at sigma =
-    0.225 d); the Gauss weights (4) of the 3-D distance favour, within each sheet,
-    the points nearer the middle, which pulls the refitted sheets inward (0.04 d
-    each on k = 200 balls, 0.013 d with the estimator's balls) while it roughly
-    cancels the product's outward bias. Where a refit fails, ``strict`` (a
-    backend other than the reference) marks the row not ok, so that the
-    reference solves it again; otherwise the row keeps its last x.
+    constraint), until the assignment is stable.
+
+    ``tangential`` = (weight name, rho (m,)) weighs the points by their distance
+    in the tangent plane of the current normal, which makes the refit unbiased
+    (sheets within 0.002 d at sigma = 0.225 d on k = 200 balls of a plane pair).
+    The weights of the product solve, of the 3-D distance to X, would favour
+    within each sheet the points that noise moved towards the middle and pull
+    each refitted sheet inward (0.04 d on those balls); in the product objective
+    the same pull happens to cancel most of its outward bias. None keeps the
+    product's weights (weights of an unknown kind). Where a refit fails,
+    ``strict`` (a backend other than the reference) marks the row not ok, so
+    that the reference solves it again; otherwise the row keeps its last x.
     """
+
     s = model.s
     x = x.copy()
     ok = ok.copy()
@@ -568,9 +579,18 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels):
             active, assign, mask = active[changed], assign[changed], mask[changed]
             if active.size == 0:
                 break
+        if tangential is None:
+            wa = problem.w[active]
+        else:
+            normal = x[active, : model.dim]
+            normal = normal / np.linalg.norm(normal, axis=1)[:, None]
+            rel = problem.q[active] * problem.length[active, None, None]
+            wa = padded_weights(tangential[0], rel, np.zeros((len(active), model.dim)),
+                                problem.count[active], rho=tangential[1][active],
+                                normals=normal)  # fmt: skip
         wz = np.zeros((len(active), size, s))
         rows, cols = np.nonzero(mask)
-        wz[rows, cols, assign[rows, cols]] = problem.w[active][rows, cols]
+        wz[rows, cols, assign[rows, cols]] = wa[rows, cols]
         sub = problem.rows(active)
         sub = LocalProblem(model=model, q=sub.q, w=wz, length=sub.length, x0=x[active],
                            count=sub.count, objective="refit", options=problem.options,
@@ -656,7 +676,9 @@ def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, option
         kernels = options.get("kernels") or model_kernels(model, compiled=options.get("compiled"))
     if refine and model.s > 1:
         ok = np.isin(status, list(SUCCESS_STATUSES))
-        x, extra, still = _refit(model, backend, problem, x, ok, refine, strict, kernels)
+        tangential = None if prep.rho is None else (prep.weight, prep.rho)
+        x, extra, still = _refit(model, backend, problem, x, ok, refine, strict, kernels,
+                                 tangential)  # fmt: skip
         nit = nit + extra
         lost = ok & ~still
         status[lost] = Status.DEFERRED
@@ -844,6 +866,8 @@ def solve_rows(
     index: np.ndarray | None = None,
     timings: dict | None = None,
     counts: np.ndarray | None = None,
+    weight: str | None = None,
+    rho: np.ndarray | None = None,
 ) -> RowResults:
     """One step of the fallback chain for m reference points.
 
@@ -887,6 +911,13 @@ def solve_rows(
     counts : (m,) int, optional
         When given, ``neighbours`` (m, K, D) and ``weights`` (m, K) are zero-padded
         arrays whose row j holds counts[j] points.
+    weight : {"gauss", "inverse-square"}, optional
+        The kind of ``weights``. Given, the assignment refit weighs each point by
+        its distance in the tangent plane of the solved normal instead (see
+        :func:`_refit`: the 3-D distance biases the refitted sheets inward). None:
+        the refit keeps ``weights``, as it does for space curves.
+    rho : (m,) float, optional
+        The ρ of ``weights`` (default: recomputed from the neighbours).
 
     Returns
     -------
@@ -904,6 +935,10 @@ def solve_rows(
     t0 = time.process_time()
     use_hints = normal_hints is not None
     prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts)
+    if weight is not None and prep.basis is None:
+        if rho is None:  # q L is P − X; ρ does not depend on the origin
+            rho = padded_rho(prep.q * prep.length[:, None, None], prep.count)
+        prep = replace(prep, weight=weight, rho=np.asarray(rho, dtype=float))
     for j in np.flatnonzero(status >= 0):
         out.status[j] = status[j]
         out.message[j] = f"{STATUS_MESSAGES[Status(status[j])]}: {detail[j]}"
@@ -1087,8 +1122,6 @@ def solve_chunk(
     progress : callable, optional
         Called with the number of reference points done.
     """
-    from mmcsa_sym.neighbourhoods import padded_weights
-
     get_backend(solver)  # an unknown name fails before any work
     spec = load_model(spec)
     model = build_model(spec)
@@ -1109,13 +1142,15 @@ def solve_chunk(
         refs = chunk.references[pending]
         count = np.array([len(chunk.index[i]) for i in pending], dtype=np.int64)
         nbs = chunk.points[_pad([chunk.index[i] for i in pending], count, ()).astype(np.int64)]
-        ws = padded_weights(wname, nbs, refs, count)
+        rho = padded_rho(nbs, count)
+        ws = padded_weights(wname, nbs, refs, count, rho=rho)
         _tick(timings, "prepare", t0)
         res = solve_rows(
             model, refs, nbs, ws, counts=count, scales=chunk.scale[pending],
             normal_hints=None if chunk.normals is None else chunk.normals[pending],
             side=side, init=init, refine=refine, solver=solver, options=opts,
             keep_residuals=keep_residuals, index=chunk.start + pending, timings=timings,
+            weight=wname, rho=rho,
         )  # fmt: skip
         # Status 5 ends the chain early: no weighting can add the missing neighbours.
         ended = res.success | (res.status == Status.TOO_FEW_NEIGHBOURS)

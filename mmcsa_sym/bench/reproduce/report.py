@@ -209,8 +209,8 @@ def _comparison_notes(results: dict[str, Any]) -> list[str]:
         lines.append(
             "- The cluster baseline is the best method on the flat noisy plane: there each "
             "cluster is exactly one plane, and its unweighted fit gives every point of the ball "
-            "the same weight, where the Gauss weights (4) of MMSA concentrate on fewer points "
-            "and pull the sheets inward (see the notes under the tables). On curved walls the "
+            "the same weight, where the Gauss weights (4) of MMSA concentrate on fewer points. "
+            "On curved walls the "
             "same unweighted plane over the "
             f"whole ball sags: by r²/(4R) = {sag:.2e} per sheet on the sphere (r = {r:.3g}, "
             f"R = 0.9), i.e. err ≈ {np.sqrt(2) * sag:.2e}, which is what it scores; MMSA's "
@@ -354,7 +354,9 @@ def _explain(results: dict[str, Any]) -> list[str]:
         "- The Gauss weights (4) are centred on the reference point, in the middle of the wall, so "
         "within each noisy sheet they favour the points on its inner side: a weighted mean of "
         f"heights moves inward by about 2σ²(d/2)/ρ² = {pull:.3f} d (ρ ≈ r/3 = {rho:.3g}, r the "
-        "radius of B_x). This acts on both objectives.",
+        "radius of B_x). In the paper's objective this pull cancels part of the outward push. "
+        "Ours refits each sheet to its own points with Gauss weights of the distance in the "
+        "tangent plane of the solved normal, which no height changes, so it has neither bias.",
         "- Measured mean target offset along the normal on the noisy plane (outward positive): "
         f"paper objective {b_paper:+.4f} d, ours {b_ours:+.4f} d. A bias b on both sheets alone "
         f"gives err (14) = √2·|b|·d: {np.sqrt(2) * abs(b_paper) * d:.2e} for the paper objective "
