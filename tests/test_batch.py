@@ -237,3 +237,41 @@ def test_results_are_bit_identical_for_one_and_two_workers(solver):
     assert one.success.all()
     for field in ("targets", "normals", "origins", "fun", "nit", "status", "step"):
         np.testing.assert_array_equal(getattr(one, field), getattr(two, field))
+
+
+def _mirrored_planes(rng, k=100, d=0.2):
+    """Points of z = ±d/2 in mirrored pairs (x, y, ±d/2) and (−x, −y, ±d/2), in units of L."""
+    xy = rng.uniform(-0.7, 0.7, (k, 2))
+    xy = np.vstack([xy, -xy])
+    q = np.vstack([np.column_stack([xy, np.full(2 * k, h)]) for h in (-d / 2, d / 2)])
+    return q, np.full(len(q), 1.0 / len(q))
+
+
+@pytest.mark.parametrize(
+    ("model", "x", "converged"),
+    [
+        # Both planes in the middle: a KKT point (every odd moment of the heights vanishes)
+        # with negative curvature along c_2 - xi, a saddle, left to IPOPT.
+        ("two-planes", [0, 0, 1, 0, 0, 0, 0], False),
+        # Three planes, two on the sides and one among no points: f = 0, a global minimum in a
+        # flat valley (the third plane moves freely), which the batch now vouches for.
+        ("3-planes", [0, 0, 1, -0.1, 0, 0, 0.2, 0, 0, 0.5], True),
+    ],
+)
+def test_newton_vouches_for_flat_minima_but_not_for_saddles(rng, model, x, converged):
+    from mmcsa_sym.selection import candidate_models
+    from mmcsa_sym.spec import load_model
+    from mmcsa_sym.symbolic import build_model
+
+    spec = ([c for c in candidate_models("surface") if c.name == model] or [None])[0]
+    kern = model_kernels(build_model(spec or load_model(model)))
+    q, w = _mirrored_planes(rng)
+    x = np.array(x, dtype=float)[None]
+    args = ([0], [len(q)], x, q, w, [1.0])
+    f, g, _ = kern.derivatives(*args)
+    g[0, 2] = 0.0  # along n = e_z: the constraint's gradient takes it (the multiplier)
+    assert np.max(np.abs(g)) < 1e-15  # a KKT point of min f s.t. n.n = 1
+    res = batch.newton_sphere(kern, [0], [len(q)], q, w, [1.0], x, max_iter=0)
+    assert bool(res.converged[0]) is converged
+    if converged:
+        assert f[0] < 1e-30

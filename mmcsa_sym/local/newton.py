@@ -20,8 +20,9 @@ makes every step a descent direction; an Armijo backtracking line search on f
 along the retraction accepts it. Convergence is IPOPT's test at ``tol``
 1e-12: the scaled dual infeasibility max|grad f + lambda grad c| / s_d and
 the constraint violation |c| are both below tol; one more Newton step then
-sharpens x in flat directions. A converged point must also be a strict local
-minimum (positive definite reduced Hessian).
+sharpens x in flat directions. A converged point must also meet the
+second-order necessary conditions (a positive semidefinite reduced Hessian):
+IPOPT's test is first order only, and a saddle is left to it.
 
 Anything the batch cannot vouch for (no convergence in ``max_iter``
 iterations, a failed line search, a saddle) is answered with
@@ -70,7 +71,7 @@ class NewtonResult:
     nit : (m,) int
         Newton steps taken.
     converged : (m,) bool
-        Converged to a strict local minimum within tol.
+        Converged within tol to a point with a positive semidefinite reduced Hessian.
     error : (m,) float
         KKT error (scaled dual infeasibility or constraint violation) at x.
     """
@@ -182,6 +183,7 @@ def newton_sphere(
         # positive definite it is shifted (IPOPT's inertia correction), which
         # makes the step a descent direction.
         pd = _positive_definite(reduced)
+        psd = pd.copy()
         step_r = np.empty_like(grad_r)
         if np.any(pd):
             step_r[pd] = -np.linalg.solve(reduced[pd], grad_r[pd][:, :, None])[:, :, 0]
@@ -190,14 +192,18 @@ def newton_sphere(
             evals, evecs = np.linalg.eigh(reduced[bad])
             floor = np.maximum(_EIG_FLOOR * np.max(np.abs(evals), axis=1), 1e-300)
             pd[bad] = evals[:, 0] > floor
+            psd[bad] = evals[:, 0] >= -floor
             ids_bad = active[bad]
             shift = _inertia_shift(evals[:, 0], floor, delta_last[ids_bad])
             delta_last[ids_bad] = np.where(shift > 0, shift, delta_last[ids_bad])  # as IPOPT
             coef = (evecs.transpose(0, 2, 1) @ grad_r[bad][:, :, None])[:, :, 0]
             coef /= evals + shift[:, None]
             step_r[bad] = -(evecs @ coef[:, :, None])[:, :, 0]
-        # Status at the current point; revised after every accepted step.
-        converged[active] = kkt & pd
+        # Status at the current point; revised after every accepted step. A KKT point with a
+        # semidefinite reduced Hessian meets the second-order necessary conditions, as IPOPT's
+        # answers do: the minimisers of a model with more sheets than the ball has (a sheet
+        # anywhere among no points, or two that coincide) form a flat valley.
+        converged[active] = kkt & psd
         step = np.concatenate(
             [(tan @ step_r[:, : d - 1, None])[:, :, 0], step_r[:, d - 1 :]], axis=1
         )
@@ -218,7 +224,7 @@ def newton_sphere(
             x[ids[better]] = trial[better]
             fun[ids[better]] = ft[better]
             nit[ids[better]] += 1
-        go = finite & ~(kkt & (pd | small)) & (it < max_iter)
+        go = finite & ~(kkt & (psd | small)) & (it < max_iter)
         if not np.any(go):
             break
         slope = np.einsum("mi,mi->m", g[go], step[go])  # < 0: a descent direction
@@ -305,8 +311,8 @@ def newton_backend(problem: LocalProblem) -> ProblemResult:
     Options read from ``problem.options``: ``"compiled"`` (kernels), ``"tol"``
     (default :data:`DEFAULT_TOL`), ``"max_iter"`` (default :data:`MAX_ITER`),
     ``"block"`` (rows per vectorised solve, bounds the memory; default 256).
-    A row that does not converge to a strict local minimum is
-    :attr:`Status.DEFERRED`.
+    A row that does not converge to a point with a positive semidefinite reduced
+    Hessian is :attr:`Status.DEFERRED`.
     """
     opts = problem.options
     kernels = opts.get("kernels") or model_kernels(problem.model, compiled=opts.get("compiled"))
