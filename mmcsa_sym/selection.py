@@ -135,6 +135,7 @@ the other ends). Points are labelled by :func:`mmcsa_sym.sheets.label_sheets`.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -182,6 +183,11 @@ MODE_WINDOW = 4.0
 MODE_SAMPLES = 10
 #: A component holding fewer effective points (pi_l n_eff) is empty.
 MIN_POINTS = 2.0
+#: EM stops when an iteration changes the mean log-likelihood (weights summing to 1) by less:
+#: the BIC, 2 n_eff times it, then moves by about 1e-5 per iteration for a ball of a few hundred
+#: points. On the clouds of ``benchmarks/bench_auto.py`` the scores stay within 1.5e-4 of those
+#: at 1e-10 (every choice the same) in two thirds of the EM time; evidence counts from 10 up.
+EM_TOL = 1e-8
 #: Reference points pooled per decision, and the bandwidth in units of their median spacing.
 DEFAULT_POOL = 9
 DEFAULT_BANDWIDTH = 1.0
@@ -343,7 +349,7 @@ def mixture_bic(
     n_params: int,
     *,
     n_iter: int = 200,
-    tol: float = 1e-10,
+    tol: float = EM_TOL,
     sigma_floor: float = SIGMA_FLOOR,
     min_points: float = MIN_POINTS,
     heights: np.ndarray | None = None,
@@ -399,7 +405,7 @@ def mixture_bics(
     n_params: int,
     *,
     n_iter: int = 200,
-    tol: float = 1e-10,
+    tol: float = EM_TOL,
     sigma_floor: float = SIGMA_FLOOR,
     min_points: float = MIN_POINTS,
     heights: Sequence[np.ndarray | None] | None = None,
@@ -657,7 +663,7 @@ def select_chunk(
     CandidateSolutions
     """
     from mmcsa_sym.local.stage import solve_chunk
-    from mmcsa_sym.neighbourhoods import WEIGHTS
+    from mmcsa_sym.neighbourhoods import WEIGHTS, padded_rho
 
     if score_weights not in SCORE_WEIGHTS:
         raise InputError(
@@ -674,6 +680,8 @@ def select_chunk(
     kwargs = {"weight": weight, "init": init, "refine": refine, "fallback": fallback,
               "nlpsol_opts": nlpsol_opts, "solver": solver}
     rows = np.arange(m)
+    if chunk.rho is None:  # the same for every candidate
+        chunk = dataclasses.replace(chunk, rho=padded_rho(*chunk.padded(rows)))
     for c, cand in enumerate(candidates):
         _score_candidate(out, c, cand, chunk, rows, w_score, solve_chunk, kwargs)
     if progress is not None:

@@ -91,6 +91,9 @@ class Chunk:
         Neighbourhood radius of each reference point (the normalising length).
     normals : (c, D) float or None
         Surface normal hints (see :meth:`LocalSolver.solve`).
+    rho : (c,) float or None
+        ρ of the weights (4) of each neighbourhood, where already known (the candidates of
+        ``model="auto"`` share it); None: computed by :func:`solve_chunk`.
     """
 
     start: int
@@ -99,6 +102,12 @@ class Chunk:
     index: list[np.ndarray]
     scale: np.ndarray
     normals: np.ndarray | None = None
+    rho: np.ndarray | None = None
+
+    def padded(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The neighbourhoods of ``rows``, zero-padded: points (r, K, D) and counts (r,)."""
+        count = np.array([len(self.index[i]) for i in rows], dtype=np.int64)
+        return self.points[_pad([self.index[i] for i in rows], count, ()).astype(np.int64)], count
 
 
 @dataclass
@@ -1140,9 +1149,8 @@ def solve_chunk(
             break
         t0 = time.process_time()
         refs = chunk.references[pending]
-        count = np.array([len(chunk.index[i]) for i in pending], dtype=np.int64)
-        nbs = chunk.points[_pad([chunk.index[i] for i in pending], count, ()).astype(np.int64)]
-        rho = padded_rho(nbs, count)
+        nbs, count = chunk.padded(pending)
+        rho = padded_rho(nbs, count) if chunk.rho is None else chunk.rho[pending]
         ws = padded_weights(wname, nbs, refs, count, rho=rho)
         _tick(timings, "prepare", t0)
         res = solve_rows(
