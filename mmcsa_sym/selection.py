@@ -450,15 +450,97 @@ def mixture_bics(
         W[i, : len(w)] = np.maximum(w, 0.0)
     W /= W.sum(axis=1, keepdims=True)
     pi, var = _em(R2, W, n_iter=n_iter, tol=tol, sigma_floor=sigma_floor)
-    out = []
-    for i, (r, w) in enumerate(zip(rows, ws, strict=True)):
-        keep = w > 0
-        inn = None if inner is None or inner[i] is None else np.asarray(inner[i], bool)[keep]
-        out.append(_finish(r[keep], w[keep] / w[keep].sum(), pi[i], float(var[i]), n_params,
-                           min_points=min_points,
-                           heights=None if heights is None else heights[i], inner=inn,
-                           sheet_parameters=sheet_parameters))  # fmt: skip
+    R = np.zeros((m, size, s))
+    INNER = np.zeros((m, size), dtype=bool) if inner is not None else None
+    H = np.full((m, s), np.nan)
+    for i, r in enumerate(rows):
+        R[i, : len(r)] = r
+        if INNER is not None and inner[i] is not None:
+            INNER[i, : len(r)] = np.asarray(inner[i], bool)
+        if heights is not None and heights[i] is not None:
+            H[i] = np.asarray(heights[i], dtype=float)
+    return _finish(R, R2, W, pi, var, n_params, min_points=min_points, heights=H,
+                   inner=INNER, sheet_parameters=sheet_parameters)
+
+
+def _logsumexp(a: np.ndarray) -> np.ndarray:
+    top = a.max(axis=-1)
+    return top + np.log(np.exp(a - top[..., None]).sum(axis=-1))
+
+
+def _n_modes_batch(heights: np.ndarray, pi: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """:func:`n_modes` of m rows: heights, pi (m, s), sigma (m,) -> (m,) int."""
+    if len(pi) == 0:
+        return np.zeros(0, dtype=np.int64)
+    step = np.linspace(-MODE_WINDOW, MODE_WINDOW, int(2 * MODE_WINDOW * MODE_SAMPLES) + 1)
+    grid = np.sort((heights[:, :, None] + sigma[:, None, None] * step).reshape(len(pi), -1),
+                   axis=1)  # fmt: skip
+    z = (grid[:, :, None] - heights[:, None, :]) / sigma[:, None, None]
+    f = np.einsum("mgs,ms->mg", np.exp(-0.5 * z * z), pi)
+    inner = (f[:, 1:-1] > f[:, :-2]) & (f[:, 1:-1] >= f[:, 2:])
+    out = np.count_nonzero(inner, axis=1)
+    # A repeated grid value (coinciding sheets) would make a false mode on a slope: those rows
+    # take the grid of distinct values, as n_modes does.
+    for i in np.flatnonzero(np.any(grid[:, 1:] == grid[:, :-1], axis=1)):
+        out[i] = n_modes(heights[i], pi[i], float(sigma[i]))
     return out
+
+
+def _finish(r, r2, w, pi, var, n_params: int, *, min_points: float, heights, inner,
+            sheet_parameters) -> list[MixtureFit]:
+    """The scores and degeneracies of m rows from their EM estimates (see :func:`mixture_bic`).
+
+    r, r2 (m, K, s) residuals and their squares, w (m, K) weights summing to 1 (0 on the
+    padding), pi (m, s + 1), var (m,), heights (m, s) (NaN rows: the weighted mean heights),
+    inner (m, K) bool or None.
+    """
+    m, _, s = r.shape
+    n_eff = 1.0 / np.sum(w * w, axis=1)
+    logp = _log_terms(r2, pi, var)  # (m, K, s + 1)
+    full = _logsumexp(logp)  # (m, K)
+    loglik = n_eff * np.einsum("mk,mk->m", w, full)
+    sigma = np.sqrt(var)
+    sheets = pi[:, :s]
+    degenerate = [""] * m
+    low = np.min(sheets, axis=1) * n_eff
+    for i in np.flatnonzero(low < min_points):
+        degenerate[i] = f"component {int(np.argmin(sheets[i]))} holds {low[i]:.2g} points"
+    if s > 1:
+        # r_il = height of point i above component l, so the height of l itself is -E_w[r_il].
+        at = np.where(np.isfinite(heights).all(axis=1, keepdims=True), heights,
+                      -np.einsum("mk,mks->ms", w, r))  # fmt: skip
+        rows = np.flatnonzero(low >= min_points)
+        modes = _n_modes_batch(at[rows], sheets[rows], sigma[rows])
+        for i, n in zip(rows, modes, strict=True):
+            if n < s:
+                degenerate[i] = f"components coincide: {s} sheets but {n} modes of the heights"
+    if inner is not None and sheet_parameters is not None:
+        # Each sheet must pay for itself where its target is reported: over the points near
+        # the normal line, the log-likelihood gained by having sheet l (against the mixture
+        # without it, its weight spread over the rest) must exceed its BIC penalty there.
+        todo = np.flatnonzero(np.array([not g for g in degenerate])
+                              & (inner & (w > 0)).any(axis=1))
+        if todo.size:
+            wi = np.where(inner[todo], w[todo], 0.0)
+            n_in = n_eff[todo] * wi.sum(axis=1)
+            lp = logp[todo]
+            gain = np.empty((len(todo), s))
+            for j in range(s):
+                rest = np.delete(lp, j, axis=2) - np.log(
+                    np.maximum(1.0 - pi[todo, j], 1e-300))[:, None, None]
+                gain[:, j] = 2.0 * n_eff[todo] * np.einsum("mk,mk->m", wi,
+                                                           full[todo] - _logsumexp(rest))
+            cost = (np.asarray(sheet_parameters, dtype=float)[None, :] + 1.0) * np.log(
+                np.maximum(n_in, 1.0 + 1e-12))[:, None]
+            for a in np.flatnonzero(np.any(gain < cost, axis=1)):
+                j = int(np.argmax(gain[a] < cost[a]))
+                degenerate[todo[a]] = (
+                    f"component {j} is not needed near the normal line (2 dlogL "
+                    f"{gain[a, j]:.3g} < {cost[a, j]:.3g} over {n_in[a]:.3g} points)")
+    bic = -2.0 * loglik + n_params * np.log(n_eff)
+    return [MixtureFit(bic=float(bic[i]), loglik=float(loglik[i]), sigma=float(sigma[i]),
+                       pi=sheets[i].copy(), background=float(pi[i, -1]), n_eff=float(n_eff[i]),
+                       n_params=int(n_params), degenerate=degenerate[i]) for i in range(m)]
 
 
 def _log_terms(r2: np.ndarray, pi: np.ndarray, var: np.ndarray) -> np.ndarray:
@@ -512,58 +594,6 @@ def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
     return pi, var
 
 
-def _finish(r: np.ndarray, w: np.ndarray, pi: np.ndarray, var: float, n_params: int, *,
-            min_points: float, heights, inner, sheet_parameters) -> MixtureFit:
-    """The score and degeneracy of one row from its EM estimates (see :func:`mixture_bic`)."""
-    s = r.shape[1]
-    n_eff = 1.0 / float(np.sum(w * w))
-    r2 = r * r
-
-    def log_terms(pi: np.ndarray, var: float) -> np.ndarray:
-        return _log_terms(r2, pi, np.asarray(var))
-
-    logp = log_terms(pi, var)
-    top = logp.max(axis=1)
-    loglik = n_eff * float(w @ (top + np.log(np.exp(logp - top[:, None]).sum(axis=1))))
-    sigma = float(np.sqrt(var))
-    sheets = pi[:s]
-    degenerate = ""
-    if np.min(sheets) * n_eff < min_points:
-        degenerate = f"component {int(np.argmin(sheets))} holds {np.min(sheets) * n_eff:.2g} points"
-    elif s > 1:
-        # r_il = height of point i above component l, so the height of l itself is -E_w[r_il].
-        at = -(w @ r) if heights is None else np.asarray(heights, dtype=float)
-        modes = n_modes(at, sheets, sigma)
-        if modes < s:
-            degenerate = f"components coincide: {s} sheets but {modes} modes of the heights"
-    if not degenerate and inner is not None and sheet_parameters is not None and inner.any():
-        # Each sheet must pay for itself where its target is reported: over the points near
-        # the normal line, the log-likelihood gained by having sheet l (against the mixture
-        # without it, its weight spread over the rest) must exceed its BIC penalty there.
-        n_in = n_eff * float(w[inner].sum())
-        li = logp[inner]
-        full = li.max(axis=1) + np.log(np.exp(li - li.max(axis=1, keepdims=True)).sum(axis=1))
-        for j in range(s):
-            rest = np.delete(li, j, axis=1) - np.log(max(1.0 - pi[j], 1e-300))
-            top_r = rest.max(axis=1)
-            without = top_r + np.log(np.exp(rest - top_r[:, None]).sum(axis=1))
-            gain = 2.0 * n_eff * float(w[inner] @ (full - without))
-            cost = (int(sheet_parameters[j]) + 1) * np.log(max(n_in, 1.0 + 1e-12))
-            if gain < cost:
-                degenerate = (f"component {j} is not needed near the normal line (2 dlogL "
-                              f"{gain:.3g} < {cost:.3g} over {n_in:.3g} points)")
-                break
-    bic = -2.0 * loglik + n_params * np.log(n_eff)
-    return MixtureFit(
-        bic=float(bic),
-        loglik=loglik,
-        sigma=sigma,
-        pi=sheets,
-        background=float(pi[-1]),
-        n_eff=n_eff,
-        n_params=int(n_params),
-        degenerate=degenerate,
-    )
 
 
 # ----------------------------------------------------------------------------- solving

@@ -187,6 +187,19 @@ def test_mixture_flags_degenerate_fits(rng):
     assert not mixture_bic(x[:, None], np.ones(500), 5).degenerate
 
 
+def test_batched_mode_counts_are_those_of_n_modes(rng):
+    from mmcsa_sym.selection import _n_modes_batch, n_modes
+
+    h = rng.normal(size=(600, 3))
+    h[:100, 1] = h[:100, 0]  # coinciding sheets: repeated grid values
+    h[100:200] = np.round(h[100:200], 1)
+    pi = rng.uniform(0.05, 1.0, (600, 3))
+    sigma = rng.uniform(0.05, 2.0, 600)
+    want = [n_modes(a, b, c) for a, b, c in zip(h, pi, sigma, strict=True)]
+    np.testing.assert_array_equal(_n_modes_batch(h, pi, sigma), want)
+    assert len(set(want)) >= 3
+
+
 def test_mixture_clean_data_compare_by_parameter_count():
     # Exact fits (residual 0): sigma is floored, so the smaller model wins on its penalty.
     r = np.zeros((300, 1))
