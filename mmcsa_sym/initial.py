@@ -142,17 +142,33 @@ def _candidate_orders(
     """Assignments of components to clusters worth trying as starts.
 
     One family: the identity (all assignments are equivalent). Mixed families,
-    s <= 4: every permutation (at most 24 cheap evaluations). Larger s: the
-    least-residual assignment.
+    s <= 4: every distinct assignment (:func:`_distinct_orders`, at most 12). Larger s:
+    the least-residual assignment.
     """
     s = model.s
     if len({c.expr for c in model.spec.components}) == 1:
         return [np.arange(s)]
     if s <= 4:
-        from itertools import permutations
-
-        return [np.array(p) for p in permutations(range(s))]
+        return _distinct_orders(model)
     return [_assign_components(model, coords, heights, members, w, length)]
+
+
+def _distinct_orders(model: SymbolicModel) -> list[np.ndarray]:
+    """The assignments of clusters to components (order[j]: the cluster of component j) that
+    can give different starts.
+
+    Free components of one family are interchangeable (the objective is symmetric in them):
+    one order per way of giving the clusters to the anchor and to the families, the first of
+    each kind in the order of ``itertools.permutations`` (4 of 24 for a paraboloid and three
+    planes).
+    """
+    from itertools import permutations
+
+    s, anchor = model.s, model.spec.anchor
+    expr = [c.expr for c in model.spec.components]
+    same = [(j, k) for j in range(s) for k in range(j + 1, s)
+            if anchor not in (j, k) and expr[j] == expr[k]]  # fmt: skip
+    return [np.array(p) for p in permutations(range(s)) if all(p[j] < p[k] for j, k in same)]
 
 
 def _assign_components(
@@ -547,9 +563,7 @@ def initial_guesses(
     if families == 1:
         orders = [np.arange(s)]
     elif s <= 4:
-        from itertools import permutations
-
-        orders = [np.array(p) for p in permutations(range(s))]
+        orders = _distinct_orders(model)
     else:
         raise NotImplementedError("initial_guesses: mixed families with s > 4")
     anchor = model.spec.anchor

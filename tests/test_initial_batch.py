@@ -127,3 +127,30 @@ def test_padded_weights_match_the_one_row_weights_and_ignore_padding(name, rng):
         alone = padded_weights(name, pts[j : j + 1, : max(k, 1)], centers[j : j + 1], counts[j:j+1])
         assert np.array_equal(alone[0, :k], w[j, :k])
     np.testing.assert_allclose(w[5, :3], 1 / 3, rtol=1e-15)
+
+
+@pytest.mark.parametrize("name", ["1-paraboloid+2-planes", "1-paraboloid+3-planes"])
+def test_distinct_orders_start_as_well_as_every_permutation(name, rng, monkeypatch):
+    """Swapping free components of one family gives the same start: trying one order of each
+    kind finds the best objective that all s! orders find."""
+    from itertools import permutations
+
+    import mmcsa_sym.initial as initial
+    from mmcsa_sym.selection import candidate_models
+
+    model = build_model(next(c for c in candidate_models("surface") if c.name == name))
+    kernels = model_kernels(model)
+    q, w = _padded(_rows(rng, 3, model.s, m=12))
+    length = np.ones(len(q))
+    lo = np.arange(len(q)) * q.shape[1]
+
+    def best():
+        rot, x0 = initial_guesses(model, q, w, length=length, kernels=kernels)
+        qr = np.matmul(q, rot.transpose(0, 2, 1)).reshape(-1, 3)
+        return kernels.value(lo, lo + q.shape[1], x0, qr, w.reshape(-1), length)
+
+    assert len(initial._distinct_orders(model)) == model.s
+    few = best()
+    monkeypatch.setattr(initial, "_distinct_orders",
+                        lambda m: [np.array(p) for p in permutations(range(m.s))])
+    np.testing.assert_allclose(few, best(), rtol=1e-12, atol=0)
