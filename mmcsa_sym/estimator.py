@@ -702,8 +702,9 @@ default "batch"
             targets,
             nb.index,
             # Of the distance in each tangent plane: the sides' fits are then unbiased (see
-            # padded_weights).
-            neighbourhood_weights(pn, refs, nb, self.weight, normals=normals),
+            # padded_weights); Gauss weights only, as in the refit (local.stage.solve_rows).
+            neighbourhood_weights(pn, refs, nb, self.weight,
+                                  normals=normals if self.weight == "gauss" else None),
             nb.thickness,
             nb.radius,
             kind=spec.kind,

@@ -142,7 +142,7 @@ def _candidate_orders(
     """Assignments of components to clusters worth trying as starts.
 
     One family: the identity (all assignments are equivalent). Mixed families,
-    s <= 4: every distinct assignment (:func:`_distinct_orders`, at most 12). Larger s:
+    s <= 4: every distinct assignment (:func:`_distinct_orders`). Larger s:
     the least-residual assignment.
     """
     s = model.s

@@ -262,7 +262,9 @@ def adaptive_radius(
         with np.errstate(invalid="ignore"):
             h = np.sort(np.einsum("msd,md->ms", sol.targets - refs[:, None, :], nrm), axis=1)
         estimate[:, k] = np.where(sol.success[:, None], h, np.nan)
-        w = neighbourhood_weights(points, refs, nb, weight)
+        # The weights of the sides' fits, as in the refit and the surface stage.
+        w = neighbourhood_weights(points, refs, nb, weight,
+                                  normals=nrm if weight == "gauss" else None)
         jets = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=degree)
         full = jets.count >= need  # a jet of lower degree has another variance: no interval
         intercept[:, k] = np.where(full, jets.coef[:, :, 0], np.nan)

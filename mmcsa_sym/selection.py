@@ -378,8 +378,9 @@ def mixture_bic(
         not distinct modes of the heights (:func:`n_modes`) is degenerate too.
     heights : (s,) float, optional
         Heights of the sheets on the reference point's normal line, where the targets are
-        reported (normalised units, any origin). Default: the weighted mean height of every
-        component over the ball (which only differs for sheets not parallel to each other).
+        reported (normalised units, any origin). Default, and where any is NaN: the weighted
+        mean height of every component over the ball (which only differs for sheets not
+        parallel to each other).
     inner : (k,) bool, optional
         The points near the reference point's normal line (within half the radius, see the
         module docstring). With ``sheet_parameters``, a sheet that does not pay for its
@@ -503,7 +504,7 @@ def _finish(r, r2, w, pi, var, n_params: int, *, min_points: float, heights, inn
     sheets = pi[:, :s]
     degenerate = [""] * m
     low = np.min(sheets, axis=1) * n_eff
-    for i in np.flatnonzero(low < min_points):
+    for i in np.flatnonzero(~(low >= min_points)):  # NaN too (a row of zero weights)
         degenerate[i] = f"component {int(np.argmin(sheets[i]))} holds {low[i]:.2g} points"
     if s > 1:
         # r_il = height of point i above component l, so the height of l itself is -E_w[r_il].
@@ -592,8 +593,6 @@ def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
         previous[live] = loglik
         live = live[~settled]
     return pi, var
-
-
 
 
 # ----------------------------------------------------------------------------- solving

@@ -13,7 +13,8 @@ assignment refit the local solve is, for each component, a weighted least-square
 family to the points nearest to it; so the covariance of that height is the one of the intercept
 of the same fit, with the family's polynomial degree (1 for lines and planes, 2 for parabolas,
 paraboloids and custom families, for which a quadratic is the local second-order model), the
-solve's weights and the points labelled j in the ball (:func:`~mmcsa_sym.jets.wls_intercepts`).
+refit's weights (Gauss weights of the distance in the tangent plane) and the points labelled j
+in the ball (:func:`~mmcsa_sym.jets.wls_intercepts`).
 Thickness
 ---------
 The thickness is the distance between adjacent sheets on the normal line, |T_{j+1} − T_j|. It
@@ -241,7 +242,8 @@ def sheet_surfaces(
     targets : (m, s, d) float
         Ordered targets (normalised).
     index, weights : (m, kmax)
-        Neighbourhoods and the solve's weights.
+        Neighbourhoods and the weights of the sides' fits (those of the refit: of the distance
+        in each tangent plane, for Gauss weights).
     slab : (m,) float
         Width of the noisy slab at each reference point (for the default spacing without a wall).
     radius : (m,) float

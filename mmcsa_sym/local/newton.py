@@ -148,6 +148,7 @@ def newton_sphere(
     error = np.full(m, np.inf)
     delta_last = np.zeros(m)
     active = np.arange(m)
+    scale = _objective_scale(kernels, lo, hi, q, w, objective)
     eye_n = np.eye(d)
     for it in range(max_iter + 1):
         if active.size == 0:
@@ -193,16 +194,30 @@ def newton_sphere(
             floor = np.maximum(_EIG_FLOOR * np.max(np.abs(evals), axis=1), 1e-300)
             pd[bad] = evals[:, 0] > floor
             psd[bad] = evals[:, 0] >= -floor
+            flat = np.flatnonzero(kkt[bad] & psd[bad] & ~pd[bad])
+            if flat.size:
+                ids = active[bad[flat]]
+                psd[bad[flat]] = _rises_along_null_space(
+                    kernels, lo[ids], hi[ids], q, w, length[ids], xa[bad[flat]],
+                    f[bad[flat]], scale[ids], tan[bad[flat]], evals[flat], evecs[flat],
+                    floor[flat], d, objective,
+                )  # fmt: skip
             ids_bad = active[bad]
             shift = _inertia_shift(evals[:, 0], floor, delta_last[ids_bad])
             delta_last[ids_bad] = np.where(shift > 0, shift, delta_last[ids_bad])  # as IPOPT
             coef = (evecs.transpose(0, 2, 1) @ grad_r[bad][:, :, None])[:, :, 0]
             coef /= evals + shift[:, None]
             step_r[bad] = -(evecs @ coef[:, :, None])[:, :, 0]
+        # Both objectives are sums of squares (f >= 0): a KKT point where f is zero to the
+        # solve's precision is a global minimum whatever its Hessian, which rounding alone
+        # makes indefinite there (more sheets than the ball has, on clean data).
+        psd |= kkt & (f <= _ZERO * scale[active])
         # Status at the current point; revised after every accepted step. A KKT point with a
         # semidefinite reduced Hessian meets the second-order necessary conditions, as IPOPT's
         # answers do: the minimisers of a model with more sheets than the ball has (a sheet
-        # anywhere among no points, or two that coincide) form a flat valley.
+        # anywhere among no points, or two that coincide) form a flat valley. Along the
+        # Hessian's null space f must not fall either (a degenerate saddle falls at higher
+        # order): see _rises_along_null_space.
         converged[active] = kkt & psd
         step = np.concatenate(
             [(tan @ step_r[:, : d - 1, None])[:, :, 0], step_r[:, d - 1 :]], axis=1
@@ -238,6 +253,49 @@ def newton_sphere(
         # A failed line search ends a model: converged if it passed the test here.
         active = ids[ok]
     return NewtonResult(x=x, fun=fun, nit=nit, converged=converged, error=error)
+
+
+#: Probe length along a null direction of the reduced Hessian (normalised units).
+_NULL_PROBE = 1e-3
+#: Objective values below this fraction of their scale are zero (see _rises_along_null_space).
+_ZERO = 1e-10
+
+
+def _objective_scale(kernels, lo, hi, q, w, objective) -> np.ndarray:
+    """(m,) float: the scale of f, the weighted sum of |q|^(2 s) (of |q|^2 for the refit):
+    what the product of s squared residuals is for sheets through X (|q| <= 1 in a ball)."""
+    ws = w if w.ndim == 1 else w.sum(axis=1)
+    terms = ws * np.sum(q * q, axis=1) ** (kernels.model.s if objective == "product" else 1)
+    csum = np.concatenate([[0.0], np.cumsum(terms)])
+    return csum[hi] - csum[lo]
+
+
+def _rises_along_null_space(kernels, lo, hi, q, w, length, x, f, scale, tan, evals, evecs,
+                            floor, d, objective) -> np.ndarray:  # fmt: skip
+    """(r,) bool: f at x ± t v is not below f(x) for every null direction v of the reduced
+    Hessian (|eigenvalue| <= floor), t = :data:`_NULL_PROBE`.
+
+    At a KKT point with a semidefinite reduced Hessian the second-order conditions cannot tell
+    a valley of minimisers from a degenerate saddle, where f falls at third or fourth order
+    along a null direction; two probes per direction tell them apart. Both objectives are
+    sums of squares (f >= 0), so a fall below :data:`_ZERO` times f's scale is no fall: f is
+    then at its global minimum to the solve's precision (more sheets than the ball has, on
+    clean data: f ~ 1e-30 of its scale).
+    """
+    ok = np.ones(len(x), dtype=bool)
+    tol = np.maximum(_ROUNDING * _EPS * np.abs(f), _ZERO * scale)
+    for k in range(evals.shape[1]):
+        rows = np.flatnonzero(ok & (np.abs(evals[:, k]) <= floor))
+        if rows.size == 0:
+            continue
+        v = evecs[rows, :, k]
+        full = np.concatenate([(tan[rows] @ v[:, : d - 1, None])[:, :, 0], v[:, d - 1 :]], axis=1)
+        for sign in (1.0, -1.0):
+            trial = x[rows] + sign * _NULL_PROBE * full
+            trial[:, :d] /= np.linalg.norm(trial[:, :d], axis=1)[:, None]
+            ft = kernels.value(lo[rows], hi[rows], trial, q, w, length[rows], objective)
+            ok[rows[~(ft >= f[rows] - tol[rows])]] = False
+    return ok
 
 
 def _positive_definite(a: np.ndarray) -> np.ndarray:

@@ -565,8 +565,9 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
     product's weights (weights of an unknown kind). Where a refit fails,
     ``strict`` (a backend other than the reference) marks the row not ok, so
     that the reference solves it again; otherwise the row keeps its last x.
+    The weights follow the normal of the previous round; a row stops when its
+    assignment does.
     """
-
     s = model.s
     x = x.copy()
     ok = ok.copy()
@@ -685,7 +686,11 @@ def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, option
         kernels = options.get("kernels") or model_kernels(model, compiled=options.get("compiled"))
     if refine and model.s > 1:
         ok = np.isin(status, list(SUCCESS_STATUSES))
-        tangential = None if prep.rho is None else (prep.weight, prep.rho)
+        # Gauss weights only: inverse-square weights of the tangential distance would give
+        # the few points nearest the normal line nearly all the weight (the floor 0.1 rho,
+        # where the 3-D distance stays near d/2), halving the effective points of each side.
+        tangential = None if prep.rho is None or prep.weight != "gauss" else (prep.weight,
+                                                                               prep.rho)
         x, extra, still = _refit(model, backend, problem, x, ok, refine, strict, kernels,
                                  tangential)  # fmt: skip
         nit = nit + extra
@@ -921,10 +926,10 @@ def solve_rows(
         When given, ``neighbours`` (m, K, D) and ``weights`` (m, K) are zero-padded
         arrays whose row j holds counts[j] points.
     weight : {"gauss", "inverse-square"}, optional
-        The kind of ``weights``. Given, the assignment refit weighs each point by
+        The kind of ``weights``. "gauss": the assignment refit weighs each point by
         its distance in the tangent plane of the solved normal instead (see
-        :func:`_refit`: the 3-D distance biases the refitted sheets inward). None:
-        the refit keeps ``weights``, as it does for space curves.
+        :func:`_refit`: the 3-D distance biases the refitted sheets inward). None or
+        "inverse-square": the refit keeps ``weights``, as it does for space curves.
     rho : (m,) float, optional
         The ρ of ``weights`` (default: recomputed from the neighbours).
 
