@@ -180,7 +180,7 @@ NOTES = """
   variance-bound, and the ball grows until its model error shows: the noisy plane pair at
   5,000 points per sheet falls below the paper's value, and the noisy paraboloid pairs halve.
   Its gain is largest where the cloud is sparsest (1,000–5,000 points per sheet).
-- **Where it stops helping.** From 10,000 points per sheet on, the noisy plane pair is better
+- **Where it stops helping.** At 20,000 points per sheet the noisy plane pair is better
   with the fixed radius (4.9e-4 against 6.2e-4 at 20,000). The adaptive balls there reach
   4 × the base radius, where a ball holds more than `max_neighbours` = 1,024 points and is
   thinned to them, so it gains no points, and the grid references 0.06 from the cloud's edge
