@@ -702,9 +702,8 @@ default "batch"
             targets,
             nb.index,
             # Of the distance in each tangent plane: the sides' fits are then unbiased (see
-            # padded_weights); Gauss weights only, as in the refit (local.stage.solve_rows).
-            neighbourhood_weights(pn, refs, nb, self.weight,
-                                  normals=normals if self.weight == "gauss" else None),
+            # padded_weights).
+            neighbourhood_weights(pn, refs, nb, self.weight, normals=normals),
             nb.thickness,
             nb.radius,
             kind=spec.kind,

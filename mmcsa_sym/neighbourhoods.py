@@ -52,6 +52,7 @@ from mmcsa_sym.io import validate_points
 from mmcsa_sym.parallel import n_threads
 
 __all__ = [
+    "TANGENTIAL_WEIGHTS",
     "WEIGHTS",
     "Neighbourhoods",
     "estimate_thickness",
@@ -887,6 +888,10 @@ def _running_sum(a: np.ndarray) -> np.ndarray:
     return np.cumsum(a, axis=1)[:, -1] if a.shape[1] else np.zeros(len(a))
 
 
+#: The weights that take the distance in the tangent plane when given normals.
+TANGENTIAL_WEIGHTS = frozenset({"gauss"})
+
+
 def padded_rho(points: np.ndarray, count: np.ndarray) -> np.ndarray:
     """ρ of (4) of m zero-padded neighbourhoods: (m,) float, 0 below two points.
 
@@ -924,11 +929,14 @@ def padded_weights(
     eps : float
         Floor distance of the inverse-square weights, relative to rho.
     normals : (m, d) float, optional
-        Unit normals at the centers. Given, the weights are of the distance in the tangent
+        Unit normals at the centers. Given, Gauss weights are of the distance in the tangent
         plane, ‖(I − nnᵀ)(P − X)‖, instead of ‖P − X‖ (rows whose normal is not finite keep
         the latter). The fits of one sheet in a ball of a wall use them: the centre X lies
         between the sides, so the 3-D distance would favour the points that noise moved
-        towards the middle and pull each fitted side inward.
+        towards the middle and pull each fitted side inward. Inverse-square weights ignore
+        them (:data:`TANGENTIAL_WEIGHTS`): of the tangential distance they would give the few
+        points nearest the normal line nearly all the weight (the floor eps rho, where the
+        3-D distance stays near half the wall), halving the effective points of each side.
 
     Returns
     -------
@@ -946,7 +954,7 @@ def padded_weights(
     rho = np.asarray(rho, dtype=float)
     rel = points - centers[:, None, :]
     d2 = np.sum(rel**2, axis=2)
-    if normals is not None:
+    if normals is not None and name in TANGENTIAL_WEIGHTS:
         normals = np.asarray(normals, dtype=float)
         fine = np.all(np.isfinite(normals), axis=1)
         h = np.einsum("mkd,md->mk", rel, np.where(fine[:, None], normals, 0.0))

@@ -263,8 +263,7 @@ def adaptive_radius(
             h = np.sort(np.einsum("msd,md->ms", sol.targets - refs[:, None, :], nrm), axis=1)
         estimate[:, k] = np.where(sol.success[:, None], h, np.nan)
         # The weights of the sides' fits, as in the refit and the surface stage.
-        w = neighbourhood_weights(points, refs, nb, weight,
-                                  normals=nrm if weight == "gauss" else None)
+        w = neighbourhood_weights(points, refs, nb, weight, normals=nrm)
         jets = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=degree)
         full = jets.count >= need  # a jet of lower degree has another variance: no interval
         intercept[:, k] = np.where(full, jets.coef[:, :, 0], np.nan)

@@ -141,6 +141,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.special import logsumexp
 
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.spec import ModelSpec, parse_model
@@ -444,29 +445,22 @@ def mixture_bics(
         return []
     s = rows[0].shape[1]
     size = max(len(r) for r in rows)
-    R2 = np.zeros((m, size, s))
-    W = np.zeros((m, size))
-    for i, (r, w) in enumerate(zip(rows, ws, strict=True)):
-        R2[i, : len(r)] = r * r
-        W[i, : len(w)] = np.maximum(w, 0.0)
-    W /= W.sum(axis=1, keepdims=True)
-    pi, var = _em(R2, W, n_iter=n_iter, tol=tol, sigma_floor=sigma_floor)
     R = np.zeros((m, size, s))
+    W = np.zeros((m, size))
     INNER = np.zeros((m, size), dtype=bool) if inner is not None else None
     H = np.full((m, s), np.nan)
-    for i, r in enumerate(rows):
+    for i, (r, w) in enumerate(zip(rows, ws, strict=True)):
         R[i, : len(r)] = r
+        W[i, : len(w)] = np.maximum(w, 0.0)
         if INNER is not None and inner[i] is not None:
             INNER[i, : len(r)] = np.asarray(inner[i], bool)
         if heights is not None and heights[i] is not None:
             H[i] = np.asarray(heights[i], dtype=float)
+    W /= W.sum(axis=1, keepdims=True)
+    R2 = R * R
+    pi, var = _em(R2, W, n_iter=n_iter, tol=tol, sigma_floor=sigma_floor)
     return _finish(R, R2, W, pi, var, n_params, min_points=min_points, heights=H,
                    inner=INNER, sheet_parameters=sheet_parameters)
-
-
-def _logsumexp(a: np.ndarray) -> np.ndarray:
-    top = a.max(axis=-1)
-    return top + np.log(np.exp(a - top[..., None]).sum(axis=-1))
 
 
 def _n_modes_batch(heights: np.ndarray, pi: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -498,7 +492,7 @@ def _finish(r, r2, w, pi, var, n_params: int, *, min_points: float, heights, inn
     m, _, s = r.shape
     n_eff = 1.0 / np.sum(w * w, axis=1)
     logp = _log_terms(r2, pi, var)  # (m, K, s + 1)
-    full = _logsumexp(logp)  # (m, K)
+    full = logsumexp(logp, axis=-1)  # (m, K)
     loglik = n_eff * np.einsum("mk,mk->m", w, full)
     sigma = np.sqrt(var)
     sheets = pi[:, :s]
@@ -530,7 +524,7 @@ def _finish(r, r2, w, pi, var, n_params: int, *, min_points: float, heights, inn
                 rest = np.delete(lp, j, axis=2) - np.log(
                     np.maximum(1.0 - pi[todo, j], 1e-300))[:, None, None]
                 gain[:, j] = 2.0 * n_eff[todo] * np.einsum("mk,mk->m", wi,
-                                                           full[todo] - _logsumexp(rest))
+                                                           full[todo] - logsumexp(rest, axis=-1))
             cost = (np.asarray(sheet_parameters, dtype=float)[None, :] + 1.0) * np.log(
                 np.maximum(n_in, 1.0 + 1e-12))[:, None]
             for a in np.flatnonzero(np.any(gain < cost, axis=1)):

@@ -275,3 +275,22 @@ def test_newton_vouches_for_flat_minima_but_not_for_saddles(rng, model, x, conve
     assert bool(res.converged[0]) is converged
     if converged:
         assert f[0] < 1e-30
+
+
+@pytest.mark.parametrize(("power", "vouched"), [(4, True), (3, False)])
+def test_the_null_space_probe_tells_a_valley_from_a_degenerate_saddle(power, vouched):
+    """f = 1 + t^power along the one null direction of the reduced Hessian (the 3rd reduced
+    coordinate, a parameter): t^4 rises both ways, t^3 falls one way (a degenerate saddle)."""
+    from types import SimpleNamespace
+
+    def value(lo, hi, x, q, w, length, objective):
+        return 1.0 + x[:, 3] ** power
+
+    kern = SimpleNamespace(value=value)
+    x = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
+    tan = np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
+    evals = np.array([[1.0, 1.0, 0.0, 1.0]])
+    ok = batch._rises_along_null_space(
+        kern, np.array([0]), np.array([1]), None, None, np.array([1.0]), x, np.array([1.0]),
+        np.array([1.0]), tan, evals, np.eye(4)[None], np.array([1e-12]), 3, "product")
+    assert bool(ok[0]) is vouched

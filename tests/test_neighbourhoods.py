@@ -377,10 +377,10 @@ def test_neighbourhood_weights_are_padded_rows_of_the_weights(rng, kind):
         neighbourhood_weights(pts, refs, nb, "cauchy")
 
 
-@pytest.mark.parametrize("kind", sorted(WEIGHTS))
-def test_tangential_weights_ignore_the_height(rng, kind):
-    """With normals the weights are those of the points projected on the tangent plane: moving
-    a point along the normal changes no weight, and they are rotation-invariant."""
+def test_tangential_weights_ignore_the_height(rng):
+    """With normals the Gauss weights are those of the points projected on the tangent plane:
+    moving a point along the normal changes no weight, and they are rotation-invariant.
+    Inverse-square weights ignore the normals."""
     m, k = 5, 60
     pts = rng.normal(size=(m, k, 3))
     refs = rng.normal(size=(m, 3))
@@ -388,21 +388,27 @@ def test_tangential_weights_ignore_the_height(rng, kind):
     normals /= np.linalg.norm(normals, axis=1)[:, None]
     count = np.array([60, 41, 60, 2, 17])
     rho = padded_rho(pts, count)
-    w = padded_weights(kind, pts, refs, count, rho=rho, normals=normals)
+    w = padded_weights("gauss", pts, refs, count, rho=rho, normals=normals)
     moved = pts + rng.normal(size=(m, k, 1)) * normals[:, None, :]
-    np.testing.assert_allclose(padded_weights(kind, moved, refs, count, rho=rho,
+    np.testing.assert_allclose(padded_weights("gauss", moved, refs, count, rho=rho,
                                               normals=normals), w, rtol=1e-10, atol=0)
     rel = pts - refs[:, None, :]
     flat = pts - np.einsum("mkd,md->mk", rel, normals)[:, :, None] * normals[:, None, :]
-    np.testing.assert_allclose(padded_weights(kind, flat, refs, count, rho=rho), w, rtol=1e-10)
+    np.testing.assert_allclose(padded_weights("gauss", flat, refs, count, rho=rho), w,
+                               rtol=1e-10)
     R = random_rotation(rng, 3)
-    np.testing.assert_allclose(padded_weights(kind, pts @ R.T, refs @ R.T, count, rho=rho,
+    np.testing.assert_allclose(padded_weights("gauss", pts @ R.T, refs @ R.T, count, rho=rho,
                                               normals=normals @ R.T), w, rtol=1e-10)
     # A row without a finite normal keeps the weights of the 3-D distance.
     bad = normals.copy()
     bad[1] = np.nan
-    np.testing.assert_allclose(padded_weights(kind, pts, refs, count, rho=rho, normals=bad)[1],
-                               padded_weights(kind, pts, refs, count, rho=rho)[1], rtol=1e-12)
+    np.testing.assert_allclose(padded_weights("gauss", pts, refs, count, rho=rho,
+                                              normals=bad)[1],
+                               padded_weights("gauss", pts, refs, count, rho=rho)[1],
+                               rtol=1e-12)
+    np.testing.assert_array_equal(
+        padded_weights("inverse-square", pts, refs, count, rho=rho, normals=normals),
+        padded_weights("inverse-square", pts, refs, count, rho=rho))
 
 
 def test_coincident_points_form_one_ball_of_radius_zero():

@@ -184,7 +184,7 @@ def newton_sphere(
         # positive definite it is shifted (IPOPT's inertia correction), which
         # makes the step a descent direction.
         pd = _positive_definite(reduced)
-        psd = pd.copy()
+        second_order = pd.copy()
         step_r = np.empty_like(grad_r)
         if np.any(pd):
             step_r[pd] = -np.linalg.solve(reduced[pd], grad_r[pd][:, :, None])[:, :, 0]
@@ -193,11 +193,11 @@ def newton_sphere(
             evals, evecs = np.linalg.eigh(reduced[bad])
             floor = np.maximum(_EIG_FLOOR * np.max(np.abs(evals), axis=1), 1e-300)
             pd[bad] = evals[:, 0] > floor
-            psd[bad] = evals[:, 0] >= -floor
-            flat = np.flatnonzero(kkt[bad] & psd[bad] & ~pd[bad])
+            second_order[bad] = evals[:, 0] >= -floor
+            flat = np.flatnonzero(kkt[bad] & second_order[bad] & ~pd[bad])
             if flat.size:
                 ids = active[bad[flat]]
-                psd[bad[flat]] = _rises_along_null_space(
+                second_order[bad[flat]] = _rises_along_null_space(
                     kernels, lo[ids], hi[ids], q, w, length[ids], xa[bad[flat]],
                     f[bad[flat]], scale[ids], tan[bad[flat]], evals[flat], evecs[flat],
                     floor[flat], d, objective,
@@ -211,14 +211,14 @@ def newton_sphere(
         # Both objectives are sums of squares (f >= 0): a KKT point where f is zero to the
         # solve's precision is a global minimum whatever its Hessian, which rounding alone
         # makes indefinite there (more sheets than the ball has, on clean data).
-        psd |= kkt & (f <= _ZERO * scale[active])
+        second_order |= kkt & (f <= _ZERO * scale[active])
         # Status at the current point; revised after every accepted step. A KKT point with a
         # semidefinite reduced Hessian meets the second-order necessary conditions, as IPOPT's
         # answers do: the minimisers of a model with more sheets than the ball has (a sheet
         # anywhere among no points, or two that coincide) form a flat valley. Along the
         # Hessian's null space f must not fall either (a degenerate saddle falls at higher
         # order): see _rises_along_null_space.
-        converged[active] = kkt & psd
+        converged[active] = kkt & second_order
         step = np.concatenate(
             [(tan @ step_r[:, : d - 1, None])[:, :, 0], step_r[:, d - 1 :]], axis=1
         )
@@ -239,7 +239,7 @@ def newton_sphere(
             x[ids[better]] = trial[better]
             fun[ids[better]] = ft[better]
             nit[ids[better]] += 1
-        go = finite & ~(kkt & (psd | small)) & (it < max_iter)
+        go = finite & ~(kkt & (second_order | small)) & (it < max_iter)
         if not np.any(go):
             break
         slope = np.einsum("mi,mi->m", g[go], step[go])  # < 0: a descent direction

@@ -54,7 +54,7 @@ from mmcsa_sym.local.problem import (
     one_line,
 )
 from mmcsa_sym.local.registry import REFERENCE, Backend, get_backend
-from mmcsa_sym.neighbourhoods import padded_rho, padded_weights
+from mmcsa_sym.neighbourhoods import TANGENTIAL_WEIGHTS, padded_rho, padded_weights
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import SymbolicModel, build_model
 
@@ -686,11 +686,9 @@ def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, option
         kernels = options.get("kernels") or model_kernels(model, compiled=options.get("compiled"))
     if refine and model.s > 1:
         ok = np.isin(status, list(SUCCESS_STATUSES))
-        # Gauss weights only: inverse-square weights of the tangential distance would give
-        # the few points nearest the normal line nearly all the weight (the floor 0.1 rho,
-        # where the 3-D distance stays near d/2), halving the effective points of each side.
-        tangential = None if prep.rho is None or prep.weight != "gauss" else (prep.weight,
-                                                                               prep.rho)
+        # Weights that have no tangential form keep the product's (no recomputation).
+        tangential = None if prep.rho is None or prep.weight not in TANGENTIAL_WEIGHTS \
+            else (prep.weight, prep.rho)
         x, extra, still = _refit(model, backend, problem, x, ok, refine, strict, kernels,
                                  tangential)  # fmt: skip
         nit = nit + extra
