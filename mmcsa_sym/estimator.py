@@ -229,7 +229,7 @@ default "batch"
         :meth:`summary` and the thickness figure. Default: none flagged.
     selection : dict, optional
         Options of ``model="auto"`` (s_max, families, mixed, kind, score_weights,
-        n_pool, bandwidth), see :func:`mmcsa_sym.selection.check_selection`.
+        n_pool, bandwidth, screen), see :func:`mmcsa_sym.selection.check_selection`.
         The candidates are solved by the same backend as a fixed model (``solver``).
     mesh : bool, default True
         Build the triangle mesh (a polyline in 2-D) of every sheet. Without it (or without
@@ -638,6 +638,7 @@ default "batch"
                 score_weights=opts["score_weights"],
                 n_pool=opts["n_pool"],
                 bandwidth=opts["bandwidth"],
+                screen=opts["screen"],
                 n_jobs=self.n_jobs,
                 map_chunks=self._map_chunks(),
                 progress=self.progress,

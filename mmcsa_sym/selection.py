@@ -113,15 +113,32 @@ regions cannot hold a single point whose pooling neighbourhood agrees with its c
 their best eligible choice with fewer sheets, from the top level down. With the smoothing this
 removes the sheets once invented at single reference points and at corners of a cloud.
 
-Cost: every candidate is solved at every reference point, so a fit with the 11 default
-candidates costs about 11 fixed-model fits (less for the simpler ones); the mixture EM is
-batched over a chunk (:func:`mixture_bics`). Skipping the levels above the first one that
-does not improve on the one below (forward selection) was tried and dropped: the BIC is not
-unimodal in s at the border of a cloud (three layers: at a border reference two sheets
-score worse than one and three better than both), and it chose 1 sheet at 28 % of them.
-Most of what is left is IPOPT solving again what the Newton backend does not vouch for:
-the candidates with more sheets than the data (singular on clean data), about half of the
-time of a fit on a clean plane pair.
+Screening (:func:`screening_subset`, :func:`plausible_candidates`)
+------------------------------------------------------------------
+Solving all 11 candidates at every reference point costs about 11 fixed-model fits. Neighbouring
+balls overlap and their scores change slowly, so every candidate is solved only at a
+Poisson-disk subset of the reference points, ``screen`` (2.5) median spacings apart: about 1 in
+6 of them on a surface, 1 in 3 on a curve. Every other point solves the candidates that are
+plausible at one of its ``SCREEN_NEAREST`` (3) nearest screened points: eligible there and
+within ``POTTS_EVIDENCE`` of that point's best BIC. That margin is the one the smoothing can
+overrule: a level more than ``POTTS_EVIDENCE`` worse than a point's best costs the point more
+than all its neighbours' agreement can repay (:func:`potts_levels`), so a candidate that far
+behind at every surrounding screened point would need its score to turn by more than that
+within one screening spacing to matter. Where a screened point has no eligible candidate, its
+fine neighbours solve every candidate. The rest (mixture scores, smoothing, support) is
+unchanged; a candidate not solved at a point has BIC inf there, as a failed one.
+
+This is a screen, not a bound: a candidate can in principle win at a point where none of its
+nearest screened points found it plausible (a local layer smaller than the screening spacing;
+the support rule removes such a layer anyway when it covers fewer than ``n_pool`` reference
+points). ``selection={"screen": 0}`` solves every candidate everywhere. On the clouds of
+``benchmarks/bench_auto.py`` and the wall with a foot ring of ``tests/test_auto_sheets.py``
+the choices are the same or differ at a few border points, with the same share of points on
+the right side; the measurements are in ``benchmarks/README.md``. Skipping the levels above
+the first one that does not improve on the one below (forward selection) was tried earlier
+and dropped: the BIC is not unimodal in s at the border of a cloud (three layers: at a border
+reference two sheets score worse than one and three better than both), and it chose 1 sheet
+at 28 % of them. The screen keeps every level at the screened points, borders included.
 
 Sheet indices where s changes (:func:`mmcsa_sym.sheets.sheet_identities`)
 --------------------------------------------------------------------------
@@ -161,8 +178,10 @@ __all__ = [
     "mixture_bics",
     "n_free_parameters",
     "n_modes",
+    "plausible_candidates",
     "pool_scores",
     "potts_levels",
+    "screening_subset",
     "select_chunk",
     "select_models",
 ]
@@ -197,6 +216,12 @@ DEFAULT_BANDWIDTH = 1.0
 POTTS_EVIDENCE = 10.0
 #: Point weights of the likelihood: every point of B_x alike, or the solver's weights.
 SCORE_WEIGHTS = ("ball", "fit")
+#: Screening (:func:`screening_subset`): the least distance between the reference points that
+#: solve every candidate, in units of the median spacing of all reference points; 0 solves
+#: every candidate everywhere.
+SCREEN_SPACING = 2.5
+#: Coarse reference points whose plausible candidates a fine one solves: its nearest ones.
+SCREEN_NEAREST = 3
 
 
 # ----------------------------------------------------------------------------- candidates
@@ -650,6 +675,13 @@ class CandidateSolutions:
             messages=[row for p in parts for row in p.messages],
         )
 
+    def take(self, rows: np.ndarray) -> CandidateSolutions:
+        """The solutions of ``rows`` (an index array), in that order."""
+        return CandidateSolutions(
+            **{name: getattr(self, name)[rows] for name in self._ARRAYS},
+            messages=[self.messages[i] for i in rows],
+        )
+
 
 def select_chunk(
     candidates: Sequence[ModelSpec],
@@ -662,6 +694,7 @@ def select_chunk(
     nlpsol_opts: dict | None = None,
     solver: str | Callable = "newton",
     score_weights: str = "ball",
+    solve: np.ndarray | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> CandidateSolutions:
     """Solve and score every candidate at the reference points of one chunk.
@@ -678,6 +711,11 @@ def select_chunk(
         As for :func:`mmcsa_sym.local.stage.solve_chunk`.
     score_weights : {"ball", "fit"}
         Point weights of the likelihood (module docstring).
+    solve : (M, C) bool, optional
+        Which candidates to solve at each reference point of the whole run, of which the
+        chunk holds rows ``chunk.start`` on (:func:`plausible_candidates`); default all. A
+        candidate not solved at a point keeps the empty entries of
+        :meth:`CandidateSolutions.empty` (``bic`` inf) and the message "screened out".
     progress : callable, optional
         Called with the number of reference points done.
 
@@ -705,8 +743,21 @@ def select_chunk(
     rows = np.arange(m)
     if chunk.rho is None:  # the same for every candidate
         chunk = dataclasses.replace(chunk, rho=padded_rho(*chunk.padded(rows)))
+    todo = (np.ones((m, len(candidates)), dtype=bool) if solve is None
+            else np.asarray(solve, dtype=bool)[chunk.start:chunk.start + m])  # fmt: skip
     for c, cand in enumerate(candidates):
-        _score_candidate(out, c, cand, chunk, rows, w_score, solve_chunk, kwargs)
+        sel = np.flatnonzero(todo[:, c])
+        for i in np.flatnonzero(~todo[:, c]):
+            out.messages[i][c] = "screened out"
+        if sel.size == m:
+            _score_candidate(out, c, cand, chunk, rows, w_score, solve_chunk, kwargs)
+        elif sel.size:
+            sub = dataclasses.replace(
+                chunk, references=chunk.references[sel], index=[chunk.index[i] for i in sel],
+                scale=chunk.scale[sel], rho=chunk.rho[sel],
+                normals=None if chunk.normals is None else chunk.normals[sel],
+            )  # fmt: skip
+            _score_candidate(out, c, cand, sub, sel, w_score, solve_chunk, kwargs)
     if progress is not None:
         progress(m)
     return out
@@ -994,11 +1045,12 @@ def select_models(
     score_weights: str = "ball",
     n_pool: int = DEFAULT_POOL,
     bandwidth: float = DEFAULT_BANDWIDTH,
+    screen: float = SCREEN_SPACING,
     n_jobs: int = 1,
     map_chunks: Callable | None = None,
     progress: bool = False,
 ) -> Selection:
-    """Solve every candidate at every reference point and choose one per point.
+    """Solve the candidates at the reference points and choose one per point.
 
     Parameters
     ----------
@@ -1016,6 +1068,9 @@ def select_models(
         Point weights of the likelihood (module docstring).
     n_pool, bandwidth
         Smoothing (:func:`pool_scores`).
+    screen : float
+        Spacing of the screening subset (:func:`screening_subset`), in units of the median
+        spacing of the reference points; 0: every candidate is solved at every point.
     n_jobs, map_chunks, progress
         Parallelism, as for :func:`mmcsa_sym.local.solve_local_models`; the result does not
         depend on them (every reference point is solved from the same data, pooling comes after).
@@ -1041,24 +1096,34 @@ def select_models(
     }
     m = len(references)
     s_max = max(c.s for c in candidates)
-    if m == 0:
-        sol = CandidateSolutions.empty(0, len(candidates), s_max, points.shape[1])
-    else:
-        bar = None
-        if progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=m, unit="point", desc="model selection", leave=False)
-        try:
-            parts = map_chunks_of(
-                _select_chunk_kw, points, references, index, scale, kwargs, normals=normals,
-                n_jobs=n_jobs, map_chunks=map_chunks, progress=bar.update if bar else None,
-            )  # fmt: skip
-            sol = parts[0] if len(parts) == 1 else CandidateSolutions.concatenate(parts)
-        finally:
-            if bar:
-                bar.close()
     levels = np.array([c.s for c in candidates], dtype=np.int64)
+    bar = None
+    if progress and m:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=m, unit="point", desc="model selection", leave=False)
+
+    def solve_at(rows: np.ndarray, todo: np.ndarray | None) -> CandidateSolutions:
+        if rows.size == 0:
+            return CandidateSolutions.empty(0, len(candidates), s_max, points.shape[1])
+        parts = map_chunks_of(
+            _select_chunk_kw, points, references[rows], [index[i] for i in rows], scale[rows],
+            {**kwargs, "solve": todo}, normals=None if normals is None else normals[rows],
+            n_jobs=n_jobs, map_chunks=map_chunks, progress=bar.update if bar else None,
+        )  # fmt: skip
+        return parts[0] if len(parts) == 1 else CandidateSolutions.concatenate(parts)
+
+    try:
+        coarse = screening_subset(references, screen) if screen else np.ones(m, dtype=bool)
+        first, rest = np.flatnonzero(coarse), np.flatnonzero(~coarse)
+        sol = solve_at(first, None)
+        if rest.size:
+            todo = plausible_candidates(references[first], sol, references[rest])
+            sol = CandidateSolutions.concatenate([sol, solve_at(rest, todo)])
+            sol = sol.take(np.argsort(np.concatenate([first, rest]), kind="stable"))
+    finally:
+        if bar:
+            bar.close()
     pooled = pool_scores(references, sol.bic, n_pool=n_pool, bandwidth=bandwidth)
     pooled_levels = pool_scores(
         references, level_scores(sol.bic, levels), n_pool=n_pool, bandwidth=bandwidth
@@ -1079,9 +1144,98 @@ def select_models(
         "score_weights": score_weights,
         "n_pool": int(n_pool),
         "bandwidth": float(bandwidth),
+        "screen": float(screen),
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
     return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
+
+
+def screening_subset(references: np.ndarray, spacing: float = SCREEN_SPACING) -> np.ndarray:
+    """The reference points that solve every candidate: a subset at least ``spacing`` apart.
+
+    A greedy Poisson-disk subset: the points are visited by increasing distance to their
+    centroid, and a point joins unless one already in lies closer than ``spacing`` times the
+    median distance of a reference point to its nearest other one. Every reference point then
+    has one of the subset within that distance, and the subset is the same for any order of
+    the points and after a rigid motion (ties aside). On a surface it holds about
+    1 / (0.9 spacing^2) of the points (1 / 5.6 at the default), on a curve 1 / spacing.
+
+    Parameters
+    ----------
+    references : (m, D) float
+    spacing : float
+        In units of the median nearest-neighbour spacing; <= 1 keeps every point.
+
+    Returns
+    -------
+    (m,) bool
+    """
+    refs = np.asarray(references, dtype=float)
+    m = len(refs)
+    keep = np.zeros(m, dtype=bool)
+    if m <= 1 or spacing <= 1:
+        keep[:] = True
+        return keep
+    tree = cKDTree(refs)
+    h = float(np.median(tree.query(refs, k=2)[0][:, 1]))
+    if not h > 0:
+        keep[:] = True
+        return keep
+    near = tree.query_ball_point(refs, r=spacing * h * (1 - 1e-9))
+    blocked = np.zeros(m, dtype=bool)
+    # Rounded so that the ties of a grid of references fall the same way after a rigid motion
+    # or a scaling (the estimator's normalisation), broken by index.
+    key = np.round(np.linalg.norm(refs - refs.mean(axis=0), axis=1) / h, 6)
+    for i in np.argsort(key, kind="stable"):
+        if not blocked[i]:
+            keep[i] = True
+            blocked[near[i]] = True
+    return keep
+
+
+def plausible_candidates(
+    coarse: np.ndarray,
+    solutions: CandidateSolutions,
+    fine: np.ndarray,
+    *,
+    evidence: float = POTTS_EVIDENCE,
+    n_nearest: int = SCREEN_NEAREST,
+) -> np.ndarray:
+    """The candidates worth solving at the fine reference points, from the screened ones.
+
+    At a screened (coarse) reference point a candidate is plausible if it is eligible (solved,
+    not degenerate) and within ``evidence`` of the point's best eligible BIC. That is the
+    margin :func:`potts_levels` can overrule: a level more than ``evidence`` worse than a
+    point's best costs it more than all its neighbours' agreement can repay. A fine point
+    solves the union of the plausible candidates of its ``n_nearest`` nearest coarse points
+    (all of them where one of these had no eligible candidate: the fine point may succeed
+    where the coarse one failed).
+
+    Parameters
+    ----------
+    coarse : (m_c, D) float
+        The screened reference points.
+    solutions : CandidateSolutions
+        Every candidate solved at them.
+    fine : (m_f, D) float
+    evidence : float
+    n_nearest : int
+
+    Returns
+    -------
+    (m_f, C) bool
+    """
+    bic = np.where(solutions.success & ~solutions.degenerate, solutions.bic, np.inf)
+    m_c, n_cand = bic.shape
+    if len(fine) == 0 or m_c == 0:
+        return np.ones((len(fine), n_cand), dtype=bool)
+    ok = np.isfinite(bic).any(axis=1)
+    best = np.where(ok, np.min(bic, axis=1), 0.0)
+    plausible = np.isfinite(bic) & (bic <= best[:, None] + evidence)
+    plausible[~ok] = True
+    k = int(min(max(1, n_nearest), m_c))
+    _, nb = cKDTree(coarse).query(fine, k=k)
+    return plausible[np.asarray(nb).reshape(len(fine), k)].any(axis=1)
 
 
 def potts_levels(
@@ -1253,6 +1407,7 @@ SELECTION_DEFAULTS: dict[str, object] = {
     "score_weights": "ball",
     "n_pool": DEFAULT_POOL,
     "bandwidth": DEFAULT_BANDWIDTH,
+    "screen": SCREEN_SPACING,
 }
 
 
@@ -1265,7 +1420,8 @@ def check_selection(options: dict | None) -> dict:
         Any of the keys of :data:`SELECTION_DEFAULTS`: ``kind`` ("curve" or "surface"; default
         from the dimension of the points: curves in 2-D, surfaces in 3-D), ``s_max``,
         ``families``, ``mixed`` (see :func:`candidate_models`), ``score_weights`` (see
-        :func:`select_chunk`), ``n_pool`` and ``bandwidth`` (see :func:`pool_scores`).
+        :func:`select_chunk`), ``n_pool`` and ``bandwidth`` (see :func:`pool_scores`),
+        ``screen`` (see :func:`screening_subset`; 0 solves every candidate everywhere).
 
     Returns
     -------
@@ -1311,6 +1467,11 @@ def check_selection(options: dict | None) -> dict:
     bw = out["bandwidth"]
     if isinstance(bw, bool) or not isinstance(bw, int | float) or not bw > 0:
         raise InputError(f"selection['bandwidth']: expected a positive number, got {bw!r}")
+    sc = out["screen"]
+    if isinstance(sc, bool) or not isinstance(sc, int | float) or not sc >= 0:
+        raise InputError(
+            f"selection['screen']: expected a spacing >= 0 (0: no screening), got {sc!r}"
+        )
     return out
 
 

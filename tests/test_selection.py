@@ -26,7 +26,9 @@ from mmcsa_sym.selection import (
     level_scores,
     mixture_bic,
     n_free_parameters,
+    plausible_candidates,
     pool_scores,
+    screening_subset,
 )
 
 REQUIRED = 0.95  # issue 7: each case right at >= 95 % of its reference points
@@ -108,6 +110,8 @@ def test_auto_candidates_follow_the_dimension():
         ({"score_weights": "gauss"}, "score_weights"),
         ({"n_pool": 0}, "n_pool"),
         ({"bandwidth": -1.0}, "bandwidth"),
+        ({"screen": -1.0}, "screen"),
+        ({"screen": True}, "screen"),
     ],
 )
 def test_check_selection_names_the_key(options, key):
@@ -280,6 +284,92 @@ def test_sheet_identities_sort_each_row_and_keep_the_base_indices():
         sheet_identities(refs[:3], normals[:3], same, np.array([2, 2, 2])),
         order_sheets(same, normals[:3])[0],
     )
+
+
+# ----------------------------------------------------------------------------- screening
+def _spacing(refs) -> float:
+    from scipy.spatial import cKDTree
+
+    return float(np.median(cKDTree(refs).query(refs, k=2)[0][:, 1]))
+
+
+def test_screening_subset_is_a_poisson_disk_cover(rng):
+    from scipy.spatial import cKDTree
+
+    refs = np.column_stack([rng.uniform(0, 10, (400, 2)), 0.05 * rng.normal(size=400)])
+    keep = screening_subset(refs, 2.5)
+    h = 2.5 * _spacing(refs)
+    sub = refs[keep]
+    assert 0.05 < keep.mean() < 0.5
+    # No two kept points closer than the spacing, every point within it of a kept one.
+    assert cKDTree(sub).query(sub, k=2)[0][:, 1].min() >= h * (1 - 1e-9)
+    assert cKDTree(sub).query(refs)[0].max() < h
+    # The same subset for any order of the points and after a rigid motion.
+    perm = rng.permutation(len(refs))
+    assert np.array_equal(screening_subset(refs[perm], 2.5), keep[perm])
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    assert np.array_equal(screening_subset(refs @ q.T + [3.0, -1.0, 2.0], 2.5), keep)
+    # Spacing <= 1 keeps everything; so does a single point.
+    assert screening_subset(refs, 1.0).all() and screening_subset(refs[:1], 2.5).all()
+
+
+def _solutions(bic, degenerate=None):
+    from mmcsa_sym.selection import CandidateSolutions
+
+    bic = np.asarray(bic, dtype=float)
+    sol = CandidateSolutions.empty(len(bic), bic.shape[1], 1, 3)
+    sol.bic[:] = bic
+    sol.success[:] = np.isfinite(bic)
+    if degenerate is not None:
+        sol.degenerate[:] = degenerate
+    return sol
+
+
+def test_plausible_candidates_are_those_within_the_evidence_margin():
+    coarse = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0]])
+    bic = [
+        [0.0, 9.0, 11.0, np.inf],  # 1 is within 10 of the best, 2 is not, 3 failed
+        [5.0, 0.0, 40.0, 30.0],
+        [np.inf] * 4,  # nothing eligible: a fine neighbour tries everything
+        [0.0, -20.0, 50.0, 60.0],  # 1 is best but degenerate: 0 is the best eligible
+    ]
+    degenerate = np.zeros((4, 4), dtype=bool)
+    degenerate[3, 1] = True
+    sol = _solutions(bic, degenerate)
+    fine = np.array([[1.0, 0, 0], [9.0, 0, 0], [21.0, 0, 0], [31.0, 0, 0]])
+    one = plausible_candidates(coarse, sol, fine, n_nearest=1)
+    assert one.tolist() == [
+        [True, True, False, False],
+        [True, True, False, False],
+        [True, True, True, True],
+        [True, False, False, False],
+    ]
+    # With the two nearest coarse points: the union of theirs.
+    two = plausible_candidates(coarse, sol, fine[:1], n_nearest=2)
+    assert two.tolist() == [[True, True, False, False]]
+    assert plausible_candidates(coarse[:0], _solutions(np.zeros((0, 4))), fine).all()
+
+
+def test_screening_solves_fewer_candidates_and_chooses_as_solving_all():
+    # A noisy plane pair: every candidate solved at every point, and screened. The screened
+    # points (the Poisson-disk subset) solve all 11; the others only what their nearest
+    # screened points found plausible.
+    ds = datasets.plane_pair(n=3000, noise_fraction=0.225, grid=8, seed=SEED + 9)
+    full = _fit(ds, ds.references, selection={"screen": 0}, fit_sheets=False)
+    screened = _fit(ds, ds.references, fit_sheets=False)
+    sol = screened.selection_.solutions
+    out = np.array([[m == "screened out" for m in row] for row in sol.messages])
+    coarse = screening_subset(ds.references, 2.5)
+    assert not out[coarse].any()
+    assert out[~coarse].mean() > 0.5
+    assert np.all(np.isinf(sol.bic[out]))
+    assert screened.models_ == full.models_
+    np.testing.assert_array_equal(screened.targets_, full.targets_)
+    np.testing.assert_array_equal(screened.labels_, full.labels_)
+    # Where a candidate was solved, it is the solve of the exhaustive run (the mixture EM runs
+    # over a different batch of balls: equal to rounding).
+    np.testing.assert_allclose(sol.bic[~out], full.selection_.solutions.bic[~out], rtol=1e-12)
+    assert screened.selection_.options["screen"] == 2.5
 
 
 # ----------------------------------------------------------------------------- end to end
