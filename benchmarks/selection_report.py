@@ -405,8 +405,10 @@ def readme(rows: list[dict], extras: list[dict], args, total: float) -> str:
     lines += [
         "## Runtime",
         "",
-        "CPU seconds per fit are in the tables (all 11 candidates solved at every reference "
-        "point, one process; about 11 fixed-model fits). Total for this report: "
+        "CPU seconds per fit are in the tables (one process; every candidate solved at the "
+        "screened reference points, about 1 in 6 of a surface's and 1 in 3 of a curve's, the "
+        "others solving only the candidates plausible at their nearest screened points; "
+        "`selection={\"screen\": 0}` solves all 11 everywhere). Total for this report: "
         f"{cpu_total:.0f} s CPU, {total:.0f} s wall, on {platform.machine()} "
         f"({platform.python_version()}).",
         "",

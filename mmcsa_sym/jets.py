@@ -29,6 +29,7 @@ gives the thickness between adjacent sheets anywhere on the wall.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -255,10 +256,12 @@ class SheetJets:
             cosine = np.maximum(_dot_last(Nn, normal[:, None, :]), 0.5)
         return w, normal, cosine, self._offset_features(Q)
 
-    def _offset_block(self, nb, w, cosine, psi) -> tuple[np.ndarray, ...]:
+    def _offset_block(self, nb, w, cosine, psi, cols=None) -> tuple[np.ndarray, ...]:
         """Blended offsets (c, s), NaN without a jet, with the weights ws (c, k, s), wsum and
-        the blended jets' quadratics (c, k, s, F)."""
+        the blended jets' quadratics (c, k, s, F); only the sheets ``cols`` if given."""
         _, _, _, _, valid, quad = self._prepared
+        if cols is not None:
+            valid, quad = valid[:, cols], quad[:, cols]
         # a − h of every jet at Q, from its quadratic in the global coordinates.
         qn = quad[nb]
         a_h = np.einsum("cksf,cf->cks", qn, psi)
@@ -306,6 +309,7 @@ class SheetJets:
         return out
 
     def blend(self, query: np.ndarray, *, full: bool = True, std: bool = True,
+              sheets: Sequence[int] | None = None,
               chunk: int = 1 << 14) -> dict[str, np.ndarray]:
         """Evaluate every sheet at the points ``query`` by blending the nearby jets.
 
@@ -316,6 +320,9 @@ class SheetJets:
             Also compute ``sheet_normal`` and ``std`` (else they stay NaN).
         std : bool
             With ``full``, also ``std`` (it reads every jet's covariance: the costliest part).
+        sheets : sequence of int, optional
+            Evaluate only these sheets; the columns of the others stay NaN (``weight`` 0).
+            The values of those evaluated are those without it, to rounding.
 
         Returns
         -------
@@ -346,17 +353,22 @@ class SheetJets:
         p = coef.shape[2]
         qdim = d - 1
         degree = {1: 0, 1 + qdim: 1}.get(p, 2)
+        cols = None if sheets is None else np.asarray(sheets, dtype=np.intp).reshape(-1)
+        at = slice(None) if cols is None else cols
+        if cols is not None:
+            s = len(cols)
+            cov = cov[:, cols]
 
         def block(sl: slice) -> None:
             Q = query[sl]
             dist, nb = self._query(Q)
             w, normal, cosine, psi = self._plan_block(Q, dist, nb)
-            off, ws, wsum, qn = self._offset_block(nb, w, cosine, psi)
+            off, ws, wsum, qn = self._offset_block(nb, w, cosine, psi, cols)
             have = wsum > 0
-            out["offset"][sl] = off
+            out["offset"][sl, at] = off
             out["normal"][sl] = normal
             with np.errstate(invalid="ignore", divide="ignore"):
-                out["weight"][sl] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
+                out["weight"][sl, at] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
                 return
             with np.errstate(invalid="ignore", divide="ignore"):
@@ -367,7 +379,7 @@ class SheetJets:
                     cphi = np.einsum("ckspq,ckq->cksp", cov[nb], phi)
                     var = np.einsum("cksp,ckp->cks", cphi, phi)
                     sd = np.sum(ws * np.sqrt(np.maximum(var, 0)), axis=1) / wsum
-                    out["std"][sl] = np.where(have, sd, np.nan)
+                    out["std"][sl, at] = np.where(have, sd, np.nan)
                 # The normal of jet i's sheet, n_i − B_iᵀ ∂a/∂t, is −∇_Q (a − h): the gradient
                 # of its quadratic in Q.
                 c, k = nb.shape
@@ -376,7 +388,7 @@ class SheetJets:
                 sn /= np.sqrt(np.einsum("ckse,ckse->cks", sn, sn))[..., None]
                 sn = np.einsum("cks,ckse->cse", ws, sn)
                 sn /= np.sqrt(np.einsum("cse,cse->cs", sn, sn))[..., None]
-            out["sheet_normal"][sl] = np.where(have[:, :, None], sn, np.nan)
+            out["sheet_normal"][sl, at] = np.where(have[:, :, None], sn, np.nan)
 
         map_blocks(block, q, chunk)
         return out

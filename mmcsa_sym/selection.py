@@ -118,23 +118,32 @@ Screening (:func:`screening_subset`, :func:`plausible_candidates`)
 Solving all 11 candidates at every reference point costs about 11 fixed-model fits. Neighbouring
 balls overlap and their scores change slowly, so every candidate is solved only at a
 Poisson-disk subset of the reference points, ``screen`` (2.5) median spacings apart: about 1 in
-6 of them on a surface, 1 in 3 on a curve. Every other point solves the candidates that are
-plausible at one of its ``SCREEN_NEAREST`` (3) nearest screened points: eligible there and
-within ``POTTS_EVIDENCE`` of that point's best BIC. That margin is the one the smoothing can
-overrule: a level more than ``POTTS_EVIDENCE`` worse than a point's best costs the point more
-than all its neighbours' agreement can repay (:func:`potts_levels`), so a candidate that far
-behind at every surrounding screened point would need its score to turn by more than that
-within one screening spacing to matter. Where a screened point has no eligible candidate, its
-fine neighbours solve every candidate. The rest (mixture scores, smoothing, support) is
-unchanged; a candidate not solved at a point has BIC inf there, as a failed one.
+6 of them on a surface, 1 in 3 on a curve. Every other point solves:
 
-This is a screen, not a bound: a candidate can in principle win at a point where none of its
-nearest screened points found it plausible (a local layer smaller than the screening spacing;
-the support rule removes such a layer anyway when it covers fewer than ``n_pool`` reference
-points). ``selection={"screen": 0}`` solves every candidate everywhere. On the clouds of
-``benchmarks/bench_auto.py`` and the wall with a foot ring of ``tests/test_auto_sheets.py``
-the choices are the same or differ at a few border points, with the same share of points on
-the right side; the measurements are in ``benchmarks/README.md``. Skipping the levels above
+1. the candidates that are plausible at one of its ``SCREEN_NEAREST`` (3) nearest screened
+   points: eligible there and within ``POTTS_EVIDENCE`` of that point's best BIC. That margin
+   is the one the smoothing can overrule: a level more than ``POTTS_EVIDENCE`` worse than a
+   point's best costs the point more than all its neighbours' agreement can repay
+   (:func:`potts_levels`);
+2. where those screened points disagree on the number of sheets of their best candidate, every
+   candidate with a number of sheets between theirs (the scores change within one screening
+   spacing there: a border, a local layer); where one of them has no eligible candidate,
+   every candidate;
+3. then, until nothing new is chosen (at most ``SCREEN_ROUNDS`` rounds), every candidate that
+   the point or one of its neighbours on the reference graph chose and the point did not
+   solve; the choice is made again after each round.
+
+The rest (mixture scores, smoothing, support) is unchanged; a candidate not solved at a point
+has BIC inf there, as a failed one, and the message ``SCREENED_OUT``.
+
+This is a screen, not a bound. A candidate can win at a point where none of its nearest
+screened points found it plausible and no neighbour chose it: a local structure smaller than
+the screening spacing that the screened points do not see. ``selection={"screen": 0}`` solves
+every candidate everywhere. On the clouds of ``benchmarks/bench_auto.py`` and the wall with a
+foot ring of ``tests/test_auto_sheets.py`` the choices are those of the exhaustive search or
+differ at a few border points, with the same share of points on the right side; the
+measurements are in ``benchmarks/README.md``. Where the data change faster than the screening
+spacing the rules 2 and 3 solve more, and the screen saves less. Skipping the levels above
 the first one that does not improve on the one below (forward selection) was tried earlier
 and dropped: the BIC is not unimodal in s at the border of a cloud (three layers: at a border
 reference two sheets score worse than one and three better than both), and it chose 1 sheet
@@ -153,6 +162,7 @@ the other ends). Points are labelled by :func:`mmcsa_sym.sheets.label_sheets`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -222,6 +232,10 @@ SCORE_WEIGHTS = ("ball", "fit")
 SCREEN_SPACING = 2.5
 #: Coarse reference points whose plausible candidates a fine one solves: its nearest ones.
 SCREEN_NEAREST = 3
+#: Rounds in which a point also solves what its neighbours chose (:func:`select_models`).
+SCREEN_ROUNDS = 3
+#: The message of a candidate the screen did not solve at a point.
+SCREENED_OUT = "screened out"
 
 
 # ----------------------------------------------------------------------------- candidates
@@ -229,7 +243,10 @@ def _plural(family: str, count: int) -> str:
     return f"{count}-{family}" + ("s" if count > 1 else "")
 
 
-def _spec(kind: str, families: Sequence[str]) -> ModelSpec:
+@functools.lru_cache(maxsize=256)
+def _spec(kind: str, families: tuple[str, ...]) -> ModelSpec:
+    # Cached: parsing checks each family symbolically at its anchor (SymPy, ~0.05 s per
+    # candidate), and a ModelSpec is immutable.
     counts: dict[str, int] = {}
     for f in families:
         counts[f] = counts.get(f, 0) + 1
@@ -285,11 +302,11 @@ def candidate_models(
     out = []
     for s in range(1, int(s_max) + 1):
         if flat:
-            out.append(_spec(kind, [FLAT[kind]] * s))
+            out.append(_spec(kind, (FLAT[kind],) * s))
         if mixed and flat and curved and s >= 2:
-            out.append(_spec(kind, [CURVED[kind]] + [FLAT[kind]] * (s - 1)))
+            out.append(_spec(kind, (CURVED[kind],) + (FLAT[kind],) * (s - 1)))
         if curved:
-            out.append(_spec(kind, [CURVED[kind]] * s))
+            out.append(_spec(kind, (CURVED[kind],) * s))
     return out
 
 
@@ -675,6 +692,14 @@ class CandidateSolutions:
             messages=[row for p in parts for row in p.messages],
         )
 
+    def update(self, rows: np.ndarray, other: CandidateSolutions, mask: np.ndarray) -> None:
+        """Copy the entries ``mask`` (r, C) of ``other`` (solutions at ``rows``) into self."""
+        r, c = np.nonzero(mask)
+        for name in self._ARRAYS:
+            getattr(self, name)[rows[r], c] = getattr(other, name)[r, c]
+        for a, b in zip(r, c, strict=True):
+            self.messages[rows[a]][b] = other.messages[a][b]
+
     def take(self, rows: np.ndarray) -> CandidateSolutions:
         """The solutions of ``rows`` (an index array), in that order."""
         return CandidateSolutions(
@@ -748,7 +773,7 @@ def select_chunk(
     for c, cand in enumerate(candidates):
         sel = np.flatnonzero(todo[:, c])
         for i in np.flatnonzero(~todo[:, c]):
-            out.messages[i][c] = "screened out"
+            out.messages[i][c] = SCREENED_OUT
         if sel.size == m:
             _score_candidate(out, c, cand, chunk, rows, w_score, solve_chunk, kwargs)
         elif sel.size:
@@ -1118,27 +1143,22 @@ def select_models(
         first, rest = np.flatnonzero(coarse), np.flatnonzero(~coarse)
         sol = solve_at(first, None)
         if rest.size:
-            todo = plausible_candidates(references[first], sol, references[rest])
+            todo = plausible_candidates(references[first], sol, references[rest], levels)
             sol = CandidateSolutions.concatenate([sol, solve_at(rest, todo)])
             sol = sol.take(np.argsort(np.concatenate([first, rest]), kind="stable"))
+        pooled, pooled_levels, choice = _decide(references, sol, levels, n_pool, bandwidth)
+        # Closure: a point solves what its neighbours chose, until nothing new is chosen.
+        for _ in range(SCREEN_ROUNDS):
+            missing = (_neighbours_choices(references, choice, n_pool, len(candidates))
+                       & _screened_out(sol))
+            rows = np.flatnonzero(missing.any(axis=1))
+            if rows.size == 0:
+                break
+            sol.update(rows, solve_at(rows, missing[rows]), missing[rows])
+            pooled, pooled_levels, choice = _decide(references, sol, levels, n_pool, bandwidth)
     finally:
         if bar:
             bar.close()
-    pooled = pool_scores(references, sol.bic, n_pool=n_pool, bandwidth=bandwidth)
-    pooled_levels = pool_scores(
-        references, level_scores(sol.bic, levels), n_pool=n_pool, bandwidth=bandwidth
-    )
-    eligible = sol.success & ~sol.degenerate
-    if m:
-        own = level_scores(np.where(eligible, sol.bic, np.inf), levels)
-        level = potts_levels(references, own, n_pool=n_pool)
-        at = np.where(np.arange(own.shape[1])[None, :] == level[:, None], 0.0, 1.0)
-        choice = choose(pooled, eligible, levels, at)
-    else:
-        choice = np.zeros(0, dtype=np.int64)
-    if m:
-        choice = enforce_support(references, choice, levels, pooled, eligible, pooled_levels,
-                                 n_pool=n_pool)  # fmt: skip
     options = {
         "candidates": [c.name for c in candidates],
         "score_weights": score_weights,
@@ -1148,6 +1168,44 @@ def select_models(
     }
     steps = [name for name, _, _ in fallback_steps(weight, fallback)]
     return Selection(candidates, sol, pooled, choice, steps, options, pooled_levels)
+
+
+def _decide(references, sol: CandidateSolutions, levels, n_pool: int, bandwidth: float):
+    """Pooled scores, pooled level scores and the choice (levels by Potts, then families,
+    then the support rule) of every reference point."""
+    m = len(references)
+    pooled = pool_scores(references, sol.bic, n_pool=n_pool, bandwidth=bandwidth)
+    pooled_levels = pool_scores(
+        references, level_scores(sol.bic, levels), n_pool=n_pool, bandwidth=bandwidth
+    )
+    if m == 0:
+        return pooled, pooled_levels, np.zeros(0, dtype=np.int64)
+    eligible = sol.success & ~sol.degenerate
+    own = level_scores(np.where(eligible, sol.bic, np.inf), levels)
+    level = potts_levels(references, own, n_pool=n_pool)
+    at = np.where(np.arange(own.shape[1])[None, :] == level[:, None], 0.0, 1.0)
+    choice = choose(pooled, eligible, levels, at)
+    choice = enforce_support(references, choice, levels, pooled, eligible, pooled_levels,
+                             n_pool=n_pool)  # fmt: skip
+    return pooled, pooled_levels, choice
+
+
+def _screened_out(sol: CandidateSolutions) -> np.ndarray:
+    """(m, C) bool: candidates not solved at a point because of the screen."""
+    return np.array([[msg == SCREENED_OUT for msg in row] for row in sol.messages],
+                    dtype=bool).reshape(sol.bic.shape)  # fmt: skip
+
+
+def _neighbours_choices(references: np.ndarray, choice: np.ndarray, n_pool: int,
+                        n_candidates: int) -> np.ndarray:
+    """(m, C) bool: the candidates chosen by a point or its neighbours on the reference
+    graph (:func:`support_graph`)."""
+    m = len(choice)
+    adj = support_graph(references, n_pool).tolil()
+    adj.setdiag(1)
+    one_hot = np.zeros((m, n_candidates))
+    one_hot[np.arange(m), choice] = 1.0
+    return np.asarray(adj.tocsr() @ one_hot) > 0
 
 
 def screening_subset(references: np.ndarray, spacing: float = SCREEN_SPACING) -> np.ndarray:
@@ -1197,6 +1255,7 @@ def plausible_candidates(
     coarse: np.ndarray,
     solutions: CandidateSolutions,
     fine: np.ndarray,
+    levels: np.ndarray,
     *,
     evidence: float = POTTS_EVIDENCE,
     n_nearest: int = SCREEN_NEAREST,
@@ -1235,7 +1294,19 @@ def plausible_candidates(
     plausible[~ok] = True
     k = int(min(max(1, n_nearest), m_c))
     _, nb = cKDTree(coarse).query(fine, k=k)
-    return plausible[np.asarray(nb).reshape(len(fine), k)].any(axis=1)
+    nb = np.asarray(nb).reshape(len(fine), k)
+    out = plausible[nb].any(axis=1)
+    # Screened points that disagree on the number of sheets: the scores change within a
+    # screening spacing, and the fine point between them solves every candidate with a number
+    # of sheets between theirs. (A disagreement on the family alone is common on a noisy
+    # sheet and is covered by the union.)
+    levels = np.asarray(levels)
+    top = np.where(ok, levels[np.argmin(bic, axis=1)], -1)[nb]
+    split = np.flatnonzero(np.any(top != top[:, :1], axis=1))
+    lo = np.where(top[split] < 0, levels.min(), top[split]).min(axis=1)
+    hi = np.where(top[split] < 0, levels.max(), top[split]).max(axis=1)
+    out[split] |= (levels[None, :] >= lo[:, None]) & (levels[None, :] <= hi[:, None])
+    return out
 
 
 def potts_levels(

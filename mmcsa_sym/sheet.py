@@ -101,7 +101,8 @@ class Sheet:
                 raise ValueError(f"sheet {self.index} has no local models or B-spline to "
                                  "evaluate")
             return None
-        return self._jets.blend((pts - self._center) / self._scale, **kw)
+        # Only this sheet: the others' columns are not read.
+        return self._jets.blend((pts - self._center) / self._scale, sheets=[self.index], **kw)
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Closest points on the sheet, along the local normal.

@@ -13,7 +13,7 @@ from scipy.sparse.csgraph import connected_components
 
 from mmcsa_sym import MMCSA
 from mmcsa_sym.bench import datasets
-from mmcsa_sym.selection import DEFAULT_POOL, support_graph
+from mmcsa_sym.selection import DEFAULT_POOL, SCREENED_OUT, support_graph
 
 SEED = 11
 
@@ -28,9 +28,23 @@ def _check_support(est) -> None:
         assert np.bincount(lab).min() >= DEFAULT_POOL, level
 
 
+def _check_screen(est) -> None:
+    # Every candidate chosen at a reference point or at one of its neighbours on the
+    # reference graph was solved there: the screen never hides a neighbour's choice.
+    sol = est.selection_.solutions
+    solved = np.array([[msg != SCREENED_OUT for msg in row] for row in sol.messages])
+    adj = support_graph(est.references_, DEFAULT_POOL).tocsr()
+    choice = np.array([[c.name for c in est.selection_.candidates].index(n)
+                       for n in est.models_])  # fmt: skip
+    for i in range(len(choice)):
+        near = np.append(adj.indices[adj.indptr[i]:adj.indptr[i + 1]], i)
+        assert solved[i, choice[near]].all(), i
+
+
 def _auto(points, **kwargs):
     est = MMCSA("auto", fit_sheets=False, **kwargs).fit(points)
     _check_support(est)
+    _check_screen(est)
     return est
 
 

@@ -327,6 +327,7 @@ def _solutions(bic, degenerate=None):
 
 def test_plausible_candidates_are_those_within_the_evidence_margin():
     coarse = np.array([[0.0, 0, 0], [10, 0, 0], [20, 0, 0], [30, 0, 0]])
+    levels = np.array([1, 1, 2, 2])
     bic = [
         [0.0, 9.0, 11.0, np.inf],  # 1 is within 10 of the best, 2 is not, 3 failed
         [5.0, 0.0, 40.0, 30.0],
@@ -337,17 +338,38 @@ def test_plausible_candidates_are_those_within_the_evidence_margin():
     degenerate[3, 1] = True
     sol = _solutions(bic, degenerate)
     fine = np.array([[1.0, 0, 0], [9.0, 0, 0], [21.0, 0, 0], [31.0, 0, 0]])
-    one = plausible_candidates(coarse, sol, fine, n_nearest=1)
+    one = plausible_candidates(coarse, sol, fine, levels, n_nearest=1)
     assert one.tolist() == [
         [True, True, False, False],
         [True, True, False, False],
         [True, True, True, True],
         [True, False, False, False],
     ]
-    # With the two nearest coarse points: the union of theirs.
-    two = plausible_candidates(coarse, sol, fine[:1], n_nearest=2)
+    # With the two nearest coarse points: the union of theirs; they agree on s = 1.
+    two = plausible_candidates(coarse, sol, fine[:1], levels, n_nearest=2)
     assert two.tolist() == [[True, True, False, False]]
-    assert plausible_candidates(coarse[:0], _solutions(np.zeros((0, 4))), fine).all()
+    assert plausible_candidates(coarse[:0], _solutions(np.zeros((0, 4))), fine, levels).all()
+
+
+def test_screened_points_that_disagree_on_s_give_every_level_between():
+    coarse = np.array([[0.0, 0, 0], [10, 0, 0]])
+    levels = np.array([1, 2, 2, 3, 3])
+    bic = [
+        [0.0, 50.0, 50.0, 50.0, 50.0],  # best: s = 1
+        [50.0, 50.0, 50.0, 0.0, 50.0],  # best: s = 3
+    ]
+    fine = np.array([[5.0, 0, 0], [-5.0, 0, 0]])
+    out = plausible_candidates(coarse, _solutions(bic), fine, levels, n_nearest=2)
+    # Levels 1..3 between them: everything here (no candidate outside that range).
+    assert out.all()
+    levels = np.array([1, 2, 2, 3, 4])
+    bic = [[0.0, 50.0, 50.0, 50.0, 50.0], [50.0, 50.0, 0.0, 50.0, 50.0]]  # s = 1 and s = 2
+    out = plausible_candidates(coarse, _solutions(bic), fine, levels, n_nearest=2)
+    assert out.tolist() == [[True, True, True, False, False]] * 2
+    # Families that disagree within one level do not widen the set.
+    bic = [[50.0, 0.0, 50.0, 50.0, 50.0], [50.0, 50.0, 0.0, 50.0, 50.0]]
+    out = plausible_candidates(coarse, _solutions(bic), fine, levels, n_nearest=2)
+    assert out.tolist() == [[False, True, True, False, False]] * 2
 
 
 def test_screening_solves_fewer_candidates_and_chooses_as_solving_all():

@@ -217,6 +217,17 @@ def test_sheet_object_projects_and_measures_distance():
         assert len(sh.patches) > 1 and sh.fit_error is None
         on_atlas = atlas_project(sh.patches, p)
         assert np.median(wall.distance(on_atlas, sh.index)) < 0.25 * wall.thickness
+        # A sheet evaluates its own column of the blend only: the same values, to rounding.
+        every = sh._jets.blend((q - sh._center) / sh._scale)
+        np.testing.assert_allclose(dist, -every["offset"][:, sh.index] * sh._scale,
+                                   rtol=1e-12, atol=1e-15)  # fmt: skip
+        d2, n2 = sh.distance_and_normals(q)
+        np.testing.assert_allclose(n2, every["sheet_normal"][:, sh.index], rtol=1e-12,
+                                   atol=1e-15)  # fmt: skip
+        np.testing.assert_allclose(d2, dist, rtol=1e-12, atol=1e-15)
+        one = sh._jets.blend((q - sh._center) / sh._scale, sheets=[sh.index])
+        other = 1 - sh.index
+        assert np.isnan(one["offset"][:, other]).all() and not one["weight"][:, other].any()
 
 
 # ----------------------------------------------------------------------------- curves

@@ -309,15 +309,18 @@ def _positive_definite(a: np.ndarray) -> np.ndarray:
     low = np.zeros_like(a)
     ok = np.ones(m, dtype=bool)
     margin = _EIG_FLOOR * np.max(np.abs(np.diagonal(a, axis1=1, axis2=2)), axis=1)
-    for j in range(k):
-        row = low[:, j, :j]
-        pivot = a[:, j, j] - np.einsum("mi,mi->m", row, row)
-        ok &= pivot > np.maximum(margin, 1e-300)
-        root = np.sqrt(np.where(ok, pivot, 1.0))
-        low[:, j, j] = root
-        if j + 1 < k:
-            below = a[:, j + 1 :, j] - (low[:, j + 1 :, :j] @ row[:, :, None])[:, :, 0]
-            low[:, j + 1 :, j] = below / root[:, None]
+    # A row that overflows (a wild iterate of a failing solve) gets a non-finite pivot and
+    # fails the test, as it should; the overflow itself is no news for the user.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for j in range(k):
+            row = low[:, j, :j]
+            pivot = a[:, j, j] - np.einsum("mi,mi->m", row, row)
+            ok &= pivot > np.maximum(margin, 1e-300)
+            root = np.sqrt(np.where(ok, pivot, 1.0))
+            low[:, j, j] = root
+            if j + 1 < k:
+                below = a[:, j + 1 :, j] - (low[:, j + 1 :, :j] @ row[:, :, None])[:, :, 0]
+                low[:, j + 1 :, j] = below / root[:, None]
     return ok
 
 
