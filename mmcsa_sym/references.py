@@ -54,6 +54,10 @@ PULL_RADIUS_CAP = 4.0  # ... unless that takes more than 4 neighbourhood radii (
 # A curve reaches PULL_POINTS only over a long arc, along which a quadratic stops holding (a
 # helix of radius 1 seen over 4 radii bends by a third of a turn), so its ball stays smaller.
 PULL_RADIUS_CAP_CURVE = 1.5
+# ... and not beyond PULL_TURN radii of curvature (1/κ, κ the largest principal curvature of
+# a fit on the neighbourhood ball): a circle of radius R is a graph over its tangent only
+# within R of the tangent point, where it turns vertical.
+PULL_TURN = 1.0
 CURVE_SPACING_FACTOR = 0.5  # default spacing of curve references, in neighbourhood radii
 # Default spacing of surface references, in neighbourhood radii. The sheet meshes blend the
 # local models of the references around every vertex (mmcsa_sym.jets); at one radius apart the
@@ -229,6 +233,13 @@ def auto_references(
     cap = PULL_RADIUS_CAP if dm == 2 else PULL_RADIUS_CAP_CURVE
     r = np.clip(k_nearest_distance(tree, refs, PULL_POINTS), r_nb, cap * r_nb)
     r_k0 = k_nearest_distance(tree, refs, k0)
+    # ... and no more than the wall's radius of curvature, judged by a first fit on the
+    # neighbourhood's own ball: a ball of several radii around a tube of a few wall
+    # thicknesses holds its whole cross-section, and its quadratic pulls the reference points
+    # towards the axis (a tube of radius 5 d: 51 % of the points on the right side, 99 % now).
+    kappa = fit_balls(sampler, refs, r_nb, r_k0, k0).curvature
+    with np.errstate(divide="ignore"):
+        r = np.minimum(r, np.maximum(r_nb, PULL_TURN / kappa))
     for _ in range(n_iter):
         fit = fit_balls(sampler, refs, r, r_k0, k0)
         step = np.einsum("mc,mcd->md", fit.offset, fit.normals)

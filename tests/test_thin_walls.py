@@ -30,6 +30,20 @@ def test_a_sparse_wall_bent_at_a_few_wall_thicknesses_is_labelled_right(bend, se
     assert _right(est.labels_, w.side) >= 0.97
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_sparse_tube_of_five_wall_thicknesses_is_labelled_right(seed):
+    # A tube of inner radius 5 d, 1.2 point spacings thick, noise 0.2 d: about 2700 points.
+    # The reference points' pull onto the middle used balls of up to 4 neighbourhood radii,
+    # which held the whole cross-section and pulled them towards the axis (51 % right).
+    w = walls.tube(n=int(2 * 2 * np.pi * 5 * D * 0.6 / SPACING**2), radius=5 * D, length=0.6,
+                   d=D, noise=0.2, density=1.0, seed=seed)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False).fit(w.points)
+    assert _right(est.labels_, w.side) >= 0.97
+    # The reference points lie on the middle cylinder (radius 5.5 d), within a tenth of d.
+    rho = np.hypot(est.references_[:, 0], est.references_[:, 1])
+    assert abs(np.median(rho) - 5.5 * D) < 0.1 * D
+
+
 def test_each_side_keeps_its_own_noise_in_the_labels():
     # One side scanned 3.5 times noisier than the other: the likelihood with each sheet's own σ
     # puts the boundary nearer the quiet side, where the midway rule loses 3 % of the points.
