@@ -808,7 +808,9 @@ default "batch"
                                "crossed": int(np.count_nonzero(self.crossed_))}
         if t.size:
             out.update(_stats(t))
-            out["std_median"] = float(np.nanmedian(self.thickness_std_))
+            std = self.thickness_std_[np.isfinite(self.thickness_std_)]
+            # None, not NaN, where no thickness has a standard error (too few points per side).
+            out["std_median"] = float(np.median(std)) if std.size else None
         if self.min_thickness is not None:
             thin = self.thin_references()
             out["min_thickness"] = float(self.min_thickness)
