@@ -193,11 +193,14 @@ NOTES = """
 - **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
   two-planes model: even the smallest ball that determines the model (the 16 nearest points)
   leaves 1.84e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
-- **The tube fails.** A tube of radius 3–5 d is curved everywhere, with a curvature radius
-  below the ball (2.5 × the slab width ≈ 4 d): the thickness estimate sees the tube's diameter,
-  the reference points are pulled towards the axis, and the normals' orientation breaks, so
-  half of the reference points swap the sides. The bent walls, curved as strongly but only at
-  the bend, are labelled right.
+- **The tube of radius 5 d is labelled right, the one of 3 d is not.** The reference points
+  are pulled onto the middle by a quadratic fitted on a ball of up to 4 neighbourhood radii;
+  on a tube that ball held the whole cross-section and pulled them towards the axis (at 5 d:
+  51 % right, references 3.6 d from the axis instead of 5.5 d). The pull ball is now no
+  larger than the wall's radius of curvature, from a first fit on the neighbourhood ball.
+  At 3 d the global thickness estimate still sees the tube's diameter (7.8 d), so the balls
+  hold the whole cross-section from the start. Given the thickness (1.4 d) and a radius
+  factor of 2, it labels 97.4 % right.
 """
 
 
