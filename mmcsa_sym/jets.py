@@ -356,6 +356,8 @@ class SheetJets:
         cols = None if sheets is None else np.asarray(sheets, dtype=np.intp).reshape(-1)
         at = slice(None) if cols is None else cols
         if cols is not None:
+            if cols.size == 0:
+                return out
             s = len(cols)
             cov = cov[:, cols]
 

@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.neighbourhoods import (
+    CURVATURE_MIN_POINTS_PER_TERM,
     DEFAULT_SCALE_FACTOR,
     BallSampler,
     check_dim_manifold,
@@ -237,9 +238,14 @@ def auto_references(
     # neighbourhood's own ball: a ball of several radii around a tube of a few wall
     # thicknesses holds its whole cross-section, and its quadratic pulls the reference points
     # towards the axis (a tube of radius 5 d: 51 % of the points on the right side, 99 % now).
-    kappa = fit_balls(sampler, refs, r_nb, r_k0, k0).curvature
-    with np.errstate(divide="ignore"):
-        r = np.minimum(r, np.maximum(r_nb, PULL_TURN / kappa))
+    # The ball holds enough points for a curvature to be trusted (CURVATURE_MIN_POINTS_PER_TERM
+    # per term of the quadratic); with fewer, _local_fit reports none and nothing would bound r.
+    n_terms = 1 + dm + dm * (dm + 1) // 2
+    r_kappa = np.maximum(r_nb, k_nearest_distance(
+        tree, refs, min(CURVATURE_MIN_POINTS_PER_TERM * n_terms, len(pts))))
+    kappa = fit_balls(sampler, refs, np.minimum(r_kappa, r), r_k0, k0).curvature
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.fmin(r, np.fmax(r_nb, PULL_TURN / kappa))  # a NaN curvature leaves r as it is
     for _ in range(n_iter):
         fit = fit_balls(sampler, refs, r, r_k0, k0)
         step = np.einsum("mc,mcd->md", fit.offset, fit.normals)

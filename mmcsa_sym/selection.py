@@ -121,17 +121,19 @@ Poisson-disk subset of the reference points, ``screen`` (2.5) median spacings ap
 6 of them on a surface, 1 in 3 on a curve. Every other point solves:
 
 1. the candidates that are plausible at one of its ``SCREEN_NEAREST`` (3) nearest screened
-   points: eligible there and within ``POTTS_EVIDENCE`` of that point's best BIC. That margin
-   is the one the smoothing can overrule: a level more than ``POTTS_EVIDENCE`` worse than a
-   point's best costs the point more than all its neighbours' agreement can repay
-   (:func:`potts_levels`);
+   points: eligible there and within the point's margin of that point's best BIC. The margin
+   is the one the smoothing can overrule at the point, ``POTTS_EVIDENCE`` deg / (n_pool - 1)
+   for a point of deg neighbours on the reference graph (deg is often above n_pool - 1: the
+   graph is symmetric). A level worse than that by more than the margin costs the point more
+   than all its neighbours' agreement can repay (:func:`potts_levels`);
 2. where those screened points disagree on the number of sheets of their best candidate, every
    candidate with a number of sheets between theirs (the scores change within one screening
    spacing there: a border, a local layer); where one of them has no eligible candidate,
    every candidate;
-3. then, until nothing new is chosen (at most ``SCREEN_ROUNDS`` rounds), every candidate that
-   the point or one of its neighbours on the reference graph chose and the point did not
-   solve; the choice is made again after each round.
+3. then, until nothing new is chosen, every candidate that the point or one of its neighbours
+   on the reference graph chose and the point did not solve; the choice is made again after
+   each round. Each round solves at least one more entry, so this ends; the chosen candidate
+   of every point, and of its neighbours, is always solved there.
 
 The rest (mixture scores, smoothing, support) is unchanged; a candidate not solved at a point
 has BIC inf there, as a failed one, and the message ``SCREENED_OUT``.
@@ -232,8 +234,6 @@ SCORE_WEIGHTS = ("ball", "fit")
 SCREEN_SPACING = 2.5
 #: Coarse reference points whose plausible candidates a fine one solves: its nearest ones.
 SCREEN_NEAREST = 3
-#: Rounds in which a point also solves what its neighbours chose (:func:`select_models`).
-SCREEN_ROUNDS = 3
 #: The message of a candidate the screen did not solve at a point.
 SCREENED_OUT = "screened out"
 
@@ -863,7 +863,7 @@ def pool_scores(
     best = np.where(finite.any(axis=1), np.min(np.where(finite, scores, np.inf), axis=1), 0.0)
     delta = np.where(finite, scores - best[:, None], 0.0)
     k = int(min(max(1, n_pool), m))
-    if k == 1:
+    if m == 0 or k == 1:
         return np.where(finite, delta, np.inf)
     tree = cKDTree(refs)
     dist, nb = tree.query(refs, k=k)
@@ -1143,17 +1143,24 @@ def select_models(
         first, rest = np.flatnonzero(coarse), np.flatnonzero(~coarse)
         sol = solve_at(first, None)
         if rest.size:
-            todo = plausible_candidates(references[first], sol, references[rest], levels)
+            degree = np.diff(support_graph(references, n_pool).tocsr().indptr)[rest]
+            margin = POTTS_EVIDENCE * degree / max(n_pool - 1, 1)
+            todo = plausible_candidates(references[first], sol, references[rest], levels,
+                                        margin=margin)  # fmt: skip
             sol = CandidateSolutions.concatenate([sol, solve_at(rest, todo)])
             sol = sol.take(np.argsort(np.concatenate([first, rest]), kind="stable"))
         pooled, pooled_levels, choice = _decide(references, sol, levels, n_pool, bandwidth)
-        # Closure: a point solves what its neighbours chose, until nothing new is chosen.
-        for _ in range(SCREEN_ROUNDS):
+        # Closure: a point solves what it or its neighbours chose, until nothing new is chosen.
+        # Every round solves at least one more entry, so it ends (at worst in the exhaustive
+        # search); one or two rounds are typical.
+        while True:
             missing = (_neighbours_choices(references, choice, n_pool, len(candidates))
                        & _screened_out(sol))
             rows = np.flatnonzero(missing.any(axis=1))
             if rows.size == 0:
                 break
+            if bar:
+                bar.total += rows.size
             sol.update(rows, solve_at(rows, missing[rows]), missing[rows])
             pooled, pooled_levels, choice = _decide(references, sol, levels, n_pool, bandwidth)
     finally:
@@ -1257,18 +1264,19 @@ def plausible_candidates(
     fine: np.ndarray,
     levels: np.ndarray,
     *,
-    evidence: float = POTTS_EVIDENCE,
+    margin: float | np.ndarray = POTTS_EVIDENCE,
     n_nearest: int = SCREEN_NEAREST,
 ) -> np.ndarray:
     """The candidates worth solving at the fine reference points, from the screened ones.
 
-    At a screened (coarse) reference point a candidate is plausible if it is eligible (solved,
-    not degenerate) and within ``evidence`` of the point's best eligible BIC. That is the
-    margin :func:`potts_levels` can overrule: a level more than ``evidence`` worse than a
-    point's best costs it more than all its neighbours' agreement can repay. A fine point
-    solves the union of the plausible candidates of its ``n_nearest`` nearest coarse points
-    (all of them where one of these had no eligible candidate: the fine point may succeed
-    where the coarse one failed).
+    For a fine point, a candidate is plausible at a screened (coarse) reference point if it is
+    eligible there (solved, not degenerate) and within the fine point's ``margin`` of that
+    point's best eligible BIC. :func:`select_models` passes the margin :func:`potts_levels`
+    can overrule at the fine point: a level more than POTTS_EVIDENCE deg / (n_pool - 1) worse
+    than a point's best (deg its neighbours on the graph) costs it more than all its
+    neighbours' agreement can repay. A fine point solves the union of the plausible
+    candidates of its ``n_nearest`` nearest coarse points (all of them where one of these had
+    no eligible candidate: the fine point may succeed where the coarse one failed).
 
     Parameters
     ----------
@@ -1277,7 +1285,10 @@ def plausible_candidates(
     solutions : CandidateSolutions
         Every candidate solved at them.
     fine : (m_f, D) float
-    evidence : float
+    levels : (C,) int
+        s of every candidate.
+    margin : float or (m_f,) float
+        BIC margin of every fine point.
     n_nearest : int
 
     Returns
@@ -1290,12 +1301,14 @@ def plausible_candidates(
         return np.ones((len(fine), n_cand), dtype=bool)
     ok = np.isfinite(bic).any(axis=1)
     best = np.where(ok, np.min(bic, axis=1), 0.0)
-    plausible = np.isfinite(bic) & (bic <= best[:, None] + evidence)
-    plausible[~ok] = True
     k = int(min(max(1, n_nearest), m_c))
     _, nb = cKDTree(coarse).query(fine, k=k)
     nb = np.asarray(nb).reshape(len(fine), k)
-    out = plausible[nb].any(axis=1)
+    margin = np.broadcast_to(np.asarray(margin, dtype=float), (len(fine),))
+    plausible = np.isfinite(bic[nb]) & (bic[nb] <= best[nb][:, :, None]
+                                        + margin[:, None, None])  # fmt: skip
+    plausible[~ok[nb]] = True
+    out = plausible.any(axis=1)
     # Screened points that disagree on the number of sheets: the scores change within a
     # screening spacing, and the fine point between them solves every candidate with a number
     # of sheets between theirs. (A disagreement on the family alone is common on a noisy
