@@ -9,8 +9,8 @@ sheet:
 * ``adaptive radius``: ``radius="adaptive"`` (Lepski's ICI, :mod:`mmcsa_sym.radius`).
 
 Then sparse walls bent by 90° at a radius of 3 d and 5 d, 1.2 point spacings thick, noise
-0.2 d: the share of points on the right side with the default model, and a tube of the same
-curvature, which fails (see the README this writes).
+0.2 d, and tubes of radius 3 d, 4 d and 5 d: the share of points on the right side with the
+default model (see the README this writes).
 
 Run:  python benchmarks/thin_walls_report.py [--out reports/thin-walls] [--seeds 5]
 Writes results.json, README.md and density.png into --out.
@@ -96,8 +96,8 @@ def main() -> None:
                            for n in DENSITIES]
         res["density"][exp.key] = {"paper": exp.paper, **sweep}
         print(f"[{time.perf_counter() - t0:6.0f} s] sweep {exp.key}", flush=True)
-    for kind in ("bent sheet", "tube"):
-        for bend in (3, 5):
+    for kind, bends in (("bent sheet", (3, 5)), ("tube", (3, 4, 5))):
+        for bend in bends:
             res["curved"][f"{kind}, R = {bend} d"] = [curved(kind, bend, s) for s in range(3)]
     res["seconds"] = time.perf_counter() - t0
     res["command"] = (f"python benchmarks/thin_walls_report.py --out {args.out} --seeds "
@@ -193,14 +193,31 @@ NOTES = """
 - **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
   two-planes model: even the smallest ball that determines the model (the 16 nearest points)
   leaves 1.84e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
-- **The tube of radius 5 d is labelled right, the one of 3 d is not.** The reference points
-  are pulled onto the middle by a quadratic fitted on a ball of up to 4 neighbourhood radii;
-  on a tube that ball held the whole cross-section and pulled them towards the axis (at 5 d:
-  51 % right, references 3.6 d from the axis instead of 5.5 d). The pull ball is now no
-  larger than the wall's radius of curvature, from a first fit on the neighbourhood ball.
-  At 3 d the global thickness estimate still sees the tube's diameter (7.8 d), so the balls
-  hold the whole cross-section from the start. Given the thickness (1.4 d) and a radius
-  factor of 2, it labels 97.4 % right.
+- **Tubes.** Three things failed on a tube a few wall thicknesses wide, each fixed where it
+  failed:
+  - *The reference points' pull* fitted a quadratic on a ball of up to 4 neighbourhood radii,
+    which held the whole cross-section and pulled them towards the axis (R = 5 d: 51 % right,
+    references 3.6 d from the axis instead of 5.5 d). The pull ball is now no larger than the
+    wall's radius of curvature; and a reference point pulled further than the slab's width
+    (its frame ball, twice the pull ball, held a whole cross-section) stays where it was.
+  - *The global thickness* saw the diameter at R = 3 d and 4 d (7.8 d and 9.8 d): every ball
+    up to the diameter is consistent, since the width grows with the ball. The scan now stops
+    where, after the wall was found, the width grows faster than the ball while the wall
+    turns by more than a radian across the frame ball; it reads 1.9-2.0 d there.
+  - *The orientation of the normals* compared neighbours by n_i·n_j, which reads the far side
+    of a narrow tube (antiparallel normal) as flipped: both sides ended up pointing the same
+    way, and the sheet numbering swapped between halves of the tube (R = 3 d with the right
+    thickness: 51-58 % right). The agreement is now n_j with n_i reflected across the
+    bisecting plane of their chord, exact on any circle or sphere.
+- **The tube of radius 3 d is still short of 97 % on some seeds.** Its balls (2.5 × 1.9 d =
+  4.8 d) span 1.4 radians of a wall of radius 3.5 d, which a paraboloid follows poorly, and
+  the frames of the initial normals come from balls twice as wide, which hold the whole
+  cross-section: 75-92 % of the local models solve. Taking those frames from the ball itself
+  where the wider one is the less planar solved all of them but moved the labels both ways
+  (3 d: 92-96 %; 4 d, seed 2: 98.6 -> 93.4 %), so it was not kept. A radius bounded by the
+  curvature (1/κ of a quadratic fitted in the ball) was tried too: the quadratic overstates
+  κ where the ball spans more than a radian, the balls shrank to 2.4 d and the labels fell
+  to 85-92 %.
 """
 
 

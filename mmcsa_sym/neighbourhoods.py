@@ -25,7 +25,11 @@ largest fixed point matters: a ball smaller than the offset of two clean sheets 
 them and its width is 0, so a fixed-point iteration started from a small k-NN radius would stop
 there. Beyond the consistent scales (c · w(r) < r) the scan stops where the wall bends by more
 than a radian across the frame ball (|κ| · 2r > 1) and by more than its width, so a folded shape
-(a pipe, a helix) does not report its diameter.
+(a pipe, a helix) does not report its diameter. A tube only a few wall thicknesses wide has no
+fixed point at all (its width grows with the ball up to the diameter); within the consistent
+scales the scan of a surface stops where, after the wall was found, the width grows faster
+than the ball while the wall turns by more than a radian across the frame ball and bends
+across the ball by more than its width, and keeps the scale nearest to a fixed point before it.
 
 Two more details keep w(r) honest: the PCA frame of scale r is taken from the ball of radius 2r
 (a ball hardly wider than the wall is as thick as it is wide, and its PCA may swap normal and
@@ -428,11 +432,13 @@ def _scan(
     r_k0: np.ndarray,
     k0: int,
     scale_factor: float,
-) -> np.ndarray:
+) -> tuple[np.ndarray, np.ndarray]:
     """Largest stable fixed point of r = scale_factor · w(r) on r_lo · SCAN_STEP^j <= r_hi.
 
-    Returns the width there (or at r_lo if c · w(r) < r at every scale). The frame ball of scale
-    j (radius 2 r_j) is the ball of scale j + FRAME_LAG, so every ball is sampled once.
+    Returns the width there (or at r_lo if c · w(r) < r at every scale), and the largest radius
+    a refinement may use: the scale before a fold within the consistent scales, inf elsewhere.
+    The frame ball of scale j (radius 2 r_j) is the ball of scale j + FRAME_LAG, so every ball
+    is sampled once.
     """
     m = len(centers)
     n_scales = int(np.ceil(np.log(r_hi / r_lo.min()) / np.log(SCAN_STEP))) + 1
@@ -446,6 +452,10 @@ def _scan(
     best = np.full(m, np.nan)
     first = np.zeros(m)
     admissible = np.ones(m, dtype=bool)
+    prev_width, prev_consistent = np.zeros(m), np.zeros(m, dtype=bool)
+    found = np.zeros(m, dtype=bool)
+    cap = np.full(m, np.inf)
+    near_ratio, near_width, near_r = np.full(m, np.inf), np.zeros(m), np.full(m, np.inf)
     for j in range(n_scales):
         r = r_lo * SCAN_STEP**j
         active = admissible & (r <= r_hi * (1 + 1e-9))
@@ -466,10 +476,35 @@ def _scan(
         kr = fit.curvature * r
         consistent = scale_factor * fit.width >= r
         bent = (FRAME_FACTOR * kr > 1) & (0.5 * kr * r > fit.width) & ~consistent
-        admissible &= ~(active & bent)
-        ok = active & consistent
+        # Within the consistent scales, a wall that closes on itself within a few ball radii (a
+        # tube of 3 wall thicknesses) has no fixed point: its width grows with the ball, so
+        # c · w(r) stays above r up to the tube's diameter. There the width grows faster than
+        # the ball, the wall turns by more than a radian across the frame ball, and the bend
+        # across the ball (0.5 κ r²) exceeds the width one scale before: the growth is the
+        # quadratic failing to follow the wall, not more wall. A fold needs a wall found before
+        # it: a consistent scale whose width grew no faster than the ball. A ball first
+        # reaching the far sheet of a flat wall also widens fast, and its quadratic may bend
+        # to reach the few far points, but its width came from nothing (a clean sheet: w = 0
+        # one scale before). Before the fold, the scale nearest to a fixed point (the smallest
+        # c · w(r) / r) is kept. Surfaces only: on the paper's four parabolas the further
+        # curves enter the ball one by one, each a jump of the width with a quadratic bent to
+        # reach it, which this rule took for a fold (thickness 0.18 -> 0.04); no narrow closed
+        # wall of curves was studied.
+        growth = np.divide(fit.width, prev_width, out=np.full(m, np.inf), where=prev_width > 0)
+        folded = active & found & prev_consistent & (growth > SCAN_STEP) & (
+            FRAME_FACTOR * kr > 1) & (0.5 * kr * r > prev_width) & (sampler.dim_manifold == 2)
+        found |= consistent & (growth <= SCAN_STEP)
+        best[folded], cap[folded] = near_width[folded], near_r[folded]
+        admissible &= ~(active & bent) & ~folded
+        ok = active & consistent & ~folded
         best[ok] = fit.width[ok]
-    return np.where(np.isnan(best), first, best)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(ok, scale_factor * fit.width / r, np.inf)
+        nearer = ratio < near_ratio
+        near_ratio[nearer], near_width[nearer], near_r[nearer] = (
+            ratio[nearer], fit.width[nearer], r[nearer])
+        prev_width, prev_consistent = fit.width, consistent
+    return np.where(np.isnan(best), first, best), cap
 
 
 # ----------------------------------------------------------------------------- local frames
@@ -613,14 +648,16 @@ def estimate_thickness(
         return width
 
     r_lo = np.minimum(r_k0, r_hi)
-    thickness = np.empty(m)
+    thickness, r_cap = np.empty(m), np.empty(m)
     for s in range(0, m, SCAN_CHUNK):
         sl = slice(s, s + SCAN_CHUNK)
-        thickness[sl] = _scan(sampler, ctr[sl], r_lo[sl], r_hi, r_k0[sl], k0, scale_factor)
+        thickness[sl], r_cap[sl] = _scan(sampler, ctr[sl], r_lo[sl], r_hi, r_k0[sl], k0,
+                                         scale_factor)
 
-    # Refine on the fixed point r = scale_factor * w(r) the scan has bracketed.
+    # Refine on the fixed point r = scale_factor * w(r) the scan has bracketed; where the scan
+    # found a fold and no fixed point, within the last scale before the fold.
     for _ in range(n_iter):
-        r = np.clip(scale_factor * thickness, r_lo, None)
+        r = np.clip(scale_factor * thickness, r_lo, np.maximum(r_cap, r_lo))
         thickness = fit_balls(sampler, ctr, r, r_k0, k0).width
     return thickness
 

@@ -246,6 +246,7 @@ def auto_references(
     kappa = fit_balls(sampler, refs, np.minimum(r_kappa, r), r_k0, k0).curvature
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.fmin(r, np.fmax(r_nb, PULL_TURN / kappa))  # a NaN curvature leaves r as it is
+    start = refs.copy()
     for _ in range(n_iter):
         fit = fit_balls(sampler, refs, r, r_k0, k0)
         step = np.einsum("mc,mcd->md", fit.offset, fit.normals)
@@ -253,4 +254,11 @@ def auto_references(
         # Converged: the first step does nearly all (on a flat wall, exactly all) of the work.
         if np.sqrt(np.mean(np.sum(step**2, axis=1))) < 1e-3 * spacing:
             break
+    # A data point lies within half a slab of the middle, so a pull further than the slab's
+    # width followed a wrong normal: the frame ball (twice the pull ball) held a whole narrow
+    # cross-section, whose PCA has no normal. Seen on a tube of 3 wall thicknesses: a quarter
+    # of the reference points pulled off the wall, some onto its axis, where their balls join
+    # both sides of the tube. Such a point stays where it was, on the wall.
+    astray = np.linalg.norm(refs - start, axis=1) > thickness
+    refs[astray] = start[astray]
     return refs

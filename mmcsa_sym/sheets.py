@@ -135,7 +135,16 @@ def orient_normals(
         cols = nb[:, 1:].ravel()
         dist = dist[:, 1:].ravel()
         scale = max(np.median(dist), np.finfo(float).tiny)
-        cost = 1.0 - np.abs(np.einsum("ij,ij->i", N[rows], N[cols]))
+        # The agreement of two normals is that of n_j with n_i reflected across the bisecting
+        # plane of the chord e between them, n_i − 2 (n_i·e) e: a reflection that maps a sphere
+        # or circle through both points onto itself, and one normal onto the other, at any
+        # angle between them. On a flat wall (n·e = 0) it is n_i·n_j. It matters across a
+        # closed wall: the far side of a tube a few ball radii wide has the antiparallel
+        # normal, which n_i·n_j alone reads as flipped (both sides would point the same way),
+        # and on a strongly curved one: neighbours a radian apart.
+        e = (X[cols] - X[rows]) / np.maximum(dist, np.finfo(float).tiny)[:, None]
+        agree = _reflected_agreement(N[rows], N[cols], e)
+        cost = 1.0 - np.abs(agree)
         # The distance term only orders parallel normals (nearest first); the floor keeps zero-cost
         # edges, which csgraph would treat as missing.
         cost = np.maximum(cost, 0.0) + 1e-6 * dist / scale + 1e-12
@@ -148,7 +157,10 @@ def orient_normals(
             root = int(np.flatnonzero(comp == c)[0])
             order, pred = breadth_first_order(tree, root, directed=False, return_predecessors=True)
             children = order[1:]
-            flip = np.einsum("ij,ij->i", N[children], N[pred[children]]) < 0
+            parents = pred[children]
+            e = X[children] - X[parents]
+            e /= np.maximum(np.linalg.norm(e, axis=1), np.finfo(float).tiny)[:, None]
+            flip = _reflected_agreement(N[children], N[parents], e) < 0
             # Parents come before children in BFS order, so one pass settles every sign.
             s = sign.tolist()
             for child, parent, f in zip(children.tolist(), pred[children].tolist(),
@@ -166,6 +178,12 @@ def orient_normals(
         N[members] *= _global_sign(X[members], N[members], cloud, k)
     out[idx] = N
     return out
+
+
+def _reflected_agreement(n_i: np.ndarray, n_j: np.ndarray, e: np.ndarray) -> np.ndarray:
+    """(k,) float: (n_i − 2 (n_i·e) e)·n_j for rows of unit normals and unit chords (or 0)."""
+    return (np.einsum("ij,ij->i", n_i, n_j)
+            - 2 * np.einsum("ij,ij->i", n_i, e) * np.einsum("ij,ij->i", n_j, e))
 
 
 def normal_divergence(X: np.ndarray, N: np.ndarray, k: int = 8) -> np.ndarray:

@@ -142,6 +142,22 @@ def test_thickness_of_curved_and_folded_walls(rng, name, make, d, dim_manifold):
     assert t == pytest.approx(d, rel=0.2), name
 
 
+@pytest.mark.parametrize(("bend", "seed"), [(3, 0), (3, 1), (4, 0), (4, 1)])
+def test_thickness_of_a_tube_a_few_walls_wide_is_its_wall(bend, seed):
+    # A tube of 3-4 wall thicknesses, the wall 1.2 point spacings thick, noise 0.2 d: every
+    # ball up to the diameter is consistent (c · w(r) >= r, the width growing with the ball),
+    # so the scan used to report the diameter (7.8 d and 9.8 d). The fold within the
+    # consistent scales stops it at the wall's noisy band.
+    from mmcsa_sym.bench import walls
+
+    d, spacing = 0.02, 0.02 / 1.2
+    n = int(2 * 2 * np.pi * bend * d * 0.6 / spacing**2)
+    tube = walls.tube(n=n, radius=bend * d, length=0.6, d=d, noise=0.2, seed=seed)
+    t = global_thickness(tube.points)
+    band = mixture_width(d, 0.2 * d)
+    assert band <= t <= 1.3 * band
+
+
 def test_thickness_is_invariant_under_rigid_motion_and_permutation(rng):
     d = 0.03
     pts = plane_pair(rng, 10000, d, 0.1 * d)

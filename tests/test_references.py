@@ -105,6 +105,23 @@ def test_references_lie_on_the_middle_of_a_helix_pair(rng):
     assert np.sqrt(np.mean(dist**2)) < 0.1 * d
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_references_on_a_tube_of_three_walls_stay_on_its_wall(seed):
+    # The frame ball of the pull (twice its ball) holds the whole cross-section of a tube of
+    # 3 wall thicknesses, and its PCA has no normal: about a quarter of the reference points
+    # were pulled off the wall, some onto the axis (3.5 d from the wall's middle), where
+    # their balls join both sides of the tube. They stay on the wall, within a slab of it.
+    from mmcsa_sym.bench import walls
+
+    d, spacing = 0.02, 0.02 / 1.2
+    n = int(2 * 2 * np.pi * 3 * d * 0.6 / spacing**2)
+    tube = walls.tube(n=n, radius=3 * d, length=0.6, d=d, noise=0.2, seed=seed)
+    t = global_thickness(tube.points)
+    refs = auto_references(tube.points)
+    off = np.abs(np.hypot(refs[:, 0], refs[:, 1]) - 3.5 * d)
+    assert off.max() <= 1.5 * t
+
+
 def test_projection_moves_along_the_normal_only(rng):
     d = 0.04
     pts = plane_pair(rng, 20000, d, NOISE * d)

@@ -88,6 +88,34 @@ def test_orient_cylinder_shell_all_outward(rng):
     assert np.all(np.einsum("ij,ij->i", out, radial) > 0)
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_orient_a_narrow_tube_whose_neighbours_reach_across_it(seed):
+    # About 1.3 radii between references: the k = 8 nearest of one reach the far side of
+    # the tube, whose normal is antiparallel to its own. Agreement by n_i·n_j alone reads that
+    # pair as flipped, and the spanning tree, for which it is the cheapest edge, carries a
+    # wrong sign around (the previous rule fails at each of these seeds).
+    rng = np.random.default_rng(seed)
+    m = 60
+    theta = rng.uniform(0, 2 * np.pi, m)
+    z = rng.uniform(0, 8, m)
+    radial = np.c_[np.cos(theta), np.sin(theta), np.zeros(m)]
+    refs = radial + np.c_[np.zeros((m, 2)), z]
+    noisy = _unit(radial + rng.normal(0, 0.05, (m, 3)))
+    out = orient_normals(refs, noisy * _random_signs(rng, m))
+    assert np.all(np.einsum("ij,ij->i", out, radial) > 0)
+
+
+def test_the_reflected_agreement_of_two_sphere_normals_is_one(rng):
+    # The reflection across the chord's bisecting plane maps a sphere onto itself, so it maps
+    # one outward normal exactly onto the other at any angle between them.
+    from mmcsa_sym.sheets import _reflected_agreement
+
+    u, v = _unit(rng.normal(size=(200, 3))), _unit(rng.normal(size=(200, 3)))
+    e = _unit(3.0 * (v - u))
+    np.testing.assert_allclose(_reflected_agreement(u, v, e), 1.0, atol=1e-12)
+    np.testing.assert_allclose(_reflected_agreement(u, -v, e), -1.0, atol=1e-12)
+
+
 def test_orient_components_separately_and_skips_invalid(rng):
     u = _fibonacci_sphere(500)
     refs = np.r_[u, u + np.array([10.0, 0.0, 0.0])]  # two shells, far apart: two components
