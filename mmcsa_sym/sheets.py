@@ -87,8 +87,13 @@ def orient_normals(
     """Flip normals so that their signs agree over the cloud.
 
     Signs are propagated breadth-first along a minimum spanning tree of the k-NN graph of the
-    references, with edge cost 1 − |n_i·n_j| (plus a tiny distance term that breaks ties between
-    parallel normals); a child is flipped when n_child·n_parent < 0. Every connected component is
+    references, with edge cost 1 − |a_ij| (plus a tiny distance term that breaks ties between
+    parallel normals); a child is flipped when a_child,parent < 0. The agreement
+    a_ij = (n_i − 2 (n_i·e) e)·n_j compares n_j with n_i reflected across the plane bisecting the
+    chord e = (X_j − X_i)/‖X_j − X_i‖: the reflection maps any circle or sphere through both
+    points onto itself, so a_ij = 1 for two outward normals of one at any angle between them,
+    and it is n_i·n_j on a flat wall. (Hoppe et al. use n_i·n_j, which reads the far side of a
+    narrow tube, whose normal is antiparallel, as flipped.) Every connected component is
     oriented on its own and then given one global sign by the rule in the module docstring.
 
     Parameters
