@@ -163,6 +163,51 @@ def test_mixture_accepts_two_separated_sheets(rng):
     assert not two.degenerate
 
 
+def _plain_em(r2, w, s, n_iter=20000, tol=1e-14):
+    """EM of one row without acceleration, to near machine precision (the reference)."""
+    from mmcsa_sym.selection import BACKGROUND
+
+    nearest = np.sqrt(r2.min(axis=1))
+    var = max((1.4826 * np.median(nearest)) ** 2, 1e-10)
+    pi = np.r_[np.full(s, 0.99 / s), 0.01]
+    old = -np.inf
+    for _ in range(n_iter):
+        logp = np.c_[-0.5 * r2 / var - 0.5 * np.log(2 * np.pi * var),
+                     np.full(len(r2), np.log(BACKGROUND))] + np.log(pi)
+        top = logp.max(axis=1, keepdims=True)
+        dens = np.exp(logp - top)
+        loglik = w @ (top[:, 0] + np.log(dens.sum(axis=1)))
+        resp = dens / dens.sum(axis=1, keepdims=True)
+        pi = w @ resp
+        var = (w @ np.sum(resp[:, :s] * r2, axis=1)) / pi[:s].sum()
+        if abs(loglik - old) <= tol:
+            break
+        old = loglik
+    return pi, var
+
+
+@pytest.mark.parametrize("gap", [1.0, 2.0, 4.4])
+def test_accelerated_em_reaches_the_fixed_point_of_plain_em(gap):
+    # Sheets 1-4.4 sigma apart: at 1 sigma they overlap and plain EM crawls (a linear rate near
+    # 1), which is what the acceleration is for. Every row must end where plain EM does.
+    from mmcsa_sym.selection import _em
+
+    rng = np.random.default_rng(SEED)
+    m, k, s = 6, 400, 2
+    R2 = np.empty((m, k, s))
+    for i in range(m):
+        side = rng.integers(0, 2, size=k)
+        x = NOISE * (rng.normal(size=k) + np.where(side == 1, gap / 2, -gap / 2))
+        x[: 10 * i] = rng.uniform(-0.5, 0.5, size=10 * i)  # some rows with strays
+        R2[i] = np.column_stack([x + gap / 2 * NOISE, x - gap / 2 * NOISE]) ** 2
+    W = np.full((m, k), 1.0 / k)
+    pi, var = _em(R2, W, n_iter=3000, tol=1e-13, sigma_floor=1e-5)
+    for i in range(m):
+        want_pi, want_var = _plain_em(R2[i], W[i], s)
+        np.testing.assert_allclose(pi[i], want_pi, atol=1e-6)
+        assert var[i] == pytest.approx(want_var, rel=1e-6)
+
+
 def test_mixture_background_takes_stray_points(rng):
     # 5 % of the points far from the sheet (the cut ends of other sheets, strays): they go to
     # the background instead of inflating sigma past the sheet spacing.
