@@ -532,9 +532,15 @@ default "batch"
 
         t0 = time.perf_counter()
         thickness = self.thickness  # validated: a number > 0, "global", "local" or None
+        fold = None
         if thickness is None or thickness == "global":
-            # Once, for both the reference points and the neighbourhoods.
-            thickness = global_thickness(pn, tree=tree, dim_manifold=dim_manifold)
+            # Once, for both the reference points and the neighbourhoods. Where most of the
+            # wall folds within balls of a few thicknesses (a tube of 3-4 wall thicknesses),
+            # no ball is wider than the scale before the fold: the balls of 2.5 thicknesses
+            # span 1.4 radians of a tube of 3 d, which the local models follow poorly.
+            thickness, fold = global_thickness(pn, tree=tree, dim_manifold=dim_manifold,
+                                               return_fold=True)
+            fold = fold if np.isfinite(fold) else None
         elif thickness != "local":
             thickness = float(thickness) / rms_radius
         if references is None:
@@ -566,6 +572,7 @@ default "batch"
             dim_manifold=dim_manifold,
             min_k=max(3 * model_vars, 16),
             max_k=self.max_neighbours,
+            max_radius=fold,
         )
         if self.radius is not None and not isinstance(self.radius, str):
             from mmcsa_sym.radius import adapted_neighbourhoods

@@ -576,7 +576,8 @@ def estimate_thickness(
     max_radius: float | None = None,
     n_iter: int = 2,
     seed: int = 0,
-) -> np.ndarray:
+    return_fold: bool = False,
+) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Local thickness of the cloud at each centre, estimated from the data.
 
     See the module notes for the width w(r) of a ball and why the scale is scanned upwards.
@@ -607,6 +608,10 @@ def estimate_thickness(
         Fixed-point iterations after the scan (or from the prior).
     seed : int
         Seed of the random subsample used to read large balls.
+    return_fold : bool
+        Also return, per centre, the radius of the scale before a fold within the consistent
+        scales of a surface (the module notes; inf where the scan found none, and always with
+        ``prior``).
 
     Returns
     -------
@@ -614,6 +619,8 @@ def estimate_thickness(
         ≈ d for two clean sheets at offset d; ≈ d + 3.3 σ with Gaussian noise σ; ≈ 3.9 σ for one
         noisy sheet and ≈ 0 for one clean sheet (callers then fall back to a sampling radius, see
         :func:`find_neighbourhoods`).
+    fold : (m,) float
+        Only with ``return_fold``.
     """
     pts = check_points(points)
     d = pts.shape[1]
@@ -625,13 +632,19 @@ def estimate_thickness(
     tree = tree_for(pts, tree)
     sampler = BallSampler(pts, tree, dim_manifold=dm, seed=seed)
     m = len(ctr)
+
+    def result(thickness: np.ndarray, fold: np.ndarray | None = None) -> Any:
+        if not return_fold:
+            return thickness
+        return thickness, np.full(m, np.inf) if fold is None else fold
+
     if m == 0:
-        return np.empty(0)
+        return result(np.empty(0))
     r_k0 = k_nearest_distance(tree, ctr, k0)
     r_hi = MAX_RADIUS_FRACTION * _bbox_diagonal(pts) if max_radius is None else float(max_radius)
     if not (np.isfinite(r_hi) and r_hi > 0):
         # All points coincide: no thickness at any scale.
-        return np.zeros(m)
+        return result(np.zeros(m))
     r_k0 = np.maximum(r_k0, MIN_RADIUS_FRACTION * r_hi)
 
     if prior is not None:
@@ -645,7 +658,7 @@ def estimate_thickness(
         for _ in range(n_iter):
             r = np.clip(scale_factor * width, lo, hi)
             width = fit_balls(sampler, ctr, r, r_k0, k0).width
-        return width
+        return result(width)
 
     r_lo = np.minimum(r_k0, r_hi)
     thickness, r_cap = np.empty(m), np.empty(m)
@@ -659,7 +672,7 @@ def estimate_thickness(
     for _ in range(n_iter):
         r = np.clip(scale_factor * thickness, r_lo, np.maximum(r_cap, r_lo))
         thickness = fit_balls(sampler, ctr, r, r_k0, k0).width
-    return thickness
+    return result(thickness, r_cap)
 
 
 def global_thickness(
@@ -669,8 +682,9 @@ def global_thickness(
     dim_manifold: int | None = None,
     n_centers: int = GLOBAL_CENTERS,
     seed: int = 0,
+    return_fold: bool = False,
     **kwargs: Any,
-) -> float:
+) -> float | tuple[float, float]:
     """One robust thickness for the whole cloud: the median of :func:`estimate_thickness`.
 
     Parameters
@@ -682,19 +696,27 @@ def global_thickness(
     n_centers : int
         Number of data points (a seeded uniform choice) the thickness is measured at.
     seed : int
+    return_fold : bool
+        Also return the median over the centres of the radius before a fold
+        (:func:`estimate_thickness`): finite where most of the wall folds within balls of a few
+        thicknesses (a narrow tube), inf elsewhere.
     **kwargs
         Passed to :func:`estimate_thickness` (``k0``, ``scale_factor``, ``max_radius``, ...).
 
     Returns
     -------
     thickness : float
+    fold : float
+        Only with ``return_fold``.
     """
     pts = check_points(points)
     n_centers = _check_positive_int(n_centers, "n_centers")
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(len(pts), size=min(n_centers, len(pts)), replace=False))
-    t = estimate_thickness(pts, pts[pick], tree=tree, dim_manifold=dim_manifold, seed=seed,
-                           **kwargs)
+    t, fold = estimate_thickness(pts, pts[pick], tree=tree, dim_manifold=dim_manifold, seed=seed,
+                                 return_fold=True, **kwargs)
+    if return_fold:
+        return float(np.median(t)), float(np.median(fold))
     return float(np.median(t))
 
 
@@ -800,6 +822,7 @@ def find_neighbourhoods(
     max_k: int | None = None,
     min_k: int | None = None,
     dim_manifold: int | None = None,
+    max_radius: float | None = None,
 ) -> Neighbourhoods:
     """The ball B_x of every reference point, radius 2.5 × local thickness (Sect. 4).
 
@@ -824,6 +847,9 @@ def find_neighbourhoods(
         unknowns of the local model; default ``8 (d + 1)``.
     dim_manifold : {1, 2}, optional
         For the thickness estimate; default ``d - 1``.
+    max_radius : float, optional
+        No radius is larger (but none is below the ``min_k`` bound): the fold radius of
+        :func:`global_thickness`, where the wall folds within a few thicknesses.
 
     Returns
     -------
@@ -841,6 +867,8 @@ def find_neighbourhoods(
             raise InputError(f"max_k: {max_k} is smaller than min_k = {min_k}")
     thick = _resolve_thickness(thickness, pts, refs, tree, dim_manifold)
     radius = neighbourhood_radius(thick, radius_factor)
+    if max_radius is not None:
+        radius = np.minimum(radius, float(max_radius))
     if m:
         radius = np.maximum(radius, k_nearest_distance(tree, refs, min(min_k, n)))
 

@@ -44,6 +44,21 @@ def test_a_sparse_tube_of_five_wall_thicknesses_is_labelled_right(seed):
     assert abs(np.median(rho) - 5.5 * D) < 0.1 * D
 
 
+@pytest.mark.parametrize(("bend", "seed"), [(3, 0), (3, 1), (3, 2), (4, 0), (4, 1), (4, 2)])
+def test_a_sparse_tube_of_three_or_four_wall_thicknesses_is_labelled_right(bend, seed):
+    # Three things failed here (40-52 % right at 3 d): the global thickness read the diameter
+    # (7.8 d, 9.8 d), the normals' orientation read the far side of the tube as flipped, and
+    # balls of 2.5 thicknesses spanned 1.4 radians of the wall. Seeds 3-6 of 3 d give
+    # 97.2, 98.2, 97.8 and 95.8 %: at 3 d this is the edge of what the method does.
+    w = walls.tube(n=int(2 * 2 * np.pi * bend * D * 0.6 / SPACING**2), radius=bend * D,
+                   length=0.6, d=D, noise=0.2, density=1.0, seed=seed)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False).fit(w.points)
+    assert _right(est.labels_, w.side) >= 0.97
+    if bend == 3:
+        # The balls stop short of the fold the thickness scan found (3.5-3.8 d).
+        assert np.median(est.radius_) < 4 * D
+
+
 def test_each_side_keeps_its_own_noise_in_the_labels():
     # One side scanned 3.5 times noisier than the other: the likelihood with each sheet's own σ
     # puts the boundary nearer the quiet side, where the midway rule loses 3 % of the points.
