@@ -193,7 +193,7 @@ NOTES = """
 - **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
   two-planes model: even the smallest ball that determines the model (the 16 nearest points)
   leaves 1.84e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
-- **Tubes.** Three things failed on a tube a few wall thicknesses wide, each fixed where it
+- **Tubes.** Four things failed on a tube a few wall thicknesses wide, each fixed where it
   failed:
   - *The reference points' pull* fitted a quadratic on a ball of up to 4 neighbourhood radii,
     which held the whole cross-section and pulled them towards the axis (R = 5 d: 51 % right,
@@ -209,15 +209,16 @@ NOTES = """
     way, and the sheet numbering swapped between halves of the tube (R = 3 d with the right
     thickness: 51-58 % right). The agreement is now n_j with n_i reflected across the
     bisecting plane of their chord, exact on any circle or sphere.
-- **The tube of radius 3 d is still short of 97 % on some seeds.** Its balls (2.5 × 1.9 d =
-  4.8 d) span 1.4 radians of a wall of radius 3.5 d, which a paraboloid follows poorly, and
-  the frames of the initial normals come from balls twice as wide, which hold the whole
-  cross-section: 75-92 % of the local models solve. Taking those frames from the ball itself
-  where the wider one is the less planar solved all of them but moved the labels both ways
-  (3 d: 92-96 %; 4 d, seed 2: 98.6 -> 93.4 %), so it was not kept. A radius bounded by the
-  curvature (1/κ of a quadratic fitted in the ball) was tried too: the quadratic overstates
-  κ where the ball spans more than a radian, the balls shrank to 2.4 d and the labels fell
-  to 85-92 %.
+  - *The balls* of 2.5 thicknesses (4.8 d) spanned 1.4 radians of the tube of 3 d, which a
+    paraboloid follows poorly (92-99 % right with the fixes above). Where most of a wall folds
+    within the thickness scan's balls, no neighbourhood is now wider than the scale before
+    the fold (3.5-3.8 d on that tube); on every other wall here the cap is inf.
+- **The tube of radius 3 d is at the edge.** Over seeds 3-6 it gives 97.2, 98.2, 97.8 and
+  95.8 %. Two other fixes were tried and not kept: taking the frames of the initial normals
+  from the ball itself where the ball twice as wide is the less planar (solved every local
+  model but moved the labels both ways: 3 d 92-96 %, 4 d seed 2 98.6 -> 93.4 %), and a radius
+  bounded by 1/κ of a quadratic fitted in the ball (the quadratic overstates κ where the ball
+  spans more than a radian: balls of 2.4 d, 85-92 % right).
 """
 
 
