@@ -228,7 +228,8 @@ def fit_surface_atlas(
     degree: int = 3,
     max_tilt: float = CHART_TILT_DEG,
     overlap: float = _OVERLAP,
-) -> list[SurfacePatch]:
+    partial: bool = False,
+) -> list[SurfacePatch] | tuple[list[SurfacePatch], np.ndarray, int | None]:
     """Cover a triangulated sheet with overlapping height-field B-spline patches.
 
     Parameters
@@ -250,18 +251,27 @@ def fit_surface_atlas(
         Largest angle in degrees between a chart normal and its plane normal.
     overlap : float
         Width of the band neighbouring charts share, in mesh spacings.
+    partial : bool
+        Where no chart around a vertex carries a spline, leave that chart's core on no patch
+        and go on, instead of raising (a scanned sheet with a crumpled corner keeps its
+        patches elsewhere).
 
     Returns
     -------
     list of SurfacePatch
         One patch when the whole sheet is a height field, else one per chart.
+    uncovered : (p,) bool
+        Only with ``partial``: the vertices on no patch.
+    failed_at : int or None
+        Only with ``partial``: the first vertex around which no chart carried a spline.
 
     Raises
     ------
     InputError
         Arrays of the wrong shape, or not finite.
     SheetFitError
-        A chart too small to carry a spline of this degree.
+        A chart too small to carry a spline of this degree (with ``partial``: no chart at
+        all).
     """
     vertices, faces, normals, targets = _check_mesh(vertices, faces, normals, targets)
     fit_pts = targets if targets is not None and len(targets) else vertices
@@ -278,7 +288,8 @@ def fit_surface_atlas(
     else:
         if normals.sum(axis=0) @ surface.frame[2] < 0:
             surface = _turned_over(surface)
-        return [_patch(surface, whole, whole, vertices, normals, targets, owner)]
+        one = [_patch(surface, whole, whole, vertices, normals, targets, owner)]
+        return (one, np.zeros(len(vertices), dtype=bool), None) if partial else one
 
     graph = _mesh_graph(vertices, faces)
     spacing = float(np.median(graph.data))
@@ -290,6 +301,8 @@ def fit_surface_atlas(
     margin = np.clip(np.degrees(kappa * band), 2.0, max_tilt / 2)
 
     covered = np.zeros(len(vertices), dtype=bool)
+    uncovered = np.zeros(len(vertices), dtype=bool)
+    failed_at: int | None = None
     far = np.full(len(vertices), np.inf)
     charts: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     seed = _first_max(-np.linalg.norm(vertices - centre, axis=1))
@@ -309,13 +322,24 @@ def fit_surface_atlas(
                     reach *= 2.0
                 elif "folds over" in str(err):
                     core_deg = 0.7 * np.degrees(np.arccos(_core_cos(normals, core, normal)))
+                elif partial:
+                    surface = None
+                    break
                 else:
                     raise
                 core, chart, normal = _grow(graph, normals, seed, core_deg, max_tilt, reach)
         else:
-            raise SheetFitError(f"no chart around mesh vertex {seed} carries a spline: it folds "
-                                "over even when small, or stays too small")
-        charts.append((core, chart, surface))
+            surface = None
+        if surface is not None and not surface.support.any():
+            surface = None  # a spline supported nowhere on its own chart carries nothing
+        if surface is None:
+            if not partial:
+                raise SheetFitError(f"no chart around mesh vertex {seed} carries a spline: it "
+                                    "folds over even when small, or stays too small")
+            failed_at = seed if failed_at is None else failed_at
+            uncovered[core] = True
+        if surface is not None:
+            charts.append((core, chart, surface))
         covered[core] = True
         if covered.all():
             break
@@ -324,8 +348,27 @@ def fit_surface_atlas(
         far_uncovered = np.where(covered, -1.0, far)
         seed = _first_max(far_uncovered)
 
+    if not charts:
+        raise SheetFitError(f"no chart around mesh vertex {failed_at} carries a spline: it "
+                            "folds over even when small, or stays too small")
     patches = [_patch(s, ch, co, vertices, normals, targets, owner) for co, ch, s in charts]
-    return _overlap_gaps(patches, vertices)
+    if partial:
+        # A patch that misses its own chart's vertices by more than a mesh spacing does not
+        # stand for the chart (seen on a CT blade's crumpled corners: splines off by 1e6).
+        kept = [p for p in patches if p.mesh_deviation <= spacing]
+        if not kept:
+            raise SheetFitError(f"no chart of the sheet carries a spline within a mesh spacing "
+                                f"of its vertices (around vertex {charts[0][0][0]})")
+        for p in patches:
+            if p.mesh_deviation > spacing:
+                uncovered[p.core] = True
+                failed_at = int(p.core[0]) if failed_at is None else failed_at
+        patches = kept
+    patches = _overlap_gaps(patches, vertices)
+    # A chart of another core may still reach into a failed core: its vertices are on a patch.
+    for p in patches:
+        uncovered[p.vertices] = False
+    return (patches, uncovered, failed_at) if partial else patches
 
 
 def _first_max(score: np.ndarray) -> int:
@@ -389,6 +432,8 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
                degree: int, graph: csr_matrix, normals: np.ndarray,
                kappa: float) -> BSplineSurface:
     sub = graph[chart][:, chart].tocoo()
+    if sub.nnz == 0:
+        raise SheetFitError(f"the chart of {len(chart)} mesh vertices has no edge")
     graph_edges = np.c_[sub.row, sub.col]
     spacing = float(np.median(np.linalg.norm(vertices[chart][sub.row]
                                              - vertices[chart][sub.col], axis=1)))
@@ -697,9 +742,10 @@ def fit_sheet_atlas(sheet: object, *, smoothing: float | None = None,
     Returns
     -------
     patches : list of SurfacePatch or CurvePatch
-        Empty when the sheet cannot carry a spline.
+        Empty when the sheet cannot carry a spline. A surface sheet keeps the patches of the
+        parts that can, where some cannot.
     error : str or None
-        Why not, in one line (the run goes on without patches for this sheet).
+        Why not, or which share of the mesh is on no patch, in one line (the run goes on).
     """
     mesh = sheet.mesh
     targets = getattr(sheet, "targets", None)
@@ -708,8 +754,15 @@ def fit_sheet_atlas(sheet: object, *, smoothing: float | None = None,
             order = _polyline_order(mesh.faces, len(mesh.vertices))
             return fit_curve_atlas(mesh.vertices[order], bool(mesh.closed), targets=targets,
                                    smoothing=smoothing, degree=degree), None
-        return fit_surface_atlas(mesh.vertices, mesh.faces, mesh.normals, targets=targets,
-                                 smoothing=smoothing, degree=degree), None
+        patches, uncovered, failed_at = fit_surface_atlas(
+            mesh.vertices, mesh.faces, mesh.normals, targets=targets, smoothing=smoothing,
+            degree=degree, partial=True)
+        if not uncovered.any():
+            return patches, None
+        return patches, (f"{uncovered.sum()} of {len(uncovered)} mesh vertices "
+                         f"({uncovered.mean():.1%}) are on no patch: around vertex {failed_at} "
+                         "no chart carries a spline (it folds over even when small, or stays "
+                         "too small)")
     except SheetFitError as err:
         return [], str(err)
 

@@ -769,11 +769,12 @@ default "batch"
 
                     # Not one height field (it folds over, or its targets overlap in the best
                     # plane, as a tube's front and back do): an atlas of overlapping
-                    # height-field patches of the mesh. If none can be made, the first reason.
-                    patches, _ = fit_sheet_atlas(sheet)
+                    # height-field patches of the mesh, where they can be made (the share on
+                    # no patch is the sheet's fit_error); if none can, the first reason.
+                    patches, why = fit_sheet_atlas(sheet)
                     sheet.patches = patches
                     if patches:
-                        sheet.fit_error = None
+                        sheet.fit_error = why  # None, or the share of the mesh on no patch
             else:
                 sheet.patches = [fitted]
                 if space_curve:

@@ -259,3 +259,30 @@ def test_fit_sheet_atlas_reports_a_sheet_too_small(rng):
     verts = np.array([[0.0, 0], [1, 0], [2, 1]])
     patches, err = fit_sheet_atlas(_sheet("curve", verts, np.array([[0, 1], [1, 2]]), None, None))
     assert patches == [] and "at least 4" in err
+
+
+def test_a_crumpled_corner_leaves_the_rest_of_the_sheet_its_patches():
+    # A scanned sheet can be crumpled somewhere (a CT blade's root fillets): around those
+    # vertices no chart carries a spline. The whole sheet used to get no patch at all; with
+    # partial=True the rest keeps its patches and the vertices on none are reported.
+    shape = tube()
+    rng = np.random.default_rng(11)
+    verts, normals = shape.vertices, shape.normals.copy()
+    centre = verts[np.argmin(np.abs(verts[:, 2] - np.median(verts[:, 2])))]
+    spacing = np.median(np.linalg.norm(verts[shape.faces[:, 0]] - verts[shape.faces[:, 1]],
+                                       axis=1))
+    crumpled = np.linalg.norm(verts - centre, axis=1) < 2.5 * spacing
+    turned = rng.normal(size=(crumpled.sum(), 3))
+    normals[crumpled] = turned / np.linalg.norm(turned, axis=1, keepdims=True)
+    with pytest.raises(SheetFitError, match="no chart"):
+        fit_surface_atlas(verts, shape.faces, normals)
+    patches, uncovered, failed_at = fit_surface_atlas(verts, shape.faces, normals, partial=True)
+    assert patches and failed_at is not None and uncovered.any()
+    # What is on no patch is the crumpled corner and at most a chart's band around it.
+    far = np.linalg.norm(verts - centre, axis=1) > 6 * spacing
+    assert not uncovered[far].any()
+    on_patch = np.zeros(len(verts), dtype=bool)
+    for p in patches:
+        on_patch[p.vertices] = True
+        assert p.mesh_deviation <= spacing
+    np.testing.assert_array_equal(on_patch, ~uncovered)
