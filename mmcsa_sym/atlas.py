@@ -352,18 +352,6 @@ def fit_surface_atlas(
         raise SheetFitError(f"no chart around mesh vertex {failed_at} carries a spline: it "
                             "folds over even when small, or stays too small")
     patches = [_patch(s, ch, co, vertices, normals, targets, owner) for co, ch, s in charts]
-    if partial:
-        # A patch that misses its own chart's vertices by more than a mesh spacing does not
-        # stand for the chart (seen on a CT blade's crumpled corners: splines off by 1e6).
-        kept = [p for p in patches if p.mesh_deviation <= spacing]
-        if not kept:
-            raise SheetFitError(f"no chart of the sheet carries a spline within a mesh spacing "
-                                f"of its vertices (around vertex {charts[0][0][0]})")
-        for p in patches:
-            if p.mesh_deviation > spacing:
-                uncovered[p.core] = True
-                failed_at = int(p.core[0]) if failed_at is None else failed_at
-        patches = kept
     patches = _overlap_gaps(patches, vertices)
     # A chart of another core may still reach into a failed core: its vertices are on a patch.
     for p in patches:

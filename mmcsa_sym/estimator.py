@@ -172,7 +172,10 @@ class MMCSA:
         of a TOML spec, or a loaded spec. ``"auto"`` chooses the model (number
         of sheets and families) per reference point, see :mod:`mmcsa_sym.selection`.
     radius_factor : float, default 2.5
-        Radius of each neighbourhood over the local thickness of the cloud (Sect. 4).
+        Radius of each neighbourhood over the local thickness of the cloud (Sect. 4). With
+        the estimated (global) thickness, where most of the wall folds within balls of a few
+        thicknesses (a narrow tube), no radius exceeds the scale before the fold
+        (:func:`mmcsa_sym.neighbourhoods.global_thickness`).
     radius : float, "adaptive" or None, default None
         The neighbourhood radius in world units, the same for every reference point; or
         ``"adaptive"``: after a first pass at ``radius_factor`` × thickness, each reference
@@ -275,7 +278,8 @@ default "batch"
         One per sheet, always (never an exception): its mesh (triangles in 3-D, ordered
         polylines in 2-D) with oriented normals, thickness and standard errors per vertex,
         ``project``/``distance``/``sample``, and its B-spline ``patches`` where they could be
-        fitted (``fit_error`` says why not otherwise).
+        fitted (``fit_error`` says why not otherwise, or which share of the mesh no patch
+        covers where only part of it could be).
     target_std_ : (m, s) float
         Standard error of every target point along its normal (:mod:`mmcsa_sym.surfaces`).
     thickness_ : (m, s - 1) float
@@ -616,7 +620,8 @@ default "batch"
 
         def sheets_of(sol, n_sheets):
             # One path for fixed models and auto: sheet indices kept where s changes.
-            normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn)
+            normals = orient_normals(refs, sol.normals, valid=sol.success, points=pn,
+                                     wall=float(np.median(nb.thickness)))
             targets = sheet_identities(refs, normals, sol.targets, n_sheets)
             return normals, targets, label_sheets(pn, refs, normals, targets, **label_opts)
 

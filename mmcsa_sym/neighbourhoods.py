@@ -868,6 +868,8 @@ def find_neighbourhoods(
     thick = _resolve_thickness(thickness, pts, refs, tree, dim_manifold)
     radius = neighbourhood_radius(thick, radius_factor)
     if max_radius is not None:
+        if not (np.isfinite(max_radius) and max_radius > 0):
+            raise InputError(f"max_radius: expected a positive number, got {max_radius!r}")
         radius = np.minimum(radius, float(max_radius))
     if m:
         radius = np.maximum(radius, k_nearest_distance(tree, refs, min(min_k, n)))

@@ -46,6 +46,7 @@ from mmcsa_sym.neighbourhoods import (
     k_nearest_distance,
     tree_for,
 )
+from mmcsa_sym.parallel import n_threads
 
 __all__ = ["auto_references", "poisson_disk"]
 
@@ -254,11 +255,15 @@ def auto_references(
         # Converged: the first step does nearly all (on a flat wall, exactly all) of the work.
         if np.sqrt(np.mean(np.sum(step**2, axis=1))) < 1e-3 * spacing:
             break
-    # A data point lies within half a slab of the middle, so a pull further than the slab's
-    # width followed a wrong normal: the frame ball (twice the pull ball) held a whole narrow
-    # cross-section, whose PCA has no normal. Seen on a tube of 3 wall thicknesses: a quarter
-    # of the reference points pulled off the wall, some onto its axis, where their balls join
-    # both sides of the tube. Such a point stays where it was, on the wall.
-    astray = np.linalg.norm(refs - start, axis=1) > thickness
+    # A data point of the wall lies within half a slab of its middle, and the middle within
+    # half a slab of its nearest data points. A pull further than a slab that ends further
+    # than half a slab from every data point followed a wrong normal: the frame ball (twice
+    # the pull ball) held a whole narrow cross-section, whose PCA has no normal. Seen on a
+    # tube of 3 wall thicknesses: a quarter of the reference points pulled off the wall, some
+    # onto its axis, where their balls join both sides of the tube. Such a point stays where
+    # it was, a data point. (A stray point chosen as a reference moves further than a slab
+    # too, but onto the wall: it is kept there.)
+    astray = ((np.linalg.norm(refs - start, axis=1) > thickness)
+              & (tree.query(refs, workers=n_threads())[0] > thickness / 2))
     refs[astray] = start[astray]
     return refs

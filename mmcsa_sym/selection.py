@@ -617,7 +617,7 @@ def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
     previous = np.full(m, -np.inf)
     live = np.arange(m)
     floor2 = sigma_floor**2
-    for _ in range(max(1, n_iter // 3)):
+    for _ in range(-(-n_iter // 3)):  # cycles of 3 steps, at least n_iter steps in all
         if live.size == 0:
             break
         r2, w = R2[live], W[live]

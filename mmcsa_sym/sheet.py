@@ -79,7 +79,8 @@ class Sheet:
     patches : list
         B-spline patches (empty where none could be fitted).
     fit_error : str or None
-        Why no B-spline patch could be fitted, if so.
+        Why no B-spline patch could be fitted, if so; with patches, which share of the mesh
+        none of them covers.
     """
 
     index: int
@@ -345,7 +346,7 @@ def single_patches(sheets: list[Sheet]) -> list:
 
     out = []
     for sh in sheets:
-        if len(sh.patches) == 1:
+        if len(sh.patches) == 1 and sh.fit_error is None:
             out.append(sh.patches[0])
         else:
             out.append(SheetFitError(sh.fit_error or f"sheet {sh.index}: "

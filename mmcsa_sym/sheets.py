@@ -83,18 +83,22 @@ def orient_normals(
     valid: np.ndarray | None = None,
     k: int = 8,
     points: np.ndarray | None = None,
+    wall: float | None = None,
 ) -> np.ndarray:
     """Flip normals so that their signs agree over the cloud.
 
     Signs are propagated breadth-first along a minimum spanning tree of the k-NN graph of the
     references, with edge cost 1 − |a_ij| (plus a tiny distance term that breaks ties between
-    parallel normals); a child is flipped when a_child,parent < 0. The agreement
-    a_ij = (n_i − 2 (n_i·e) e)·n_j compares n_j with n_i reflected across the plane bisecting the
-    chord e = (X_j − X_i)/‖X_j − X_i‖: the reflection maps any circle or sphere through both
-    points onto itself, so a_ij = 1 for two outward normals of one at any angle between them,
-    and it is n_i·n_j on a flat wall. (Hoppe et al. use n_i·n_j, which reads the far side of a
-    narrow tube, whose normal is antiparallel, as flipped.) Every connected component is
-    oriented on its own and then given one global sign by the rule in the module docstring.
+    parallel normals); a child is flipped when a_child,parent < 0. The agreement a_ij is
+    n_i·n_j (Hoppe et al.), except across the wall: where the chord c = X_j − X_i reaches
+    further than ``wall`` along both normals (|n_i·c| and |n_j·c| > wall), a_ij compares n_j
+    with n_i reflected across the plane bisecting the chord, (n_i − 2 (n_i·e) e)·n_j with
+    e = c/‖c‖. The reflection maps any circle or sphere through both points onto itself, so
+    a_ij = 1 for two outward normals of one at any angle between them; n_i·n_j reads the far
+    side of a narrow tube, whose normal is antiparallel, as flipped. Within the wall (two
+    reference points stacked across it, the chord along both normals) n_i·n_j is right and the
+    reflection wrong, hence the gate. Every connected component is oriented on its own and
+    then given one global sign by the rule in the module docstring.
 
     Parameters
     ----------
@@ -108,6 +112,10 @@ def orient_normals(
         Number of neighbours per reference in the graph.
     points : (n, d) float, optional
         The cloud, for the flat-wall rule (a one-component wall only; else the references).
+    wall : float, optional
+        Width of the wall the references lie in (the estimator passes the slab width); pairs
+        further apart than that along both normals are compared by the reflection. ``None``:
+        n_i·n_j everywhere.
 
     Returns
     -------
@@ -140,15 +148,7 @@ def orient_normals(
         cols = nb[:, 1:].ravel()
         dist = dist[:, 1:].ravel()
         scale = max(np.median(dist), np.finfo(float).tiny)
-        # The agreement of two normals is that of n_j with n_i reflected across the bisecting
-        # plane of the chord e between them, n_i − 2 (n_i·e) e: a reflection that maps a sphere
-        # or circle through both points onto itself, and one normal onto the other, at any
-        # angle between them. On a flat wall (n·e = 0) it is n_i·n_j. It matters across a
-        # closed wall: the far side of a tube a few ball radii wide has the antiparallel
-        # normal, which n_i·n_j alone reads as flipped (both sides would point the same way),
-        # and on a strongly curved one: neighbours a radian apart.
-        e = (X[cols] - X[rows]) / np.maximum(dist, np.finfo(float).tiny)[:, None]
-        agree = _reflected_agreement(N[rows], N[cols], e)
+        agree = _agreement(N[rows], N[cols], X[cols] - X[rows], wall)
         cost = 1.0 - np.abs(agree)
         # The distance term only orders parallel normals (nearest first); the floor keeps zero-cost
         # edges, which csgraph would treat as missing.
@@ -163,9 +163,7 @@ def orient_normals(
             order, pred = breadth_first_order(tree, root, directed=False, return_predecessors=True)
             children = order[1:]
             parents = pred[children]
-            e = X[children] - X[parents]
-            e /= np.maximum(np.linalg.norm(e, axis=1), np.finfo(float).tiny)[:, None]
-            flip = _reflected_agreement(N[children], N[parents], e) < 0
+            flip = _agreement(N[children], N[parents], X[children] - X[parents], wall) < 0
             # Parents come before children in BFS order, so one pass settles every sign.
             s = sign.tolist()
             for child, parent, f in zip(children.tolist(), pred[children].tolist(),
@@ -185,10 +183,18 @@ def orient_normals(
     return out
 
 
-def _reflected_agreement(n_i: np.ndarray, n_j: np.ndarray, e: np.ndarray) -> np.ndarray:
-    """(k,) float: (n_i − 2 (n_i·e) e)·n_j for rows of unit normals and unit chords (or 0)."""
-    return (np.einsum("ij,ij->i", n_i, n_j)
-            - 2 * np.einsum("ij,ij->i", n_i, e) * np.einsum("ij,ij->i", n_j, e))
+def _agreement(n_i: np.ndarray, n_j: np.ndarray, chord: np.ndarray,
+               wall: float | None) -> np.ndarray:
+    """(k,) float: the sign agreement of :func:`orient_normals` for rows of unit normals and
+    chords X_j − X_i."""
+    dot = np.einsum("ij,ij->i", n_i, n_j)
+    if wall is None:
+        return dot
+    a = np.einsum("ij,ij->i", n_i, chord)
+    b = np.einsum("ij,ij->i", n_j, chord)
+    across = (np.abs(a) > wall) & (np.abs(b) > wall)
+    length2 = np.maximum(np.einsum("ij,ij->i", chord, chord), np.finfo(float).tiny)
+    return np.where(across, dot - 2 * a * b / length2, dot)
 
 
 def normal_divergence(X: np.ndarray, N: np.ndarray, k: int = 8) -> np.ndarray:

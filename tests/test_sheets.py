@@ -101,19 +101,31 @@ def test_orient_a_narrow_tube_whose_neighbours_reach_across_it(seed):
     radial = np.c_[np.cos(theta), np.sin(theta), np.zeros(m)]
     refs = radial + np.c_[np.zeros((m, 2)), z]
     noisy = _unit(radial + rng.normal(0, 0.05, (m, 3)))
-    out = orient_normals(refs, noisy * _random_signs(rng, m))
+    out = orient_normals(refs, noisy * _random_signs(rng, m), wall=0.1)
     assert np.all(np.einsum("ij,ij->i", out, radial) > 0)
 
 
 def test_the_reflected_agreement_of_two_sphere_normals_is_one(rng):
     # The reflection across the chord's bisecting plane maps a sphere onto itself, so it maps
     # one outward normal exactly onto the other at any angle between them.
-    from mmcsa_sym.sheets import _reflected_agreement
+    from mmcsa_sym.sheets import _agreement
 
     u, v = _unit(rng.normal(size=(200, 3))), _unit(rng.normal(size=(200, 3)))
-    e = _unit(3.0 * (v - u))
-    np.testing.assert_allclose(_reflected_agreement(u, v, e), 1.0, atol=1e-12)
-    np.testing.assert_allclose(_reflected_agreement(u, -v, e), -1.0, atol=1e-12)
+    chord = 3.0 * (v - u)  # points on a sphere of radius 3; pairs < 0.1 apart use n_i·n_j
+    far = np.linalg.norm(v - u, axis=1) > 0.2
+    np.testing.assert_allclose(_agreement(u, v, chord, 1e-9)[far], 1.0, atol=1e-12)
+    np.testing.assert_allclose(_agreement(u, -v, chord, 1e-9)[far], -1.0, atol=1e-12)
+
+
+def test_orient_references_stacked_within_a_thick_wall():
+    # Reference points that are data points of a wall 1.2 spacings thick: neighbours stacked
+    # across it have their chord along both (parallel) normals, which the reflection reads as
+    # flipped. Within the wall's width n_i·n_j decides.
+    rng = np.random.default_rng(3)
+    refs = np.c_[rng.uniform(0, 30, (2000, 2)), rng.uniform(0, 1.2, 2000)]
+    normals = np.tile([0.0, 0.0, 1.0], (2000, 1))
+    out = orient_normals(refs, normals * _random_signs(rng, 2000), wall=1.2)
+    assert np.all(out[:, 2] > 0) or np.all(out[:, 2] < 0)
 
 
 def test_orient_components_separately_and_skips_invalid(rng):
