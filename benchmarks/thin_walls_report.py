@@ -199,7 +199,8 @@ NOTES = """
     which held the whole cross-section and pulled them towards the axis (R = 5 d: 51 % right,
     references 3.6 d from the axis instead of 5.5 d). The pull ball is now no larger than the
     wall's radius of curvature; and a reference point pulled further than the slab's width
-    (its frame ball, twice the pull ball, held a whole cross-section) stays where it was.
+    to a place further than half a slab from every data point (its frame ball, twice the pull
+    ball, held a whole cross-section) stays where it was.
   - *The global thickness* saw the diameter at R = 3 d and 4 d (7.8 d and 9.8 d): every ball
     up to the diameter is consistent, since the width grows with the ball. The scan now stops
     where, after the wall was found, the width grows faster than the ball while the wall
@@ -207,8 +208,9 @@ NOTES = """
   - *The orientation of the normals* compared neighbours by n_i·n_j, which reads the far side
     of a narrow tube (antiparallel normal) as flipped: both sides ended up pointing the same
     way, and the sheet numbering swapped between halves of the tube (R = 3 d with the right
-    thickness: 51-58 % right). The agreement is now n_j with n_i reflected across the
-    bisecting plane of their chord, exact on any circle or sphere.
+    thickness: 51-58 % right). Across the wall (the chord longer than the slab along both
+    normals) the agreement is now n_j with n_i reflected across the bisecting plane of their
+    chord, exact on any circle or sphere.
   - *The balls* of 2.5 thicknesses (4.8 d) spanned 1.4 radians of the tube of 3 d, which a
     paraboloid follows poorly (92-99 % right with the fixes above). Where most of a wall folds
     within the thickness scan's balls, no neighbourhood is now wider than the scale before

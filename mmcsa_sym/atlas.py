@@ -440,6 +440,14 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
                           knot_spacing=2.0 * spacing)
     if not np.isfinite(np.asarray(surface.spline.c)).all():
         raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices is not finite")
+    # FITPACK can return a spline that follows nothing (seen on a test sphere shell: heights
+    # of 600 at the chart's own vertices, on a shell 0.6 across, and support nodes 7e4 away;
+    # the support test, whose tolerance grows with the RMS height, kept them all).
+    off = float(np.median(np.abs(surface.height(vertices[chart]))))
+    if not off <= spacing:
+        raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices does not "
+                            f"follow them (median offset {off:.3g}, {spacing:.3g} apart): too "
+                            "few distinct points")
     return replace(surface, support=_chart_support(surface, vertices[chart], normals[chart],
                                                    graph_edges, kappa))
 

@@ -29,6 +29,9 @@ def test_every_side_of_a_folded_wall_gets_an_atlas(make, tmp_path):
     for sh in est.sheets_:
         assert sh.fit_error is None and len(sh.patches) > 1
         assert all(isinstance(p, SurfacePatch) for p in sh.patches)
+        # Every patch follows its own chart (a FITPACK spline that followed nothing, heights of
+        # 600 on this 0.6-wide shell, used to pass every other check here: 3.8e8).
+        assert max(p.mesh_deviation for p in sh.patches) <= 5 * h
         truth = wall.sample_side(sh.index, 4000, seed=sh.index)
         cover = np.mean(atlas_distance(sh.patches, truth) <= 1.5 * h)
         assert cover >= 0.95, (sh.index, cover)
