@@ -215,8 +215,8 @@ NOTES = """
     paraboloid follows poorly (92-99 % right with the fixes above). Where most of a wall folds
     within the thickness scan's balls, no neighbourhood is now wider than the scale before
     the fold (3.5-3.8 d on that tube); on every other wall here the cap is inf.
-- **The tube of radius 3 d is at the edge.** Over seeds 3-6 it gives 97.2, 98.2, 97.8 and
-  95.8 %. Two other fixes were tried and not kept: taking the frames of the initial normals
+- **The tube of radius 3 d is at the edge.** Over seeds 3-6 it gives 96.4, 98.3, 98.3 and
+  94.1 %. Two other fixes were tried and not kept: taking the frames of the initial normals
   from the ball itself where the ball twice as wide is the less planar (solved every local
   model but moved the labels both ways: 3 d 92-96 %, 4 d seed 2 98.6 -> 93.4 %), and a radius
   bounded by 1/κ of a quadratic fitted in the ball (the quadratic overstates κ where the ball
