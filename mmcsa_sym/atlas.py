@@ -332,14 +332,13 @@ def fit_surface_atlas(
             surface = None
         if surface is not None and not surface.support.any():
             surface = None  # a spline supported nowhere on its own chart carries nothing
-        if surface is None:
-            if not partial:
-                raise SheetFitError(f"no chart around mesh vertex {seed} carries a spline: it "
-                                    "folds over even when small, or stays too small")
-            failed_at = seed if failed_at is None else failed_at
-            uncovered[core] = True
         if surface is not None:
             charts.append((core, chart, surface))
+        elif partial:
+            failed_at = seed if failed_at is None else failed_at
+            uncovered[core] = True
+        else:
+            raise SheetFitError(_no_chart(seed))
         covered[core] = True
         if covered.all():
             break
@@ -349,14 +348,18 @@ def fit_surface_atlas(
         seed = _first_max(far_uncovered)
 
     if not charts:
-        raise SheetFitError(f"no chart around mesh vertex {failed_at} carries a spline: it "
-                            "folds over even when small, or stays too small")
+        raise SheetFitError(_no_chart(failed_at))
     patches = [_patch(s, ch, co, vertices, normals, targets, owner) for co, ch, s in charts]
     patches = _overlap_gaps(patches, vertices)
     # A chart of another core may still reach into a failed core: its vertices are on a patch.
     for p in patches:
         uncovered[p.vertices] = False
     return (patches, uncovered, failed_at) if partial else patches
+
+
+def _no_chart(vertex: int | None) -> str:
+    return (f"no chart around mesh vertex {vertex} carries a spline: it folds over even when "
+            "small, or stays too small")
 
 
 def _first_max(score: np.ndarray) -> int:
@@ -756,9 +759,7 @@ def fit_sheet_atlas(sheet: object, *, smoothing: float | None = None,
         if not uncovered.any():
             return patches, None
         return patches, (f"{uncovered.sum()} of {len(uncovered)} mesh vertices "
-                         f"({uncovered.mean():.1%}) are on no patch: around vertex {failed_at} "
-                         "no chart carries a spline (it folds over even when small, or stays "
-                         "too small)")
+                         f"({uncovered.mean():.1%}) are on no patch: {_no_chart(failed_at)}")
     except SheetFitError as err:
         return [], str(err)
 

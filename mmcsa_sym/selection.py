@@ -596,11 +596,10 @@ def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
     Accelerated by SQUAREM (Varadhan and Roland, 2008): two EM steps give the direction of an
     extrapolated point, which a third step stabilises; where that point is not a valid mixture
     or is less likely than the first step's, the two plain steps are kept. So the likelihood
-    never falls, and
-    each row stops where it changes by at most ``tol`` over a cycle, as plain EM does per step.
-    Plain EM took about 60 steps per batch of candidate fits on a three-layer cloud (bench_auto's
-    ``three``), almost all for a few slow rows whose sheets overlap (a linear rate near 1);
-    this takes 28 steps' worth, with the same choices, labels and targets there.
+    never falls, and each row stops where one step changes it by at most ``tol``, as plain EM
+    does. On bench_auto's three layers plain EM took about 60 steps per batch of candidate
+    fits, almost all for a few slow rows whose sheets overlap (a linear rate near 1); this
+    takes about 28, with the same choices, labels and targets there.
     """
     m, _, s = R2.shape
     # Robust start (median absolute residual to the nearest sheet): a mean square would let
@@ -632,14 +631,13 @@ def _em(R2: np.ndarray, W: np.ndarray, *, n_iter: int, tol: float,
         nr, nv = np.linalg.norm(r, axis=1), np.linalg.norm(v, axis=1)
         alpha = np.where(nv > 0, -nr / np.where(nv > 0, nv, 1.0), -1.0)
         alpha = np.minimum(alpha, -1.0)
-        for _ in range(8):
+        for _ in range(9):
             t = t0 - 2 * alpha[:, None] * r + (alpha**2)[:, None] * v
             bad = np.any(t[:, : s + 1] <= 0, axis=1)
             if not bad.any():
                 break
             alpha = np.where(bad, (alpha - 1.0) / 2, alpha)
-        t = t0 - 2 * alpha[:, None] * r + (alpha**2)[:, None] * v
-        plain = np.any(t[:, : s + 1] <= 0, axis=1) | ~np.isfinite(t).all(axis=1)
+        plain = bad | ~np.isfinite(t).all(axis=1)
         t[plain] = t2[plain]
         pe = t[:, : s + 1] / t[:, : s + 1].sum(axis=1, keepdims=True)
         ve = np.maximum(np.exp(t[:, -1]), floor2)
@@ -1184,8 +1182,14 @@ def select_models(
         coarse = screening_subset(references, screen) if screen else np.ones(m, dtype=bool)
         first, rest = np.flatnonzero(coarse), np.flatnonzero(~coarse)
         sol = solve_at(first, None)
+        # The reference graph, with each point its own neighbour, for the margins and the
+        # closure (built once: the closure reads it every round).
+        graph = support_graph(references, n_pool).tolil()
+        degree = np.diff(graph.tocsr().indptr)
+        graph.setdiag(1)
+        graph = graph.tocsr()
         if rest.size:
-            degree = np.diff(support_graph(references, n_pool).tocsr().indptr)[rest]
+            degree = degree[rest]
             margin = POTTS_EVIDENCE * degree / max(n_pool - 1, 1)
             todo = plausible_candidates(references[first], sol, references[rest], levels,
                                         margin=margin)  # fmt: skip
@@ -1196,8 +1200,7 @@ def select_models(
         # Every round solves at least one more entry, so it ends (at worst in the exhaustive
         # search); one or two rounds are typical.
         while True:
-            missing = (_neighbours_choices(references, choice, n_pool, len(candidates))
-                       & _screened_out(sol))
+            missing = _neighbours_choices(graph, choice, len(candidates)) & _screened_out(sol)
             rows = np.flatnonzero(missing.any(axis=1))
             if rows.size == 0:
                 break
@@ -1245,16 +1248,13 @@ def _screened_out(sol: CandidateSolutions) -> np.ndarray:
                     dtype=bool).reshape(sol.bic.shape)  # fmt: skip
 
 
-def _neighbours_choices(references: np.ndarray, choice: np.ndarray, n_pool: int,
-                        n_candidates: int) -> np.ndarray:
-    """(m, C) bool: the candidates chosen by a point or its neighbours on the reference
-    graph (:func:`support_graph`)."""
+def _neighbours_choices(graph, choice: np.ndarray, n_candidates: int) -> np.ndarray:
+    """(m, C) bool: the candidates chosen by a point or its neighbours; ``graph`` (m, m) is
+    the reference graph (:func:`support_graph`) with a unit diagonal."""
     m = len(choice)
-    adj = support_graph(references, n_pool).tolil()
-    adj.setdiag(1)
     one_hot = np.zeros((m, n_candidates))
     one_hot[np.arange(m), choice] = 1.0
-    return np.asarray(adj.tocsr() @ one_hot) > 0
+    return np.asarray(graph @ one_hot) > 0
 
 
 def screening_subset(references: np.ndarray, spacing: float = SCREEN_SPACING) -> np.ndarray:

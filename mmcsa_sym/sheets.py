@@ -166,7 +166,7 @@ def orient_normals(
             flip = _agreement(N[children], N[parents], X[children] - X[parents], wall) < 0
             # Parents come before children in BFS order, so one pass settles every sign.
             s = sign.tolist()
-            for child, parent, f in zip(children.tolist(), pred[children].tolist(),
+            for child, parent, f in zip(children.tolist(), parents.tolist(),
                                         flip.tolist(), strict=True):
                 s[child] = -s[parent] if f else s[parent]
             sign = np.asarray(s)

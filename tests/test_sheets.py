@@ -111,10 +111,11 @@ def test_the_reflected_agreement_of_two_sphere_normals_is_one(rng):
     from mmcsa_sym.sheets import _agreement
 
     u, v = _unit(rng.normal(size=(200, 3))), _unit(rng.normal(size=(200, 3)))
-    chord = 3.0 * (v - u)  # points on a sphere of radius 3; pairs < 0.1 apart use n_i·n_j
-    far = np.linalg.norm(v - u, axis=1) > 0.2
-    np.testing.assert_allclose(_agreement(u, v, chord, 1e-9)[far], 1.0, atol=1e-12)
-    np.testing.assert_allclose(_agreement(u, -v, chord, 1e-9)[far], -1.0, atol=1e-12)
+    chord = 3.0 * (v - u)  # points 3u and 3v on a sphere of radius 3, a wall of 1e-9
+    np.testing.assert_allclose(_agreement(u, v, chord, 1e-9), 1.0, atol=1e-12)
+    np.testing.assert_allclose(_agreement(u, -v, chord, 1e-9), -1.0, atol=1e-12)
+    # Without the wall, n_i·n_j: far from 1 for most of these pairs.
+    assert np.mean(_agreement(u, v, chord, None) < 0.5) > 0.5
 
 
 def test_orient_references_stacked_within_a_thick_wall():
