@@ -32,6 +32,10 @@ refit (the paper's method, like the baseline), ``stage-ipopt`` the reference
 backend with refine = 3. Its own profile (prepare, guess, solve, refit,
 targets) follows the table.
 
+A solve's time is the solver's call alone, for every method: the objective's
+closure (SLSQP) or the padded problem (IPOPT, the batched backends) is built
+before the clock starts, and the target points are made after it stops.
+
 Times are CPU time of the process (``time.process_time``), so that other load
 on the machine does not count. Per method: median and min-max time per local
 model (per-model methods: each model's best of ``repeats`` runs, spread over
@@ -186,13 +190,15 @@ def _finish(local, x, fun, nit, ok, p) -> Result:
 def slsqp_fd(local, p, model_name):
     qr = p.q @ p.guess.rotation.T
     f = paper_objective(model_name, qr, p.w)
+    t0 = _clock()
     scale = 1.0 / max(f(p.guess.x0), 1e-300)
     cons = {"type": "eq", "fun": lambda x: x[:3] @ x[:3] - 1.0}
     res = minimize(
         lambda x: f(x) * scale, p.guess.x0, method="SLSQP", constraints=cons,
         options={"ftol": SLSQP_FTOL, "maxiter": SLSQP_MAXITER},
     )  # fmt: skip
-    return _finish(local, res.x, f(res.x), res.nit, res.success, p)
+    elapsed = _clock() - t0
+    return _finish(local, res.x, f(res.x), res.nit, res.success, p), elapsed
 
 
 class ExactGradient:
@@ -221,6 +227,7 @@ class ExactGradient:
 
 def slsqp_exact(local, p, gradient: ExactGradient):
     fg = gradient(p)
+    t0 = _clock()
     f0 = float(fg(p.guess.x0)[0])
     scale = 1.0 / max(f0, 1e-300)
 
@@ -237,25 +244,32 @@ def slsqp_exact(local, p, gradient: ExactGradient):
         fun, p.guess.x0, jac=True, method="SLSQP", constraints=cons,
         options={"ftol": SLSQP_FTOL, "maxiter": SLSQP_MAXITER},
     )  # fmt: skip
-    return _finish(local, res.x, float(fg(res.x)[0]), res.nit, res.success, p)
+    elapsed = _clock() - t0
+    return _finish(local, res.x, float(fg(res.x)[0]), res.nit, res.success, p), elapsed
 
 
 def ipopt(local, p):
     prob = as_problem(local, [p])
     prob.options = {"compiled": local.compiled}
+    t0 = _clock()
     res = ipopt_backend(prob)
-    return _finish(local, res.x[0], res.fun[0], res.nit[0], res.success[0], p)
+    elapsed = _clock() - t0
+    return _finish(local, res.x[0], res.fun[0], res.nit[0], res.success[0], p), elapsed
 
 
 def batched(local, problems, backend, block: int = 256):
-    """Results of a batched backend on chunks of ``block`` models."""
-    out = []
+    """Results of a batched backend on chunks of ``block`` models, and the time of the solves
+    (the padded problems are built, and the targets made, outside it)."""
+    out, elapsed = [], 0.0
     for start in range(0, len(problems), block):
         part = problems[start : start + block]
-        res = backend(as_problem(local, part))
+        prob = as_problem(local, part)
+        t0 = _clock()
+        res = backend(prob)
+        elapsed += _clock() - t0
         out += [_finish(local, res.x[j], res.fun[j], res.nit[j], res.success[j], p)
                 for j, p in enumerate(part)]  # fmt: skip
-    return out
+    return out, elapsed
 
 
 # -- measures ---------------------------------------------------------------------
@@ -279,15 +293,16 @@ def set_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def per_model_times(solve, problems, repeats):
-    """Best of ``repeats`` runs of every model, and the results of the last run."""
+    """Best of ``repeats`` runs of every model (the solve's own time), and the results of
+    the last run."""
     best = np.full(len(problems), np.inf)
     results = []
     for _ in range(repeats):
         results = []
         for i, p in enumerate(problems):
-            t0 = _clock()
-            results.append(solve(p))
-            best[i] = min(best[i], _clock() - t0)
+            result, elapsed = solve(p)
+            results.append(result)
+            best[i] = min(best[i], elapsed)
     return best, results
 
 
@@ -330,9 +345,8 @@ def run(name: str, grid: int, k: int, repeats: int, block_ipopt: bool) -> None:
     for label, backend in backends.items():
         per_run = []
         for _ in range(repeats):
-            t0 = _clock()
-            out = batched(fast, problems, backend)
-            per_run.append((_clock() - t0) / len(problems))
+            out, elapsed = batched(fast, problems, backend)
+            per_run.append(elapsed / len(problems))
         times[label], results[label] = np.array(per_run), out
     # The whole stage on the same balls.
     radius = np.array([np.max(np.linalg.norm(data.points[b] - r, axis=1))

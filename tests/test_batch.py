@@ -283,14 +283,15 @@ def test_the_null_space_probe_tells_a_valley_from_a_degenerate_saddle(power, vou
     coordinate, a parameter): t^4 rises both ways, t^3 falls one way (a degenerate saddle)."""
     from types import SimpleNamespace
 
-    def value(lo, hi, x, q, w, length, objective):
-        return 1.0 + x[:, 3] ** power
+    def value(rows, x):
+        f = 1.0 + x[:, 3] ** power
+        return f, np.abs(f)
 
-    kern = SimpleNamespace(value=value)
+    bound = SimpleNamespace(value=value)
     x = np.array([[0.0, 0.0, 1.0, 0.0, 0.0]])
     tan = np.array([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0]]])
     evals = np.array([[1.0, 1.0, 0.0, 1.0]])
     ok = batch._rises_along_null_space(
-        kern, np.array([0]), np.array([1]), None, None, np.array([1.0]), x, np.array([1.0]),
-        np.array([1.0]), tan, evals, np.eye(4)[None], np.array([1e-12]), 3, "product")
+        bound, np.array([0]), x, np.array([1.0]), np.array([1.0]), np.array([1.0]), tan, evals,
+        np.eye(4)[None], np.array([1e-12]), 3)
     assert bool(ok[0]) is vouched

@@ -81,8 +81,9 @@ def test_the_module_graph_of_the_package_has_no_cycle():
 def test_codegen_and_the_kernel_cache_are_a_leaf_of_the_local_stage():
     graph = _import_graph()
     below = {m for m in graph["mmcsa_sym.local.kernels"] if m.startswith("mmcsa_sym.local")}
-    assert below <= {"mmcsa_sym.local.problem"}
-    assert not {m for m in graph["mmcsa_sym.local.problem"] if m.startswith("mmcsa_sym.local")}
+    assert below <= {"mmcsa_sym.local.problem", "mmcsa_sym.local.polynomial"}
+    for leaf in ("mmcsa_sym.local.problem", "mmcsa_sym.local.polynomial"):
+        assert not {m for m in graph[leaf] if m.startswith("mmcsa_sym.local")}
 
 
 # ----------------------------------------------------------------------------- a toy backend

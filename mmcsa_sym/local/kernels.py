@@ -56,6 +56,7 @@ import casadi as ca
 import numpy as np
 
 from mmcsa_sym import kernel_cache
+from mmcsa_sym.local.polynomial import MomentDefs, moment_functions
 from mmcsa_sym.local.problem import DEFAULT_IPOPT_OPTIONS, padded_size
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import (
@@ -70,6 +71,7 @@ __all__ = [
     "CACHE_ENV",
     "COMPILE_FLAGS",
     "NO_COMPILE_ENV",
+    "BoundObjective",
     "CacheWarning",
     "CompilerWarning",
     "Kernels",
@@ -89,7 +91,7 @@ NO_COMPILE_ENV = "MMCSA_SYM_NO_COMPILE"
 #: Flags of every compilation (part of the cache key).
 COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")
 #: Bumped whenever the generated code changes meaning (part of the cache key).
-_FORMAT = "mmcsa-kernels-1"
+_FORMAT = "mmcsa-kernels-2"
 _SUFFIX = kernel_cache.SUFFIX
 
 #: Number of compiler invocations in this process (tests count them).
@@ -205,6 +207,8 @@ class _KernelDefs:
     objectives: dict[str, _Objective]
     residuals: ca.Function  # (x, q, L) -> (s,) residuals r_l of one point
     frame: ca.Function  # x -> the frame quantities of the chain kernels (one model)
+    #: The objectives that are polynomials in q (mmcsa_sym.local.polynomial).
+    moments: dict[str, MomentDefs]
 
     def functions(self) -> list[ca.Function]:
         """The functions of the compiled library."""
@@ -213,6 +217,8 @@ class _KernelDefs:
             out += [obj.value, obj.acc, obj.finish]
             if name == "product":  # IPOPT's kernels (compiled_nlpsol)
                 out.append(obj.derivatives)
+        for mom in self.moments.values():
+            out += [mom.acc, mom.value, mom.derivatives]
         return [*out, self.residuals, self.frame]
 
 
@@ -378,7 +384,8 @@ def point_kernels(model: SymbolicModel) -> _KernelDefs:
     ``refit``: ``(x, q, w (s,), L) -> sum_l w_l r_l^2``, the assignment refit.
     Each derivative kernel adds the gradient (n_var,) and the nonzeros of the
     upper triangle of the Hessian in x, column by column. ``residuals`` is
-    ``(x, q, L) -> (r_1 .. r_s)``.
+    ``(x, q, L) -> (r_1 .. r_s)``. ``moments`` holds the moment kernels of the
+    objectives that are polynomials in q (:mod:`mmcsa_sym.local.polynomial`).
     """
     key = model.spec.digest
     if key not in _DEFS:
@@ -407,7 +414,13 @@ def point_kernels(model: SymbolicModel) -> _KernelDefs:
         }
         residuals = ca.Function(f"{tag}_res", [x, q, length], _dense(ca.vertcat(*res)))
         frame = ca.Function(f"{tag}_frame", [x], _dense(_frame_quantities(x[:d], d)))
-        _DEFS[key] = _KernelDefs(objectives, residuals, frame)
+        moments = {}
+        for name, obj in objectives.items():
+            mom = moment_functions(f"{tag}_{name}", model, name, obj.rows, obj.cols,
+                                   obj.acc.n_instructions())  # fmt: skip
+            if mom is not None:
+                moments[name] = mom
+        _DEFS[key] = _KernelDefs(objectives, residuals, frame, moments)
     return _DEFS[key]
 
 
@@ -431,6 +444,7 @@ typedef int (*kernel_t)(const casadi_real**, casadi_real**, casadi_int*, casadi_
 #define NOUT_MAX {nout_max}
 #define NFRAME {nframe}
 #define NACC_MAX {nacc_max}
+#define NMOM_MAX {nmom_max}
 
 /* Model j owns points lo[j] <= i < hi[j] of q (row i: D coordinates) and of w
    (row i: nw weights). out[j] (nout values) receives the sum of the kernel
@@ -514,6 +528,55 @@ static int sum_moments(kernel_t acc, kernel_t finish, long long nw, long long na
   return 0;
 }}
 
+/* Moments: out[j] (nmom values) is the sum of kernel(q_i, w_i) over model j's
+   points, in point order; points whose weights are all zero are padding. */
+static int sum_points(kernel_t kernel, long long nw, long long nmom, long long m,
+                      const long long* lo, const long long* hi, const double* q,
+                      const double* w, double* out) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  casadi_real tmp[NMOM_MAX];
+  for (long long j = 0; j < m; ++j) {{
+    double* o = out + j * nmom;
+    memset(o, 0, sizeof(double) * nmom);
+    for (long long i = lo[j]; i < hi[j]; ++i) {{
+      const double* wi = w + i * nw;
+      int any = 0;
+      for (long long c = 0; c < nw; ++c) any |= (wi[c] != 0.0);
+      if (!any) continue;
+      arg[0] = q + i * D;
+      arg[1] = wi;
+      res[0] = tmp;
+      int status = kernel(arg, res, iw, work, 0);
+      if (status) return status;
+      for (long long c = 0; c < nmom; ++c) o[c] += tmp[c];
+    }}
+  }}
+  return 0;
+}}
+
+/* One evaluation per model from its moments: out[j] (nout values) holds the
+   kernel's outputs one after the other, of sizes given by offsets. */
+static int per_model(kernel_t kernel, long long nmom, long long nout, int nres,
+                     const long long* offsets, long long m, const double* x, const double* L,
+                     const double* M, double* out) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  for (long long j = 0; j < m; ++j) {{
+    arg[0] = x + j * NV;
+    arg[1] = L + j;
+    arg[2] = M + j * nmom;
+    for (int r = 0; r < nres; ++r) res[r] = out + j * nout + offsets[r];
+    int status = kernel(arg, res, iw, work, 0);
+    if (status) return status;
+  }}
+  return 0;
+}}
+
 int {res}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* Residuals of every point of every model, rows in model order. */
@@ -555,6 +618,28 @@ int {fgh}_sum(long long m, const long long* lo, const long long* hi, const doubl
 """
 
 
+_DRIVER_MOMENTS = r"""
+int {acc}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {f}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+int {fgh}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+
+int {acc}_sum(long long m, const long long* lo, const long long* hi, const double* q,
+              const double* w, double* out) {{
+  return sum_points({acc}, {nw}, {nmom}, m, lo, hi, q, w, out);
+}}
+
+int {f}_eval(long long m, const double* x, const double* L, const double* M, double* out) {{
+  static const long long offsets[2] = {{0, 1}};
+  return per_model({f}, {nmom}, 2, 2, offsets, m, x, L, M, out);
+}}
+
+int {fgh}_eval(long long m, const double* x, const double* L, const double* M, double* out) {{
+  static const long long offsets[4] = {{0, 1, 1 + NV, 1 + NV + {nh}}};
+  return per_model({fgh}, {nmom}, 2 + NV + {nh}, 4, offsets, m, x, L, M, out);
+}}
+"""
+
+
 def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
     fns = defs.functions()
     nv = model.n_variables
@@ -566,8 +651,9 @@ def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
         frame=defs.frame.name(),
         nframe=defs.frame.numel_out(0),
         nacc_max=max(o.acc.numel_out(0) for o in defs.objectives.values()),
+        nmom_max=max([1, *(mom.n_moments for mom in defs.moments.values())]),
         sz_arg=max(max(fn.sz_arg() for fn in fns), 5),
-        sz_res=max(max(fn.sz_res() for fn in fns), 3),
+        sz_res=max(max(fn.sz_res() for fn in fns), 4),
         sz_iw=max(max(fn.sz_iw() for fn in fns), 1),
         sz_w=max(max(fn.sz_w() for fn in fns), 1),
         nout_max=max(1 + nv + len(o.rows) for o in defs.objectives.values()),
@@ -581,6 +667,15 @@ def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
             nw=obj.n_weights,
             nh=len(obj.rows),
             nacc=obj.acc.numel_out(0),
+        )
+    for name, mom in defs.moments.items():
+        text += _DRIVER_MOMENTS.format(
+            acc=mom.acc.name(),
+            f=mom.value.name(),
+            fgh=mom.derivatives.name(),
+            nw=defs.objectives[name].n_weights,
+            nmom=mom.n_moments,
+            nh=len(defs.objectives[name].rows),
         )
     return text
 
@@ -734,6 +829,8 @@ def _safe(name: str) -> str:
 
 _ARGTYPES_SUM = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
 _ARGTYPES_EVAL = [ctypes.c_longlong] + [ctypes.c_void_p] * 6
+_ARGTYPES_MOMENTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 5
+_ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
 
 
 def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -780,6 +877,14 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_eval")
             cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
             self._c["residuals", False] = cfn
+            for name, mom in self.defs.moments.items():
+                cfn = getattr(lib, mom.acc.name() + "_sum")
+                cfn.argtypes, cfn.restype = _ARGTYPES_MOMENTS, ctypes.c_int
+                self._c[name, "moments"] = cfn
+                for full, fn in ((False, mom.value), (True, mom.derivatives)):
+                    cfn = getattr(lib, fn.name() + "_eval")
+                    cfn.argtypes, cfn.restype = _ARGTYPES_PER_MODEL, ctypes.c_int
+                    self._c[name, "moments", full] = cfn
             self._lib = lib
         self._maps: dict[tuple[str, int], ca.Function] = {}
 
@@ -852,6 +957,99 @@ class Kernels:
         fn = self._map("residuals", len(idx), self.defs.residuals)
         return np.asarray(fn(x[owner].T, q[idx].T, length[owner][None, :])).T.copy()
 
+    def moment_defs(self, objective: str = "product") -> MomentDefs | None:
+        """The moment kernels of an objective, or None where it is not a polynomial in q."""
+        return self.defs.moments.get(objective)
+
+    def moments(self, lo, hi, q, w, objective: str = "product") -> np.ndarray:
+        """Moments ``M_alpha = sum_i w_i q_i^alpha`` of each model's points.
+
+        Parameters
+        ----------
+        lo, hi : (m,) int
+        q : (N, d) float
+        w : (N,) or (N, s) float
+        objective : {"product", "refit"}
+
+        Returns
+        -------
+        (m, n_moments) float
+            Summed in point order (see :mod:`mmcsa_sym.local.polynomial`).
+
+        Raises
+        ------
+        KeyError
+            If the objective has no moment kernels.
+        """
+        mom = self.defs.moments[objective]
+        lo, hi, q, w = _contiguous(lo, hi, q, w)
+        m = len(lo)
+        out = np.zeros((m, mom.n_moments))
+        if m == 0:
+            return out
+        if self._lib is not None:
+            args = (lo, hi, q, w, out)
+            status = self._c[objective, "moments"](m, *(a.ctypes.data for a in args))
+            if status:
+                raise RuntimeError(f"kernel evaluation failed with status {status}")
+            return out
+        n_weights = self.defs.objectives[objective].n_weights
+        idx = _ranges(lo, hi)
+        owner = np.repeat(np.arange(m), hi - lo)
+        wr = w.reshape(len(w), n_weights)
+        keep = np.any(wr[idx] != 0.0, axis=1)
+        idx, owner = idx[keep], owner[keep]
+        for s in range(0, len(idx), 4096):
+            i, j = idx[s : s + 4096], owner[s : s + 4096]
+            fn = self._map(mom.acc.name(), len(i), mom.acc)
+            vals = np.asarray(fn(q[i].T, wr[i].T)).reshape(-1, len(i))
+            np.add.at(out, j, vals.T)
+        return out
+
+    def from_moments(self, x, length, moments, objective: str = "product", full: bool = True):
+        """Objective and rounding scale (and derivatives if ``full``) of m models from moments.
+
+        Parameters
+        ----------
+        x : (m, n_var) float
+        length : (m,) float
+        moments : (m, n_moments) float
+            From :meth:`moments`.
+
+        Returns
+        -------
+        f (m,), gradient (m, n_var), Hessian upper-triangle nonzeros (m, nh), rounding (m,)
+            Without ``full``: f and rounding only. The rounding scale bounds the
+            absolute rounding error of f in units of eps (see
+            :mod:`mmcsa_sym.local.polynomial`).
+        """
+        mom = self.defs.moments[objective]
+        x, length, moments = (np.ascontiguousarray(a, dtype=float) for a in (x, length, moments))
+        m, nv = len(x), self.n_variables
+        nh = len(self.defs.objectives[objective].rows)
+        nout = 2 + nv + nh if full else 2
+        fn = mom.derivatives if full else mom.value
+        if self._lib is not None:
+            out = np.empty((m, nout))
+            if m:
+                args = (x, length, moments, out)
+                status = self._c[objective, "moments", full](m, *(a.ctypes.data for a in args))
+                if status:
+                    raise RuntimeError(f"kernel evaluation failed with status {status}")
+        elif m:
+            res = self._map(fn.name(), m, fn)(x.T, length[None, :], moments.T)
+            res = res if isinstance(res, (list, tuple)) else [res]
+            out = np.vstack([np.asarray(r).reshape(-1, m) for r in res]).T.copy()
+        else:
+            out = np.empty((0, nout))
+        if not full:
+            return out[:, 0], out[:, 1]
+        return out[:, 0], out[:, 1 : 1 + nv], out[:, 1 + nv : 1 + nv + nh], out[:, -1]
+
+    def bind(self, lo, hi, q, w, length, objective: str = "product") -> BoundObjective:
+        """The objective of m models on these points and weights, to evaluate at any x."""
+        return BoundObjective(self, lo, hi, q, w, length, objective)
+
     def _sum(self, objective, full, lo, hi, x, q, w, length) -> np.ndarray:
         lo, hi, x, q, w, length = _contiguous(lo, hi, x, q, w, length)
         obj = self.defs.objectives[objective]
@@ -905,6 +1103,78 @@ class Kernels:
                 self._maps.clear()
             self._maps[key] = fn.map(n)
         return self._maps[key]
+
+
+class BoundObjective:
+    """One objective of m models whose points and weights are fixed (one solve).
+
+    Rows whose objective is a polynomial in q and whose balls hold enough points
+    for the moments to pay (:meth:`MomentDefs.pays`, decided per row so that a
+    row's result does not depend on the rows solved with it) are evaluated from
+    moments summed once here; the others sum the per-point kernels at every call.
+
+    Parameters
+    ----------
+    kernels : Kernels
+    lo, hi : (m,) int
+    q : (N, d) float
+    w : (N,) or (N, s) float
+    length : (m,) float
+    objective : {"product", "refit"}
+    """
+
+    def __init__(self, kernels: Kernels, lo, hi, q, w, length, objective: str = "product"):
+        self.kernels = kernels
+        self.objective = objective
+        self.lo = np.asarray(lo, dtype=np.int64)
+        self.hi = np.asarray(hi, dtype=np.int64)
+        self.q, self.w = q, w
+        self.length = np.asarray(length, dtype=float)
+        mom = kernels.moment_defs(objective)
+        counts = self.hi - self.lo
+        self.poly = np.zeros(len(counts), dtype=bool) if mom is None else mom.pays(counts)
+        self.moments = np.zeros((len(counts), 0 if mom is None else mom.n_moments))
+        if np.any(self.poly):
+            self.moments[self.poly] = kernels.moments(
+                self.lo[self.poly], self.hi[self.poly], q, w, objective
+            )
+
+    def value(self, rows: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """f (r,) and its rounding scale (r,) at x (r, n_var) for the models ``rows``."""
+        f, scale = np.empty(len(rows)), np.empty(len(rows))
+        poly = self.poly[rows]
+        if np.any(poly):
+            sel = rows[poly]
+            f[poly], scale[poly] = self.kernels.from_moments(
+                x[poly], self.length[sel], self.moments[sel], self.objective, full=False
+            )
+        if not np.all(poly):
+            sel = rows[~poly]
+            f[~poly] = self.kernels.value(self.lo[sel], self.hi[sel], x[~poly], self.q, self.w,
+                                          self.length[sel], self.objective)  # fmt: skip
+            scale[~poly] = np.abs(f[~poly])  # a sum of nonnegative terms
+        return f, scale
+
+    def derivatives(self, rows: np.ndarray, x: np.ndarray):
+        """f (r,), gradient (r, n_var), Hessian nonzeros (r, nh) and rounding scale (r,)."""
+        nv = self.kernels.n_variables
+        nh = len(self.kernels.structure(self.objective)[0])
+        r = len(rows)
+        f, g, h, scale = np.empty(r), np.empty((r, nv)), np.empty((r, nh)), np.empty(r)
+        poly = self.poly[rows]
+        if np.any(poly):
+            sel = rows[poly]
+            f[poly], g[poly], h[poly], scale[poly] = self.kernels.from_moments(
+                x[poly], self.length[sel], self.moments[sel], self.objective
+            )
+        if not np.all(poly):
+            sel = rows[~poly]
+            f[~poly], g[~poly], h[~poly] = self.kernels.derivatives(
+                self.lo[sel], self.hi[sel], x[~poly], self.q, self.w, self.length[sel],
+                self.objective,
+            )  # fmt: skip
+            scale[~poly] = np.abs(f[~poly])
+        return f, g, h, scale
 
 
 def _contiguous(*arrays):

@@ -149,12 +149,13 @@ def newton_sphere(
     delta_last = np.zeros(m)
     active = np.arange(m)
     scale = _objective_scale(kernels, lo, hi, q, w, objective)
+    bound = kernels.bind(lo, hi, q, w, length, objective)
     eye_n = np.eye(d)
     for it in range(max_iter + 1):
         if active.size == 0:
             break
         xa = x[active]
-        f, g, h = kernels.derivatives(lo[active], hi[active], xa, q, w, length[active], objective)
+        f, g, h, rounding = bound.derivatives(active, xa)
         fun[active] = f
         n = xa[:, :d]
         ng = np.einsum("ij,ij->i", n, g[:, :d])
@@ -198,9 +199,8 @@ def newton_sphere(
             if flat.size:
                 ids = active[bad[flat]]
                 second_order[bad[flat]] = _rises_along_null_space(
-                    kernels, lo[ids], hi[ids], q, w, length[ids], xa[bad[flat]],
-                    f[bad[flat]], scale[ids], tan[bad[flat]], evals[flat], evecs[flat],
-                    floor[flat], d, objective,
+                    bound, ids, xa[bad[flat]], f[bad[flat]], rounding[bad[flat]], scale[ids],
+                    tan[bad[flat]], evals[flat], evecs[flat], floor[flat], d,
                 )  # fmt: skip
             ids_bad = active[bad]
             shift = _inertia_shift(evals[:, 0], floor, delta_last[ids_bad])
@@ -234,8 +234,8 @@ def newton_sphere(
             ids = active[last]
             trial = x[ids] + step[last]
             trial[:, :d] /= np.linalg.norm(trial[:, :d], axis=1)[:, None]
-            ft = kernels.value(lo[ids], hi[ids], trial, q, w, length[ids], objective)
-            better = np.isfinite(ft) & (ft <= f[last] + _ROUNDING * _EPS * np.abs(f[last]))
+            ft, _ = bound.value(ids, trial)
+            better = np.isfinite(ft) & (ft <= f[last] + _ROUNDING * _EPS * rounding[last])
             x[ids[better]] = trial[better]
             fun[ids[better]] = ft[better]
             nit[ids[better]] += 1
@@ -244,10 +244,7 @@ def newton_sphere(
             break
         slope = np.einsum("mi,mi->m", g[go], step[go])  # < 0: a descent direction
         ids = active[go]
-        x_new, ok = _line_search(
-            kernels, lo[ids], hi[ids], q, w, length[ids], x[ids], f[go], slope, step[go], d,
-            objective,
-        )  # fmt: skip
+        x_new, ok = _line_search(bound, ids, x[ids], f[go], rounding[go], slope, step[go], d)
         x[ids[ok]] = x_new[ok]
         nit[ids[ok]] += 1
         # A failed line search ends a model: converged if it passed the test here.
@@ -270,8 +267,8 @@ def _objective_scale(kernels, lo, hi, q, w, objective) -> np.ndarray:
     return csum[hi] - csum[lo]
 
 
-def _rises_along_null_space(kernels, lo, hi, q, w, length, x, f, scale, tan, evals, evecs,
-                            floor, d, objective) -> np.ndarray:  # fmt: skip
+def _rises_along_null_space(bound, ids, x, f, rounding, scale, tan, evals, evecs, floor,
+                            d) -> np.ndarray:  # fmt: skip
     """(r,) bool: f at x ± t v is not below f(x) for every null direction v of the reduced
     Hessian (|eigenvalue| <= floor), t = :data:`_NULL_PROBE`.
 
@@ -283,7 +280,7 @@ def _rises_along_null_space(kernels, lo, hi, q, w, length, x, f, scale, tan, eva
     clean data: f ~ 1e-30 of its scale).
     """
     ok = np.ones(len(x), dtype=bool)
-    tol = np.maximum(_ROUNDING * _EPS * np.abs(f), _ZERO * scale)
+    tol = np.maximum(_ROUNDING * _EPS * rounding, _ZERO * scale)
     for k in range(evals.shape[1]):
         rows = np.flatnonzero(ok & (np.abs(evals[:, k]) <= floor))
         if rows.size == 0:
@@ -293,7 +290,7 @@ def _rises_along_null_space(kernels, lo, hi, q, w, length, x, f, scale, tan, eva
         for sign in (1.0, -1.0):
             trial = x[rows] + sign * _NULL_PROBE * full
             trial[:, :d] /= np.linalg.norm(trial[:, :d], axis=1)[:, None]
-            ft = kernels.value(lo[rows], hi[rows], trial, q, w, length[rows], objective)
+            ft, _ = bound.value(ids[rows], trial)
             ok[rows[~(ft >= f[rows] - tol[rows])]] = False
     return ok
 
@@ -341,8 +338,9 @@ def _inertia_shift(lowest: np.ndarray, floor: np.ndarray, last: np.ndarray) -> n
     return np.where(bad, delta, 0.0)
 
 
-def _line_search(kernels, lo, hi, q, w, length, x, f, slope, step, d, objective):
-    """Armijo backtracking along the retraction; returns (new x, accepted)."""
+def _line_search(bound, ids, x, f, rounding, slope, step, d):
+    """Armijo backtracking along the retraction for the models ``ids`` of ``bound``; returns
+    (new x, accepted). ``rounding`` is the rounding scale of f (see BoundObjective)."""
     m = len(x)
     alpha = np.ones(m)
     out = x.copy()
@@ -351,12 +349,12 @@ def _line_search(kernels, lo, hi, q, w, length, x, f, slope, step, d, objective)
     for _ in range(_MAX_BACKTRACKS):
         trial = x[pending] + alpha[pending, None] * step[pending]
         trial[:, :d] /= np.linalg.norm(trial[:, :d], axis=1)[:, None]
-        ft = kernels.value(lo[pending], hi[pending], trial, q, w, length[pending], objective)
+        ft, _ = bound.value(ids[pending], trial)
         # Near the optimum the predicted decrease falls below the rounding error
         # of f, and comparing values of f says nothing: allow that much slack.
-        noise = _ROUNDING * _EPS * np.abs(f[pending])
-        bound = f[pending] + _ARMIJO * alpha[pending] * slope[pending] + noise
-        good = np.isfinite(ft) & (ft <= bound)
+        noise = _ROUNDING * _EPS * rounding[pending]
+        ceiling = f[pending] + _ARMIJO * alpha[pending] * slope[pending] + noise
+        good = np.isfinite(ft) & (ft <= ceiling)
         out[pending[good]] = trial[good]
         accepted[pending[good]] = True
         pending = pending[~good]
