@@ -211,13 +211,25 @@ def load_model(name_or_path: str | Path | ModelSpec) -> ModelSpec:
         raw = path.read_bytes()
     except OSError as exc:
         raise SpecError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    key = (str(path), raw)
+    if key in _PARSED:
+        return _PARSED[key]
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise SpecError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{path}: not valid TOML: {exc}") from None
-    return parse_model(data, source=str(path), default_name=path.stem)
+    spec = parse_model(data, source=str(path), default_name=path.stem)
+    if len(_PARSED) >= 256:
+        _PARSED.clear()
+    _PARSED[key] = spec
+    return spec
+
+
+#: Specs parsed in this process, by file and content: parsing the SymPy expressions takes
+#: milliseconds, and the local stage loads its model for every chunk.
+_PARSED: dict[tuple[str, bytes], ModelSpec] = {}
 
 
 def parse_model(

@@ -426,6 +426,7 @@ def point_kernels(model: SymbolicModel) -> _KernelDefs:
 
 _DRIVER_HEAD = r"""
 /* Sums of per-point kernels over the points of many models (mmcsa_sym). */
+#include <math.h>
 #include <string.h>
 #ifndef casadi_real
 #define casadi_real double
@@ -573,6 +574,32 @@ static int per_model(kernel_t kernel, long long nmom, long long nout, int nres,
     for (int r = 0; r < nres; ++r) res[r] = out + j * nout + offsets[r];
     int status = kernel(arg, res, iw, work, 0);
     if (status) return status;
+  }}
+  return 0;
+}}
+
+/* Half the mean pairwise distance of each of m zero-padded point sets (p: m x K x dim,
+   set j its first count[j] points), the rho of the paper's weights (4); 0 below two
+   points. Not a kernel of the model, but the same O(k^2) loop for every model. */
+int mmcsa_half_mean_distance(long long m, long long K, long long dim, const long long* count,
+                             const double* p, double* out) {{
+  for (long long j = 0; j < m; ++j) {{
+    const double* a = p + j * K * dim;
+    long long k = count[j];
+    double total = 0.0;
+    for (long long i = 1; i < k; ++i) {{
+      double row = 0.0;
+      for (long long l = 0; l < i; ++l) {{
+        double s = 0.0;
+        for (long long c = 0; c < dim; ++c) {{
+          double t = a[i * dim + c] - a[l * dim + c];
+          s += t * t;
+        }}
+        row += sqrt(s);
+      }}
+      total += row;
+    }}
+    out[j] = k > 1 ? total / ((double)k * (double)(k - 1)) : 0.0;
   }}
   return 0;
 }}
@@ -830,6 +857,7 @@ def _safe(name: str) -> str:
 _ARGTYPES_SUM = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
 _ARGTYPES_EVAL = [ctypes.c_longlong] + [ctypes.c_void_p] * 6
 _ARGTYPES_MOMENTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 5
+_ARGTYPES_RHO = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 3
 _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
 
 
@@ -877,6 +905,9 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_eval")
             cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
             self._c["residuals", False] = cfn
+            cfn = lib.mmcsa_half_mean_distance
+            cfn.argtypes, cfn.restype = _ARGTYPES_RHO, ctypes.c_int
+            self._c["rho", False] = cfn
             for name, mom in self.defs.moments.items():
                 cfn = getattr(lib, mom.acc.name() + "_sum")
                 cfn.argtypes, cfn.restype = _ARGTYPES_MOMENTS, ctypes.c_int
@@ -956,6 +987,32 @@ class Kernels:
         owner = np.repeat(np.arange(len(lo)), hi - lo)
         fn = self._map("residuals", len(idx), self.defs.residuals)
         return np.asarray(fn(x[owner].T, q[idx].T, length[owner][None, :])).T.copy()
+
+    def half_mean_distance(self, points: np.ndarray, count: np.ndarray) -> np.ndarray | None:
+        """Half the mean pairwise distance of m zero-padded point sets (rho of (4)), in C.
+
+        Parameters
+        ----------
+        points : (m, K, dim) float
+            Set j holds its first ``count[j]`` rows.
+        count : (m,) int
+
+        Returns
+        -------
+        (m,) float or None
+            0 below two points; None without the compiled library (the caller
+            then takes :func:`mmcsa_sym.neighbourhoods.padded_rho`).
+        """
+        if self._lib is None:
+            return None
+        points = np.ascontiguousarray(points, dtype=float)
+        count = np.ascontiguousarray(count, dtype=np.int64)
+        m, size, dim = points.shape
+        out = np.zeros(m)
+        if m and size:
+            self._c["rho", False](m, size, dim, count.ctypes.data, points.ctypes.data,
+                                  out.ctypes.data)  # fmt: skip
+        return out
 
     def moment_defs(self, objective: str = "product") -> MomentDefs | None:
         """The moment kernels of an objective, or None where it is not a polynomial in q."""

@@ -18,8 +18,12 @@ points once per solve (the points and weights of a solve do not change), and
 f, its gradient and its exact Hessian then cost the same for a ball of 50
 points as for one of 5,000. This is what makes the Newton iterations of
 :mod:`mmcsa_sym.local.newton` cheap: two planes have 35 moments of degree 4,
-whose derivative kernel is about 1/30 of the work of summing the per-point
-kernels over k = 200 points.
+whose derivative kernel (1,500 instructions) is about 1/50 of the work of
+summing the per-point kernels over k = 200 points (374 instructions per point);
+two paraboloids have 165 moments of degree 8 and a kernel of 16,000 instructions
+against 1,104 per point. For objective (3) the derivatives are not those of the
+expanded polynomial (51,000 instructions for two paraboloids) but go through the
+coefficients of the residuals (see :func:`_product_derivatives`).
 
 Rounding: f is a sum of terms ``c_alpha M_alpha`` that cancel near a good fit,
 so its absolute error is about eps times ``sum_alpha |c_alpha M_alpha|``, not
@@ -38,6 +42,7 @@ from dataclasses import dataclass
 from math import comb
 
 import casadi as ca
+import numpy as np
 import sympy
 
 from mmcsa_sym.symbolic import LENGTH, SymbolicModel, frame_vectors, sympy_to_casadi
@@ -47,10 +52,9 @@ __all__ = ["MAX_COST", "MAX_MOMENTS", "MomentDefs", "moment_functions", "residua
 #: Objectives with more moments than this keep the per-point kernels only.
 MAX_MOMENTS = 200
 #: Nor do objectives whose derivative kernel from the moments exceeds this many
-#: instructions. The expansion's Hessian grows much faster than the moments: two
-#: paraboloids (165 moments) need 51,000 instructions, which gcc takes 35 s to compile
-#: at -O2 (four parabolas: 103,000, 150 s), against 2,600 for two planes (2 s).
-MAX_COST = 15_000
+#: instructions (gcc's time grows with it: 11 s at -O2 for two paraboloids' 16,000,
+#: 2.6 s for two planes' 1,500). Four parabolas need 53,000 and keep the per-point kernels.
+MAX_COST = 20_000
 
 Monomial = tuple[int, ...]
 Poly = dict[Monomial, ca.SX]
@@ -194,6 +198,102 @@ def _monomial_values(q, exps: list[Monomial]) -> dict[Monomial, ca.SX]:
     return vals
 
 
+def _shift(a: Monomial, b: Monomial) -> Monomial:
+    return tuple(i + j for i, j in zip(a, b, strict=True))
+
+
+def _total(items) -> ca.SX:
+    items = list(items)
+    return ca.sum1(ca.vertcat(*items)) if items else ca.SX(0.0)
+
+
+def _product_derivatives(polys: list[Poly], moment, x):
+    """f, its gradient and Hessian in x, and a rounding scale, of objective (3) from moments.
+
+    Differentiating the expanded polynomial costs about n_var times the expansion, which
+    for two paraboloids is 51,000 instructions. The objective is instead written through
+    the coefficient vectors rho_l of the residuals r_l (polynomials in q):
+    ``F(rho) = <M, prod_l rho_l * rho_l>`` (``*`` the product of polynomials), quadratic in
+    each rho_l. With the correlations ``(M . Q)[b] = sum_g M[b + g] Q[g]`` and
+    ``Q_l = prod_{m != l} rho_m * rho_m``:
+
+        dF/drho_l[a] = 2 sum_a' rho_l[a'] C_l[a + a'],      C_l = M . Q_l,
+        d2F/drho_l[a] drho_l[b] = 2 C_l[a + b],
+        d2F/drho_l[a] drho_m[b] = 4 sum_a',b' rho_l[a'] rho_m[b'] E_lm[a + a' + b + b'],
+                                                             E_lm = M . Q_lm  (l != m),
+
+    and F = (1/2) rho_0 . dF/drho_0. The chain rule through rho(x) then gives
+    ``H = J^T (d2F) J + sum_k dF/drho_k hess rho_k``. The rounding scale is F of |rho|, |M|,
+    which bounds the sum of the absolute terms of the expansion.
+
+    ``moment(e)`` is the moment of monomial e (an SX, or a callable of e).
+    """
+    s = len(polys)
+    d = len(next(iter(polys[0])))
+    supports = [sorted(p) for p in polys]
+    syms = [ca.SX.sym(f"rho{j}", len(e)) for j, e in enumerate(supports)]
+    rho = [{e: syms[j][i] for i, e in enumerate(supports[j])} for j in range(s)]
+
+    def squares(coefs):
+        return [_mul(c, c) for c in coefs]
+
+    def product(parts, skip):
+        out: Poly = {(0,) * d: ca.SX(1.0)}
+        for j, part in enumerate(parts):
+            if j not in skip:
+                out = _mul(out, part)
+        return out
+
+    def correlate(q_poly: Poly, betas, mom) -> dict[Monomial, ca.SX]:
+        return {b: _total(mom(_shift(b, g)) * c for g, c in q_poly.items()) for b in betas}
+
+    sq = squares(rho)
+    pairs = [{_shift(a, b) for a in supports[j] for b in supports[j]} for j in range(s)]
+    n_rho = sum(len(e) for e in supports)
+    start = np.cumsum([0] + [len(e) for e in supports])
+    grad = [None] * n_rho
+    hess = ca.SX(n_rho, n_rho)
+    corr = [correlate(product(sq, {j}), pairs[j], moment) for j in range(s)]
+    for j in range(s):
+        for i, a in enumerate(supports[j]):
+            grad[start[j] + i] = 2.0 * _total(rho[j][a2] * corr[j][_shift(a, a2)]
+                                              for a2 in supports[j])  # fmt: skip
+            for k, b in enumerate(supports[j]):
+                hess[start[j] + i, start[j] + k] = 2.0 * corr[j][_shift(a, b)]
+    for j in range(s):
+        for m in range(j + 1, s):
+            needed = {_shift(p, _shift(b, b2)) for p in pairs[j] for b in supports[m]
+                      for b2 in supports[m]}  # fmt: skip
+            e_jm = correlate(product(sq, {j, m}), needed, moment)
+            # G[p, b] = sum_b' rho_m[b'] E[p + b + b'] for p = a + a'
+            g_jm = {(p, b): _total(rho[m][b2] * e_jm[_shift(p, _shift(b, b2))]
+                                   for b2 in supports[m])
+                    for p in pairs[j] for b in supports[m]}  # fmt: skip
+            for i, a in enumerate(supports[j]):
+                for k, b in enumerate(supports[m]):
+                    v = 4.0 * _total(rho[j][a2] * g_jm[_shift(a, a2), b] for a2 in supports[j])
+                    hess[start[j] + i, start[m] + k] = v
+                    hess[start[m] + k, start[j] + i] = v
+    grad_f = ca.vertcat(*grad)
+    f = 0.5 * ca.dot(syms[0], grad_f[start[0] : start[1]])
+    # rounding scale: F of the absolute values
+    abs_rho = [{e: ca.fabs(v) for e, v in c.items()} for c in rho]
+    abs_corr = correlate(product(squares(abs_rho), {0}), pairs[0],
+                         lambda e: ca.fabs(moment(e)))  # fmt: skip
+    rounding = _total(abs_rho[0][a] * abs_rho[0][b] * abs_corr[_shift(a, b)]
+                      for a in supports[0] for b in supports[0])  # fmt: skip
+    # chain rule through the coefficients rho(x)
+    rho_x = ca.vertcat(*[polys[j][e] for j in range(s) for e in supports[j]])
+    all_syms = ca.vertcat(*syms)
+    jac = ca.jacobian(rho_x, x)
+    lam = ca.SX.sym("lam", n_rho)
+    hess_rho = ca.hessian(ca.dot(lam, rho_x), x)[0]
+    hess_x = ca.mtimes([jac.T, hess, jac]) + ca.substitute(hess_rho, lam, grad_f)
+    grad_x = ca.mtimes(jac.T, grad_f)
+    out = ca.substitute([f, grad_x, hess_x, rounding], [all_syms], [rho_x])
+    return out
+
+
 def moment_functions(
     name: str,
     model: SymbolicModel,
@@ -242,9 +342,15 @@ def moment_functions(
     rounding = ca.sum1(ca.fabs(ca.vertcat(*terms))) if terms else ca.SX(0.0)
     opts = {"cse": True}
     value = ca.Function(f"{name}_mf", [x, length, moments], [f, rounding], opts)
-    if value.n_instructions() * nv > 2 * max_cost:  # the Hessian costs about 5-20 f's
-        return None
-    hess, grad = ca.hessian(f, x)
+    if objective != "product" and value.n_instructions() * nv > 2 * max_cost:
+        return None  # the Hessian by AD costs about 5-20 f's
+    if objective == "product":
+        f, grad, hess, rounding = _product_derivatives(
+            polys, lambda e: moments[index[0, e]], x
+        )
+        value = ca.Function(f"{name}_mf", [x, length, moments], [f, rounding], opts)
+    else:
+        hess, grad = ca.hessian(f, x)
     full = [hess[int(r), int(c)] for r, c in zip(rows, cols, strict=True)]
     if ca.triu(hess).nnz() > len(full):
         # an entry the per-point kernels hold structurally zero: their layout cannot hold it

@@ -54,7 +54,12 @@ from mmcsa_sym.local.problem import (
     one_line,
 )
 from mmcsa_sym.local.registry import REFERENCE, Backend, get_backend
-from mmcsa_sym.neighbourhoods import TANGENTIAL_WEIGHTS, padded_rho, padded_weights
+from mmcsa_sym.neighbourhoods import (
+    RHO_MAX_POINTS,
+    TANGENTIAL_WEIGHTS,
+    padded_rho,
+    padded_weights,
+)
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import SymbolicModel, build_model
 
@@ -655,6 +660,23 @@ def _thin_sheets(model, kernels, problem, x, rows):
     return out
 
 
+def _padded_rho(model: SymbolicModel, points: np.ndarray, count: np.ndarray,
+                compiled: bool | None = None) -> np.ndarray:  # fmt: skip
+    """:func:`~mmcsa_sym.neighbourhoods.padded_rho` with the O(k^2) sums in the model's C
+    library where it is compiled (the same value to rounding; 0.05 ms per ball of 200 points
+    against 0.11 ms through SciPy's pdist, most of it the call)."""
+    count = np.asarray(count, dtype=np.int64)
+    small = count <= RHO_MAX_POINTS  # larger balls take a subsample: padded_rho's rule
+    rho = model_kernels(model, compiled=compiled).half_mean_distance(points[small], count[small])
+    if rho is None:
+        return padded_rho(points, count)
+    out = np.empty(len(count))
+    out[small] = rho
+    if not np.all(small):
+        out[~small] = padded_rho(points[~small], count[~small])
+    return out
+
+
 def _tick(timings: dict | None, key: str, t0: float) -> float:
     """Add the time since t0 to ``timings[key]``; returns now."""
     now = time.process_time()
@@ -949,7 +971,8 @@ def solve_rows(
     prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts)
     if weight is not None and prep.basis is None:
         if rho is None:  # q L is P − X; ρ does not depend on the origin
-            rho = padded_rho(prep.q * prep.length[:, None, None], prep.count)
+            rho = _padded_rho(model, prep.q * prep.length[:, None, None], prep.count,
+                              options.get("compiled"))  # fmt: skip
         prep = replace(prep, weight=weight, rho=np.asarray(rho, dtype=float))
     for j in np.flatnonzero(status >= 0):
         out.status[j] = status[j]
@@ -1153,7 +1176,10 @@ def solve_chunk(
         t0 = time.process_time()
         refs = chunk.references[pending]
         nbs, count = chunk.padded(pending)
-        rho = padded_rho(nbs, count) if chunk.rho is None else chunk.rho[pending]
+        if chunk.rho is None:
+            rho = _padded_rho(model, nbs, count, opts.get("compiled"))
+        else:
+            rho = chunk.rho[pending]
         ws = padded_weights(wname, nbs, refs, count, rho=rho)
         _tick(timings, "prepare", t0)
         res = solve_rows(
