@@ -788,8 +788,8 @@ def select_chunk(
     -------
     CandidateSolutions
     """
-    from mmcsa_sym.local.stage import solve_chunk
-    from mmcsa_sym.neighbourhoods import WEIGHTS, padded_rho
+    from mmcsa_sym.local.stage import padded_rho_of, solve_chunk
+    from mmcsa_sym.neighbourhoods import WEIGHTS
 
     if score_weights not in SCORE_WEIGHTS:
         raise InputError(
@@ -807,7 +807,8 @@ def select_chunk(
               "nlpsol_opts": nlpsol_opts, "solver": solver}
     rows = np.arange(m)
     if chunk.rho is None:  # the same for every candidate
-        chunk = dataclasses.replace(chunk, rho=padded_rho(*chunk.padded(rows)))
+        rho = padded_rho_of(candidates[0], *chunk.padded(rows))
+        chunk = dataclasses.replace(chunk, rho=rho)
     todo = (np.ones((m, len(candidates)), dtype=bool) if solve is None
             else np.asarray(solve, dtype=bool)[chunk.start:chunk.start + m])  # fmt: skip
     for c, cand in enumerate(candidates):

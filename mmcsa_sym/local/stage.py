@@ -72,6 +72,7 @@ __all__ = [
     "fallback_steps",
     "make_chunks",
     "map_chunks_of",
+    "padded_rho_of",
     "process_map",
     "solve_chunk",
     "solve_local_models",
@@ -660,11 +661,13 @@ def _thin_sheets(model, kernels, problem, x, rows):
     return out
 
 
-def _padded_rho(model: SymbolicModel, points: np.ndarray, count: np.ndarray,
+def padded_rho_of(model: SymbolicModel | ModelSpec | str, points: np.ndarray, count: np.ndarray,
                 compiled: bool | None = None) -> np.ndarray:  # fmt: skip
     """:func:`~mmcsa_sym.neighbourhoods.padded_rho` with the O(k^2) sums in the model's C
     library where it is compiled (the same value to rounding; 0.05 ms per ball of 200 points
-    against 0.11 ms through SciPy's pdist, most of it the call)."""
+    against 0.11 ms through SciPy's pdist, most of it the call). Every path of the local
+    stage takes rho from here, so that a fixed model and auto's candidates weigh the same
+    balls bit for bit."""
     count = np.asarray(count, dtype=np.int64)
     small = count <= RHO_MAX_POINTS  # larger balls take a subsample: padded_rho's rule
     rho = model_kernels(model, compiled=compiled).half_mean_distance(points[small], count[small])
@@ -971,7 +974,7 @@ def solve_rows(
     prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts)
     if weight is not None and prep.basis is None:
         if rho is None:  # q L is P − X; ρ does not depend on the origin
-            rho = _padded_rho(model, prep.q * prep.length[:, None, None], prep.count,
+            rho = padded_rho_of(model, prep.q * prep.length[:, None, None], prep.count,
                               options.get("compiled"))  # fmt: skip
         prep = replace(prep, weight=weight, rho=np.asarray(rho, dtype=float))
     for j in np.flatnonzero(status >= 0):
@@ -1177,7 +1180,7 @@ def solve_chunk(
         refs = chunk.references[pending]
         nbs, count = chunk.padded(pending)
         if chunk.rho is None:
-            rho = _padded_rho(model, nbs, count, opts.get("compiled"))
+            rho = padded_rho_of(model, nbs, count, opts.get("compiled"))
         else:
             rho = chunk.rho[pending]
         ws = padded_weights(wname, nbs, refs, count, rho=rho)
