@@ -349,11 +349,17 @@ def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 0.0) -> np.ndarray:
-    """Weighted least squares of m problems: design (m, K, p), y (m, K), w (m, K) -> (m, p)."""
+def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 0.0,
+               augmented: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """Weighted least squares of m problems: design (m, K, p), y (m, K), w (m, K) -> (m, p).
+
+    ``augmented`` is ``[design, y]`` (m, K, p + 1) where the caller has it already.
+    """
     p = design.shape[-1]
     # y as one more column of the right factor: one product gives the normal equations.
-    g = _gram(design, np.concatenate([design, y[:, :, None]], axis=2), w)
+    if augmented is None:
+        augmented = np.concatenate([design, y[:, :, None]], axis=2)
+    g = _gram(design, augmented, w)
     a, b = g[:, :, :p], g[:, :, p]
     if ridge:
         a = a + ridge * np.eye(p)
@@ -435,28 +441,33 @@ def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) ->
     m, _, p = design.shape
     assign = init.copy()
     coef = np.zeros((m, s, p))
-    active = np.ones(m, dtype=bool)
     small = np.zeros(m, dtype=bool)
+    augmented = np.concatenate([design, heights[:, :, None]], axis=2)
+    # The rows still iterating, gathered once per round (not once per cluster).
+    rows = np.arange(m)
+    aug_r, w_r = augmented, w
     for _ in range(n_iter):
-        rows = np.flatnonzero(active)
         if rows.size == 0:
             break
         a = assign[rows]
         member = a[:, :, None] == np.arange(s)  # (r, K, s)
-        too_small = np.any(np.sum(member & (w[rows, :, None] > 0), axis=1) < p, axis=1)
+        too_small = np.any(np.sum(member & (w_r[:, :, None] > 0), axis=1) < p, axis=1)
         small[rows[too_small]] = True
-        active[rows[too_small]] = False
-        keep = ~too_small
-        rows, a, member = rows[keep], a[keep], member[keep]
+        if np.any(too_small):
+            keep = ~too_small
+            rows, a, member = rows[keep], a[keep], member[keep]
+            aug_r, w_r = aug_r[keep], w_r[keep]
         if rows.size == 0:
             break
+        design_r, heights_r = np.ascontiguousarray(aug_r[:, :, :p]), aug_r[:, :, p]
         for c in range(s):
-            coef[rows, c] = _wls_batch(design[rows], heights[rows], w[rows] * member[:, :, c])
-        fit = np.matmul(design[rows], coef[rows].transpose(0, 2, 1))  # (r, K, s)
-        new = np.argmin(np.abs(heights[rows, :, None] - fit), axis=2)
-        same = np.all((new == a) | (w[rows] == 0), axis=1)
+            coef[rows, c] = _wls_batch(design_r, heights_r, w_r * member[:, :, c],
+                                       augmented=aug_r)  # fmt: skip
+        fit = np.matmul(design_r, coef[rows].transpose(0, 2, 1))  # (r, K, s)
+        new = np.argmin(np.abs(heights_r[:, :, None] - fit), axis=2)
+        same = np.all((new == a) | (w_r == 0), axis=1)
         assign[rows[~same]] = new[~same]
-        active[rows[same]] = False
+        rows, aug_r, w_r = rows[~same], aug_r[~same], w_r[~same]
     rank = np.empty((m, s), dtype=np.int64)
     np.put_along_axis(rank, np.argsort(coef[:, :, 0], axis=1, kind="stable"),
                       np.broadcast_to(np.arange(s), (m, s)), axis=1)  # fmt: skip

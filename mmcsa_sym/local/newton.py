@@ -262,7 +262,9 @@ def _objective_scale(kernels, lo, hi, q, w, objective) -> np.ndarray:
     """(m,) float: the scale of f, the weighted sum of |q|^(2 s) (of |q|^2 for the refit):
     what the product of s squared residuals is for sheets through X (|q| <= 1 in a ball)."""
     ws = w if w.ndim == 1 else w.sum(axis=1)
-    terms = ws * np.sum(q * q, axis=1) ** (kernels.model.s if objective == "product" else 1)
+    sq = np.einsum("ij,ij->i", q, q)
+    power = kernels.model.s if objective == "product" else 1
+    terms = ws * (sq if power == 1 else sq**power)
     csum = np.concatenate([[0.0], np.cumsum(terms)])
     return csum[hi] - csum[lo]
 
