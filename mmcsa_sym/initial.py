@@ -371,7 +371,12 @@ def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 
         return np.stack([np.linalg.lstsq(ai, bi, rcond=None)[0] for ai, bi in pairs])
 
 
-def _kmeans_1d_batch(values, w, s: int, n_iter: int = 50) -> np.ndarray:
+#: Lloyd steps of the 1-D k-means and rounds of the k-planes refinement, at most.
+KMEANS_ITER = 50
+KPLANES_ITER = 20
+
+
+def _kmeans_1d_batch(values, w, s: int, n_iter: int = KMEANS_ITER) -> np.ndarray:
     """Weighted 1-D k-means (Lloyd, quantile start) of m rows: values, w (m, K) -> (m, s).
 
     Returns sorted centres. On sorted values every cluster is an interval, so each Lloyd
@@ -424,7 +429,8 @@ def _kmeans_1d_batch(values, w, s: int, n_iter: int = 50) -> np.ndarray:
     return centres
 
 
-def _cluster_sheets_batch(design, heights, w, init, s: int, n_iter: int = 20) -> np.ndarray:
+def _cluster_sheets_batch(design, heights, w, init, s: int,
+                          n_iter: int = KPLANES_ITER) -> np.ndarray:  # fmt: skip
     """k-planes of m rows: (m, K) int assignments, clusters ordered by height at the origin.
 
     Sheets tilted against each other overlap when projected on one normal, so points
@@ -559,10 +565,25 @@ def initial_guesses(
     design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
     sol = _wls_batch(design, heights, w)
     resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
-    centres = _kmeans_1d_batch(np.where(w > 0, resid, 0.0), w, s)
+    values = np.where(w > 0, resid, 0.0)
+    # The clustering runs row by row in the kernel library where it is compiled (the same
+    # algorithms; 10-20x faster than the numpy passes over (m, K, s) arrays).
+    centres = kernels.kmeans_1d(values, w, s, KMEANS_ITER) if s > 1 else None
+    if centres is None:
+        centres = _kmeans_1d_batch(values, w, s, KMEANS_ITER)
     assign = np.argmin(np.abs(resid[:, :, None] - centres[:, None, :]), axis=2)
     if s > 1:
-        assign = _cluster_sheets_batch(design, heights, w, assign, s)
+        fast = kernels.kplanes(design, heights, w, assign, s, KPLANES_ITER)
+        if fast is None:
+            assign = _cluster_sheets_batch(design, heights, w, assign, s, KPLANES_ITER)
+        else:
+            clusters, singular = fast
+            if np.any(singular):
+                clusters[singular] = _cluster_sheets_batch(
+                    design[singular], heights[singular], w[singular], assign[singular], s,
+                    KPLANES_ITER,
+                )
+            assign = clusters
     if side < 0:
         assign = s - 1 - assign
     members = assign[:, :, None] == np.arange(s)  # (m, K, s)

@@ -204,7 +204,9 @@ def plot_thickness(est: Any, path: str | Path, *, units: str | None = "input uni
         ax.set_xlabel(_units("x", units))
         ax.set_ylabel(_units("y", units))
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
-    fig.colorbar(sm, ax=ax, shrink=0.7, label=_units("wall thickness", units))
+    # The 3-D axes' z label sits outside their box: the bar keeps clear of it (as in preview).
+    fig.colorbar(sm, ax=ax, shrink=0.7, pad=0.14 if d == 3 else 0.05,
+                 label=_units("wall thickness", units))
     t = est.thickness_[np.isfinite(est.thickness_)]
     stats = (f"median {np.median(t):.4g}, min {np.min(t):.4g}, max {np.max(t):.4g}"
              if t.size else "no wall: one sheet")

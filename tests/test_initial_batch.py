@@ -154,3 +154,55 @@ def test_distinct_orders_start_as_well_as_every_permutation(name, rng, monkeypat
     monkeypatch.setattr(initial, "_distinct_orders",
                         lambda m: [np.array(p) for p in permutations(range(m.s))])
     np.testing.assert_allclose(few, best(), rtol=1e-12, atol=0)
+
+
+def _clustered_rows(rng, m, s, size=300, tilt=0.3):
+    """Rows of s tilted planes' heights over [1, u, v], padded with zero weights."""
+    design = np.zeros((m, size, 3))
+    heights = np.zeros((m, size))
+    w = np.zeros((m, size))
+    for j in range(m):
+        k = int(rng.integers(20, size))
+        uv = rng.uniform(-1.0, 1.0, (k, 2))
+        sheet = rng.integers(0, s, k)
+        slope = rng.normal(scale=tilt, size=(s, 2))
+        design[j, :k] = np.column_stack([np.ones(k), uv])
+        heights[j, :k] = sheet + np.sum(uv * slope[sheet], axis=1) + rng.normal(0, 0.05, k)
+        w[j, :k] = rng.uniform(0.1, 1.0, k)
+    return design, heights, w
+
+
+@pytest.mark.parametrize("s", [2, 3, 4])
+def test_compiled_clustering_is_the_numpy_clustering(s, rng):
+    # The C versions of the guess's 1-D k-means and k-planes (the kernel library) give the
+    # numpy versions' results: the same centres to the last bit (the same sums in the same
+    # order) and the same clusters.
+    from mmcsa_sym.initial import KMEANS_ITER, KPLANES_ITER, _cluster_sheets_batch
+
+    kern = model_kernels("two-planes")
+    assert kern.compiled
+    design, heights, w = _clustered_rows(rng, 60, s)
+    values = np.where(w > 0, heights, 0.0)
+    centres = kern.kmeans_1d(values, w, s, KMEANS_ITER)
+    np.testing.assert_array_equal(centres, _kmeans_1d_batch(values, w, s, KMEANS_ITER))
+    init = np.argmin(np.abs(heights[:, :, None] - centres[:, None, :]), axis=2)
+    clusters, singular = kern.kplanes(design, heights, w, init, s, KPLANES_ITER)
+    assert not singular.any()
+    reference = _cluster_sheets_batch(design, heights, w, init, s, KPLANES_ITER)
+    real = w > 0
+    np.testing.assert_array_equal(clusters[real], reference[real])
+    # A row is clustered the same alone as in its batch.
+    alone, _ = kern.kplanes(design[:1], heights[:1], w[:1], init[:1], s, KPLANES_ITER)
+    np.testing.assert_array_equal(alone[0], clusters[0])
+
+
+def test_compiled_kplanes_hands_back_a_singular_fit(rng):
+    # Every point of one cluster on one line of the (u, v) plane: its normal equations are
+    # singular, and the row is left to numpy's least-norm fit.
+    from mmcsa_sym.initial import KPLANES_ITER
+
+    design, heights, w = _clustered_rows(rng, 3, 2, size=80)
+    design[1, :, 2] = design[1, :, 1]  # v = u: rank 2
+    init = (heights > 0.5).astype(np.int64)
+    _, singular = model_kernels("two-planes").kplanes(design, heights, w, init, 2, KPLANES_ITER)
+    assert list(singular) == [False, True, False]

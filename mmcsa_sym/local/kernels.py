@@ -604,6 +604,218 @@ int mmcsa_half_mean_distance(long long m, long long K, long long dim, const long
   return 0;
 }}
 
+/* The clustering steps of the "cluster" initial guess (mmcsa_sym.initial), row by row:
+   the same algorithms as its numpy versions, which remain the reference without a compiler.
+   Not kernels of the model either. */
+
+/* Stable merge sort of idx[0..n) by key (ties keep index order); tmp has n entries. */
+static void sort_by_key(long long* idx, long long* tmp, long long n, const double* key) {{
+  for (long long width = 1; width < n; width *= 2) {{
+    for (long long lo = 0; lo < n; lo += 2 * width) {{
+      long long mid = lo + width < n ? lo + width : n;
+      long long hi = lo + 2 * width < n ? lo + 2 * width : n;
+      long long i = lo, j = mid, k = lo;
+      while (i < mid && j < hi) tmp[k++] = key[idx[j]] < key[idx[i]] ? idx[j++] : idx[i++];
+      while (i < mid) tmp[k++] = idx[i++];
+      while (j < hi) tmp[k++] = idx[j++];
+    }}
+    memcpy(idx, tmp, sizeof(long long) * n);
+  }}
+}}
+
+static void sort_small(double* c, long long s) {{
+  for (long long i = 1; i < s; ++i) {{
+    double v = c[i];
+    long long j = i - 1;
+    while (j >= 0 && c[j] > v) {{ c[j + 1] = c[j]; --j; }}
+    c[j + 1] = v;
+  }}
+}}
+
+/* Weighted 1-D k-means (s >= 2) of m rows of K values (zero weights are padding), as
+   initial._kmeans_1d_batch: quantile start, then Lloyd steps on the sorted values by
+   prefix sums until the intervals stop changing. centres: m x s, sorted. work: 6 K + 2. */
+int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
+                    const double* values, const double* w, double* centres, double* work,
+                    long long* iwork) {{
+  double* key = work;
+  double* vs = key + K;
+  double* ws = vs + K;
+  double* cum_w = ws + K;
+  double* cum_wv = cum_w + K + 1;
+  long long* idx = iwork;
+  long long* tmp = idx + K;
+  long long* edges = tmp + K;
+  long long* e = edges + s + 1;
+  double mids[64];
+  if (s < 2 || s > 64) return 1;
+  for (long long r = 0; r < m; ++r) {{
+    const double* v = values + r * K;
+    const double* wr = w + r * K;
+    double* c = centres + r * s;
+    long long n_real = 0;
+    for (long long i = 0; i < K; ++i) {{
+      key[i] = wr[i] > 0 ? v[i] : INFINITY;
+      n_real += wr[i] > 0;
+      idx[i] = i;
+    }}
+    sort_by_key(idx, tmp, K, key);
+    cum_w[0] = 0.0;
+    cum_wv[0] = 0.0;
+    for (long long i = 0; i < K; ++i) {{
+      vs[i] = v[idx[i]];
+      ws[i] = wr[idx[i]];
+      cum_w[i + 1] = cum_w[i] + ws[i];
+      cum_wv[i + 1] = cum_wv[i] + ws[i] * (wr[i] > 0 ? vs[i] : 0.0);
+    }}
+    double total = cum_w[K] > 0 ? cum_w[K] : 1.0;
+    for (long long j = 0; j < s; ++j) {{
+      double t = (j + 0.5) / s;
+      long long below = 0;
+      for (long long i = 0; i < K; ++i) below += cum_w[i + 1] / total < t;
+      long long hi = below < K - 1 ? below : K - 1;
+      long long lo = hi - 1 > 0 ? hi - 1 : 0;
+      double c_lo = cum_w[lo + 1] / total, c_hi = cum_w[hi + 1] / total;
+      double gap = c_hi - c_lo;
+      double frac = gap > 0 ? (t - c_lo) / gap : 1.0;
+      frac = frac < 0.0 ? 0.0 : (frac > 1.0 ? 1.0 : frac);
+      c[j] = hi == 0 ? vs[hi] : vs[lo] + frac * (vs[hi] - vs[lo]);
+    }}
+    sort_small(c, s);
+    for (long long j = 0; j <= s; ++j) edges[j] = -1;
+    for (long long it = 0; it < n_iter; ++it) {{
+      for (long long j = 0; j + 1 < s; ++j) mids[j] = 0.5 * (c[j] + c[j + 1]);
+      e[0] = 0;
+      e[s] = n_real;
+      for (long long j = 0; j + 1 < s; ++j) {{
+        long long cut = 0;
+        for (long long i = 0; i < K; ++i) cut += key[i] <= mids[j];
+        e[j + 1] = cut;
+      }}
+      int moved = 0;
+      for (long long j = 0; j <= s; ++j) {{
+        moved |= e[j] != edges[j];
+        edges[j] = e[j];
+      }}
+      if (!moved) break;
+      for (long long j = 0; j < s; ++j) {{
+        double tot = cum_w[e[j + 1]] - cum_w[e[j]];
+        if (tot > 0) c[j] = (cum_wv[e[j + 1]] - cum_wv[e[j]]) / tot;
+      }}
+      sort_small(c, s);
+    }}
+  }}
+  return 0;
+}}
+
+/* Gaussian elimination with partial pivoting of a (p x p, row-major, overwritten) x = b;
+   returns 1 if a pivot is zero. */
+static int solve_small(double* a, double* b, long long p) {{
+  for (long long k = 0; k < p; ++k) {{
+    long long piv = k;
+    for (long long i = k + 1; i < p; ++i)
+      if (fabs(a[i * p + k]) > fabs(a[piv * p + k])) piv = i;
+    if (!(fabs(a[piv * p + k]) > 0.0)) return 1;
+    if (piv != k) {{
+      for (long long j = 0; j < p; ++j) {{
+        double t = a[k * p + j]; a[k * p + j] = a[piv * p + j]; a[piv * p + j] = t;
+      }}
+      double t = b[k]; b[k] = b[piv]; b[piv] = t;
+    }}
+    for (long long i = k + 1; i < p; ++i) {{
+      double f = a[i * p + k] / a[k * p + k];
+      for (long long j = k; j < p; ++j) a[i * p + j] -= f * a[k * p + j];
+      b[i] -= f * b[k];
+    }}
+  }}
+  for (long long k = p - 1; k >= 0; --k) {{
+    double acc = b[k];
+    for (long long j = k + 1; j < p; ++j) acc -= a[k * p + j] * b[j];
+    b[k] = acc / a[k * p + k];
+  }}
+  return 0;
+}}
+
+/* k-planes of m rows, as initial._cluster_sheets_batch: points reassigned to the nearest of
+   s weighted least-squares fits h ~ design . coef until the assignment is stable. out:
+   the clusters ranked by coef[.., 0]; status 0, 1 (a cluster too small: out = init) or
+   2 (a singular fit: the caller redoes the row). coef: m x s x p. */
+int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long n_iter,
+                  const double* design, const double* heights, const double* w,
+                  const long long* init, long long* out, double* coef, long long* status,
+                  long long* assign) {{
+  double a[64], b[8];
+  if (p > 8 || s > 64) return 1;
+  for (long long r = 0; r < m; ++r) {{
+    const double* dr = design + r * K * p;
+    const double* hr = heights + r * K;
+    const double* wr = w + r * K;
+    const long long* ir = init + r * K;
+    long long* ar = assign + r * K;
+    double* cr = coef + r * s * p;
+    memcpy(ar, ir, sizeof(long long) * K);
+    memset(cr, 0, sizeof(double) * s * p);
+    status[r] = 0;
+    for (long long it = 0; it < n_iter && status[r] == 0; ++it) {{
+      for (long long c = 0; c < s; ++c) {{
+        long long n = 0;
+        for (long long i = 0; i < K; ++i) n += ar[i] == c && wr[i] > 0;
+        if (n < p) status[r] = 1;
+      }}
+      if (status[r]) break;
+      for (long long c = 0; c < s && status[r] == 0; ++c) {{
+        memset(a, 0, sizeof(double) * p * p);
+        memset(b, 0, sizeof(double) * p);
+        for (long long i = 0; i < K; ++i) {{
+          if (ar[i] != c) continue;
+          const double* di = dr + i * p;
+          for (long long j = 0; j < p; ++j) {{
+            double wd = wr[i] * di[j];
+            for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
+            b[j] += wd * hr[i];
+          }}
+        }}
+        if (solve_small(a, b, p)) status[r] = 2;
+        else memcpy(cr + c * p, b, sizeof(double) * p);
+      }}
+      if (status[r]) break;
+      long long* fresh = out + r * K;  /* the new assignment; out is written last */
+      int same = 1;
+      for (long long i = 0; i < K; ++i) {{
+        const double* di = dr + i * p;
+        long long best = 0;
+        double best_r = INFINITY;
+        for (long long c = 0; c < s; ++c) {{
+          double fit = 0.0;
+          for (long long j = 0; j < p; ++j) fit += di[j] * cr[c * p + j];
+          double res = fabs(hr[i] - fit);
+          if (res < best_r) {{ best_r = res; best = c; }}
+        }}
+        fresh[i] = best;
+        if (best != ar[i] && wr[i] != 0) same = 0;
+      }}
+      if (same) break;
+      memcpy(ar, fresh, sizeof(long long) * K);
+    }}
+    long long* o = out + r * K;
+    if (status[r] == 1) {{
+      memcpy(o, ir, sizeof(long long) * K);
+      continue;
+    }}
+    long long order[64], rank[64];
+    double k0[64];
+    for (long long c = 0; c < s; ++c) {{ order[c] = c; k0[c] = cr[c * p]; }}
+    for (long long i = 1; i < s; ++i) {{
+      long long v = order[i], j = i - 1;
+      while (j >= 0 && k0[order[j]] > k0[v]) {{ order[j + 1] = order[j]; --j; }}
+      order[j + 1] = v;
+    }}
+    for (long long c = 0; c < s; ++c) rank[order[c]] = c;
+    for (long long i = 0; i < K; ++i) o[i] = rank[ar[i]];
+  }}
+  return 0;
+}}
+
 int {res}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* Residuals of every point of every model, rows in model order. */
@@ -858,6 +1070,8 @@ _ARGTYPES_SUM = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
 _ARGTYPES_EVAL = [ctypes.c_longlong] + [ctypes.c_void_p] * 6
 _ARGTYPES_MOMENTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 5
 _ARGTYPES_RHO = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 3
+_ARGTYPES_KMEANS = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
+_ARGTYPES_KPLANES = [ctypes.c_longlong] * 5 + [ctypes.c_void_p] * 8
 _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
 
 
@@ -908,6 +1122,12 @@ class Kernels:
             cfn = lib.mmcsa_half_mean_distance
             cfn.argtypes, cfn.restype = _ARGTYPES_RHO, ctypes.c_int
             self._c["rho", False] = cfn
+            cfn = lib.mmcsa_kmeans_1d
+            cfn.argtypes, cfn.restype = _ARGTYPES_KMEANS, ctypes.c_int
+            self._c["kmeans", False] = cfn
+            cfn = lib.mmcsa_kplanes
+            cfn.argtypes, cfn.restype = _ARGTYPES_KPLANES, ctypes.c_int
+            self._c["kplanes", False] = cfn
             for name, mom in self.defs.moments.items():
                 cfn = getattr(lib, mom.acc.name() + "_sum")
                 cfn.argtypes, cfn.restype = _ARGTYPES_MOMENTS, ctypes.c_int
@@ -1013,6 +1233,70 @@ class Kernels:
             self._c["rho", False](m, size, dim, count.ctypes.data, points.ctypes.data,
                                   out.ctypes.data)  # fmt: skip
         return out
+
+    def kmeans_1d(self, values: np.ndarray, w: np.ndarray, s: int,
+                  n_iter: int) -> np.ndarray | None:  # fmt: skip
+        """:func:`mmcsa_sym.initial._kmeans_1d_batch` (s >= 2) row by row in C, or None.
+
+        Parameters
+        ----------
+        values, w : (m, K) float
+            Zero weights are padding.
+        s, n_iter : int
+
+        Returns
+        -------
+        (m, s) float or None
+            Sorted centres; None without the compiled library or for s outside 2..64.
+        """
+        if self._lib is None or not 2 <= s <= 64:
+            return None
+        values = np.ascontiguousarray(values, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
+        m, size = values.shape
+        out = np.zeros((m, s))
+        if m == 0 or size == 0:
+            return out
+        work = np.empty(6 * size + 2)
+        iwork = np.empty(2 * size + 2 * (s + 1), dtype=np.int64)
+        status = self._c["kmeans", False](m, size, s, n_iter, values.ctypes.data, w.ctypes.data,
+                                          out.ctypes.data, work.ctypes.data, iwork.ctypes.data)
+        return out if status == 0 else None
+
+    def kplanes(self, design: np.ndarray, heights: np.ndarray, w: np.ndarray, init: np.ndarray,
+                s: int, n_iter: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """:func:`mmcsa_sym.initial._cluster_sheets_batch` row by row in C, or None.
+
+        Parameters
+        ----------
+        design : (m, K, p) float
+        heights, w : (m, K) float
+        init : (m, K) int
+        s, n_iter : int
+
+        Returns
+        -------
+        clusters : (m, K) int
+        singular : (m,) bool
+            Rows with a singular fit, which the caller redoes (numpy's least-norm fit).
+            None without the compiled library, or for p > 8 or s > 64.
+        """
+        m, size, p = design.shape
+        if self._lib is None or p > 8 or s > 64:
+            return None
+        design = np.ascontiguousarray(design, dtype=float)
+        heights = np.ascontiguousarray(heights, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
+        init = np.ascontiguousarray(init, dtype=np.int64)
+        out = np.zeros((m, size), dtype=np.int64)
+        status = np.zeros(m, dtype=np.int64)
+        if m == 0 or size == 0:
+            return out, status == 2
+        coef = np.empty((m, s, p))
+        assign = np.empty((m, size), dtype=np.int64)
+        args = (design, heights, w, init, out, coef, status, assign)
+        code = self._c["kplanes", False](m, size, p, s, n_iter, *(a.ctypes.data for a in args))
+        return (out, status == 2) if code == 0 else None
 
     def moment_defs(self, objective: str = "product") -> MomentDefs | None:
         """The moment kernels of an objective, or None where it is not a polynomial in q."""
