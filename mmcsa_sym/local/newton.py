@@ -9,9 +9,13 @@ has a single constraint, so an SQP step with the exact Hessian of the
 Lagrangian is a Newton step on the sphere: with the least-squares multiplier
 lambda = -(n . grad_n f) / 2, the step solves the KKT system in the tangent
 space of n.n = 1 (the reduced Hessian Z^T (H + 2 lambda I_n) Z), and the
-iterate returns to the sphere by normalising n (a retraction). Per-point
-kernels with their exact Hessians (:mod:`mmcsa_sym.local.kernels`) are summed for
-all models by one C call; the small dense linear algebra is batched numpy.
+iterate returns to the sphere by normalising n (a retraction). The objective,
+its gradient and exact Hessian come from :meth:`Kernels.bind
+<mmcsa_sym.local.kernels.Kernels.bind>`: from moments summed once per solve where
+the families are polynomials in the point (:mod:`mmcsa_sym.local.polynomial`), else
+per-point kernels summed for all models by one C call; the small dense linear
+algebra is batched numpy. Values of f are compared with slack for their rounding
+error, which the bound objective reports (eps times the sum of the absolute terms).
 
 Globalisation: where the reduced Hessian is not positive definite it is
 shifted by delta I, with delta chosen from IPOPT's own trial sequence for its
