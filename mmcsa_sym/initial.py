@@ -366,9 +366,17 @@ def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 
     try:
         return np.linalg.solve(a, b[:, :, None])[:, :, 0]
     except np.linalg.LinAlgError:
-        # Some problem is singular: the least-norm solution, as lstsq gives.
-        pairs = zip(a, b, strict=True)
-        return np.stack([np.linalg.lstsq(ai, bi, rcond=None)[0] for ai, bi in pairs])
+        # Some problem is singular: it gets the least-norm solution, as lstsq gives, and
+        # every other row the solve it would get alone (LAPACK solves the stack matrix by
+        # matrix), so that no row depends on the others of its batch.
+        return np.stack([_solve_or_lstsq(ai, bi) for ai, bi in zip(a, b, strict=True)])
+
+
+def _solve_or_lstsq(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.solve(a[None], b[None, :, None])[0, :, 0]
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(a, b, rcond=None)[0]
 
 
 #: Lloyd steps of the 1-D k-means and rounds of the k-planes refinement, at most.
@@ -397,7 +405,9 @@ def _kmeans_1d_batch(values, w, s: int, n_iter: int = KMEANS_ITER) -> np.ndarray
     ws = np.take_along_axis(w, order, axis=1)
     zero = np.zeros((m, 1))
     cum_w = np.concatenate([zero, np.cumsum(ws, axis=1)], axis=1)  # (m, K + 1)
-    cum_wv = np.concatenate([zero, np.cumsum(ws * np.where(w > 0, vs, 0.0), axis=1)], axis=1)
+    # The sorted weights mask the sorted values (a zero weight inside a row, not only the
+    # padding at its end, must not hide a real point's value).
+    cum_wv = np.concatenate([zero, np.cumsum(ws * np.where(ws > 0, vs, 0.0), axis=1)], axis=1)
     cw = cum_w[:, 1:] / np.where(cum_w[:, -1:] > 0, cum_w[:, -1:], 1.0)
     # np.interp((j + 0.5) / s, cw, vs) of every row.
     t = (np.arange(s) + 0.5) / s
@@ -578,11 +588,13 @@ def initial_guesses(
             assign = _cluster_sheets_batch(design, heights, w, assign, s, KPLANES_ITER)
         else:
             clusters, singular = fast
-            if np.any(singular):
-                clusters[singular] = _cluster_sheets_batch(
-                    design[singular], heights[singular], w[singular], assign[singular], s,
+            # One row at a time: numpy's fit turns to lstsq for every row of a call once one
+            # is singular, which would make a row's clusters depend on its batch.
+            for j in np.flatnonzero(singular):
+                clusters[j] = _cluster_sheets_batch(
+                    design[j : j + 1], heights[j : j + 1], w[j : j + 1], assign[j : j + 1], s,
                     KPLANES_ITER,
-                )
+                )[0]
             assign = clusters
     if side < 0:
         assign = s - 1 - assign

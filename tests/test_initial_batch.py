@@ -175,7 +175,8 @@ def _clustered_rows(rng, m, s, size=300, tilt=0.3):
 @pytest.mark.parametrize("s", [2, 3, 4])
 def test_compiled_clustering_is_the_numpy_clustering(s, rng):
     # The C versions of the guess's 1-D k-means and k-planes (the kernel library) give the
-    # numpy versions' results: the same centres to the last bit (the same sums in the same
+    # numpy versions' results: the same centres to the last bit, up to the sign of a zero
+    # (assert_array_equal counts -0.0 == 0.0; the same sums in the same
     # order) and the same clusters.
     from mmcsa_sym.initial import KMEANS_ITER, KPLANES_ITER, _cluster_sheets_batch
 
@@ -206,3 +207,39 @@ def test_compiled_kplanes_hands_back_a_singular_fit(rng):
     init = (heights > 0.5).astype(np.int64)
     _, singular = model_kernels("two-planes").kplanes(design, heights, w, init, 2, KPLANES_ITER)
     assert list(singular) == [False, True, False]
+
+
+def test_kmeans_1d_with_a_zero_weight_inside_a_row():
+    # A zero weight before the row's last real point (not padding at its end) must not hide
+    # a real point's value: the clusters {1, 2} and {10, 11} have means 1.5 and 10.5.
+    values = np.array([[0.0, 1.0, 2.0, 10.0, 11.0]])
+    w = np.array([[0.0, 1.0, 1.0, 1.0, 1.0]])
+    np.testing.assert_allclose(_kmeans_1d_batch(values, w, 2), [[1.5, 10.5]])
+    np.testing.assert_allclose(model_kernels("two-planes").kmeans_1d(values, w, 2, 50),
+                               [[1.5, 10.5]])  # fmt: skip
+
+
+def test_handed_back_rows_do_not_depend_on_each_other(rng):
+    # Rows whose k-planes fit is singular are redone by numpy one at a time: redone
+    # together, numpy's least-norm fallback for the whole call would change the others.
+    from mmcsa_sym.initial import initial_guesses
+
+    model = build_model("two-planes")
+    kern = model_kernels(model)
+    m, size = 6, 40
+    q = np.zeros((m, size, 3))
+    w = np.zeros((m, size))
+    for j in range(m):
+        # points on an integer grid with two heights: collinear clusters in some rows
+        k = int(rng.integers(12, size))
+        grid = rng.integers(-2, 3, size=(k, 2)).astype(float) / 4
+        if j % 2:
+            grid[:, 1] = grid[:, 0]  # every point on one line of the tangent plane
+        q[j, :k] = np.column_stack([grid, 0.1 * rng.integers(0, 2, k) - 0.05])
+        w[j, :k] = 1.0 / k
+    length = np.ones(m)
+    _, together = initial_guesses(model, q, w, length=length, kernels=kern)
+    for j in range(m):
+        _, alone = initial_guesses(model, q[j : j + 1], w[j : j + 1], length=length[:1],
+                                   kernels=kern)  # fmt: skip
+        np.testing.assert_array_equal(alone[0], together[j])

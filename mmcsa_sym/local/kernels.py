@@ -89,7 +89,10 @@ __all__ = [
 CACHE_ENV = "MMCSA_SYM_CACHE"
 NO_COMPILE_ENV = "MMCSA_SYM_NO_COMPILE"
 #: Flags of every compilation (part of the cache key).
-COMPILE_FLAGS = ("-O2", "-fPIC", "-shared")
+#: -ffp-contract=off: no fused multiply-adds where the C loops mirror numpy's arithmetic
+#: (the k-means gives numpy's centres only with the same roundings); x86-64 without -mfma
+#: never fuses, aarch64 would.
+COMPILE_FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
 #: Bumped whenever the generated code changes meaning (part of the cache key).
 _FORMAT = "mmcsa-kernels-2"
 _SUFFIX = kernel_cache.SUFFIX
@@ -666,7 +669,7 @@ int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
       vs[i] = v[idx[i]];
       ws[i] = wr[idx[i]];
       cum_w[i + 1] = cum_w[i] + ws[i];
-      cum_wv[i + 1] = cum_wv[i] + ws[i] * (wr[i] > 0 ? vs[i] : 0.0);
+      cum_wv[i + 1] = cum_wv[i] + ws[i] * (ws[i] > 0 ? vs[i] : 0.0);
     }}
     double total = cum_w[K] > 0 ? cum_w[K] : 1.0;
     for (long long j = 0; j < s; ++j) {{
@@ -709,13 +712,17 @@ int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
 }}
 
 /* Gaussian elimination with partial pivoting of a (p x p, row-major, overwritten) x = b;
-   returns 1 if a pivot is zero. */
+   returns 1 if a pivot is zero to rounding (below 1e-12 of the largest entry): LAPACK, with
+   other rounding, may find that pivot exactly zero and numpy then takes the least-norm fit,
+   which the caller's numpy path reproduces. */
 static int solve_small(double* a, double* b, long long p) {{
+  double scale = 0.0;
+  for (long long i = 0; i < p * p; ++i) scale = fabs(a[i]) > scale ? fabs(a[i]) : scale;
   for (long long k = 0; k < p; ++k) {{
     long long piv = k;
     for (long long i = k + 1; i < p; ++i)
       if (fabs(a[i * p + k]) > fabs(a[piv * p + k])) piv = i;
-    if (!(fabs(a[piv * p + k]) > 0.0)) return 1;
+    if (!(fabs(a[piv * p + k]) > 1e-12 * scale)) return 1;
     if (piv != k) {{
       for (long long j = 0; j < p; ++j) {{
         double t = a[k * p + j]; a[k * p + j] = a[piv * p + j]; a[piv * p + j] = t;

@@ -27,10 +27,13 @@ coefficients of the residuals (see :func:`_product_derivatives`).
 
 Rounding: f is a sum of terms ``c_alpha M_alpha`` that cancel near a good fit,
 so its absolute error is about eps times ``sum_alpha |c_alpha M_alpha|``, not
-eps |f| as for a sum of nonnegative per-point terms. The kernels return that
-sum (the *rounding scale*) beside f, and the Newton method uses it wherever it
-compares values of f. The points are normalised (|q| <= 1 in a ball), so the
-monomials stay O(1) whatever the units of the data.
+eps |f| as for a sum of nonnegative per-point terms. The kernels return an
+estimate of that sum (the *rounding scale*) beside f, and the Newton method uses
+it, times a safety factor of 1e3, wherever it compares values of f: for (3), F
+of |rho| and |M| (a bound, 1-4x the sum); for the refit, the sum itself, whose
+coefficients c_alpha carry some cancellation of their own that the factor absorbs.
+The points are normalised (|q| <= 1 in a ball), so the monomials stay O(1)
+whatever the units of the data.
 
 This module builds the symbolic expansion only (CasADi SX); compilation and
 evaluation live in :mod:`mmcsa_sym.local.kernels`.
@@ -352,12 +355,11 @@ def moment_functions(
     else:
         hess, grad = ca.hessian(f, x)
     full = [hess[int(r), int(c)] for r, c in zip(rows, cols, strict=True)]
-    if ca.triu(hess).nnz() > len(full):
-        # an entry the per-point kernels hold structurally zero: their layout cannot hold it
-        known = {(int(r), int(c)) for r, c in zip(rows, cols, strict=True)}
-        r_all, c_all = ca.triu(hess).sparsity().get_triplet()
-        if any((r, c) not in known for r, c in zip(r_all, c_all, strict=True)):
-            return None
+    # An entry the per-point kernels hold structurally zero: their layout cannot hold it.
+    known = {(int(r), int(c)) for r, c in zip(rows, cols, strict=True)}
+    r_all, c_all = ca.triu(hess).sparsity().get_triplet()
+    if any((r, c) not in known for r, c in zip(r_all, c_all, strict=True)):
+        return None
     deriv = ca.Function(
         f"{name}_mfgh",
         [x, length, moments],
