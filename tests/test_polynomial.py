@@ -109,3 +109,25 @@ def test_no_moments_for_a_family_that_is_not_a_polynomial(tmp_path):
     )
     kern = model_kernels(build_model(load_model(spec)), compiled=False)
     assert kern.defs.moments == {}
+
+
+@pytest.mark.parametrize(
+    ("kind", "families"),
+    [("surface", ["plane"] * 3), ("curve", ["line"] * 4), ("curve", ["parabola", "line", "line"])],
+)
+def test_moments_of_three_and_four_sheets(kind, families, tmp_path, rng):
+    # No built-in model has s >= 3, but auto's candidates do (three planes, four lines): the
+    # cross blocks of _product_derivatives for l != m with a third sheet's square between.
+    spec = tmp_path / "many.toml"
+    spec.write_text(f'name = "many"\nkind = "{kind}"\n'
+                    + "".join(f'[[component]]\nfamily = "{f}"\n' for f in families))  # fmt: skip
+    model = build_model(load_model(spec))
+    kern = model_kernels(model)
+    assert "product" in kern.defs.moments
+    lo, hi, q, x, length = _data(rng, model)
+    w = rng.uniform(size=len(q))
+    f, g, h = kern.derivatives(lo, hi, x, q, w, length)
+    fm, gm, hm, _ = kern.from_moments(x, length, kern.moments(lo, hi, q, w))
+    np.testing.assert_allclose(fm, f, rtol=1e-12)
+    np.testing.assert_allclose(gm, g, rtol=0, atol=1e-12 * np.max(np.abs(g)))
+    np.testing.assert_allclose(hm, h, rtol=0, atol=1e-12 * np.max(np.abs(h)))
