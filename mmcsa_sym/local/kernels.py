@@ -1208,8 +1208,7 @@ class Kernels:
         if self._lib is not None:
             args = (lo, hi, x, q, length, out)
             status = self._c["residuals", False](len(lo), *(a.ctypes.data for a in args))
-            if status:
-                raise RuntimeError(f"kernel evaluation failed with status {status}")
+            _raise_on(status)
             return out
         owner = np.repeat(np.arange(len(lo)), hi - lo)
         fn = self._map("residuals", len(idx), self.defs.residuals)
@@ -1337,22 +1336,11 @@ class Kernels:
             return out
         if self._lib is not None:
             args = (lo, hi, q, w, out)
-            status = self._c[objective, "moments"](m, *(a.ctypes.data for a in args))
-            if status:
-                raise RuntimeError(f"kernel evaluation failed with status {status}")
+            _raise_on(self._c[objective, "moments"](m, *(a.ctypes.data for a in args)))
             return out
         n_weights = self.defs.objectives[objective].n_weights
-        idx = _ranges(lo, hi)
-        owner = np.repeat(np.arange(m), hi - lo)
-        wr = w.reshape(len(w), n_weights)
-        keep = np.any(wr[idx] != 0.0, axis=1)
-        idx, owner = idx[keep], owner[keep]
-        for s in range(0, len(idx), 4096):
-            i, j = idx[s : s + 4096], owner[s : s + 4096]
-            fn = self._map(mom.acc.name(), len(i), mom.acc)
-            vals = np.asarray(fn(q[i].T, wr[i].T)).reshape(-1, len(i))
-            np.add.at(out, j, vals.T)
-        return out
+        return self._point_sums(mom.acc, lo, hi, w, n_weights, mom.n_moments,
+                                lambda i, j, wi: [q[i].T, wi.T])  # fmt: skip
 
     def from_moments(self, x, length, moments, objective: str = "product", full: bool = True):
         """Objective and rounding scale (and derivatives if ``full``) of m models from moments.
@@ -1381,9 +1369,7 @@ class Kernels:
             out = np.empty((m, nout))
             if m:
                 args = (x, length, moments, out)
-                status = self._c[objective, "moments", full](m, *(a.ctypes.data for a in args))
-                if status:
-                    raise RuntimeError(f"kernel evaluation failed with status {status}")
+                _raise_on(self._c[objective, "moments", full](m, *(a.ctypes.data for a in args)))
         elif m:
             res = self._map(fn.name(), m, fn)(x.T, length[None, :], moments.T)
             res = res if isinstance(res, (list, tuple)) else [res]
@@ -1409,40 +1395,48 @@ class Kernels:
             return self._sum_interpreted(obj, full, lo, hi, x, q, w, length, nout)
         out = np.empty((m, nout))
         args = (lo, hi, x, q, w, length, out)
-        status = self._c[objective, full](m, *(a.ctypes.data for a in args))
-        if status:
-            raise RuntimeError(f"kernel evaluation failed with status {status}")
+        _raise_on(self._c[objective, full](m, *(a.ctypes.data for a in args)))
         return out
 
     def _sum_interpreted(self, obj, full, lo, hi, x, q, w, length, nout) -> np.ndarray:
         """The C loops of the driver, with interpreted CasADi."""
         m = len(lo)
-        idx = _ranges(lo, hi)
-        owner = np.repeat(np.arange(m), hi - lo)
-        w = w.reshape(len(w), obj.n_weights)
-        keep = np.any(w[idx] != 0.0, axis=1)  # as the C loop: zero weights are padding
-        idx, owner = idx[keep], owner[keep]
         if full:
             frame = np.asarray(self._map("frame", m, self.defs.frame)(x.T)).reshape(-1, m).T
             fn, extra = obj.acc, (frame,)
-            sums = np.zeros((m, obj.acc.numel_out(0)))
         else:
             fn, extra = obj.value, ()
-            sums = np.zeros((m, 1))
-        block = 4096  # bounds the temporaries (outputs x block doubles)
-        for s in range(0, len(idx), block):
-            i, j = idx[s : s + block], owner[s : s + block]
-            n = len(i)
-            mapped = self._map(fn.name(), n, fn)
-            args = [x[j].T, q[i].T, w[i].T, length[j][None, :]] + [e[j].T for e in extra]
-            vals = np.asarray(mapped(*args)).reshape(-1, n)
-            # Unbuffered, in point order: the same sequential sums as the C loop.
-            np.add.at(sums, j, vals.T)
+        sums = self._point_sums(
+            fn, lo, hi, w, obj.n_weights, fn.numel_out(0),
+            lambda i, j, wi: [x[j].T, q[i].T, wi.T, length[j][None, :]] + [e[j].T for e in extra],
+        )  # fmt: skip
         if not full:
             return sums
         finish = self._map(obj.finish.name(), m, obj.finish)
         res = finish(x.T, frame.T, sums.T)
         return np.vstack([np.asarray(r).reshape(-1, m) for r in res]).T.copy()
+
+    def _point_sums(self, fn, lo, hi, w, n_weights, nout, args_of) -> np.ndarray:
+        """(m, nout): each model's sum of the interpreted kernel ``fn`` over its points.
+
+        ``args_of(i, j, w_i)`` gives fn's inputs for the points i of the models j. As the C
+        loops: points whose weights are all zero are padding, and the sums run in point order.
+        """
+        m = len(lo)
+        idx = _ranges(lo, hi)
+        owner = np.repeat(np.arange(m), hi - lo)
+        w = w.reshape(len(w), n_weights)
+        keep = np.any(w[idx] != 0.0, axis=1)
+        idx, owner = idx[keep], owner[keep]
+        sums = np.zeros((m, nout))
+        block = 4096  # bounds the temporaries (outputs x block doubles)
+        for s in range(0, len(idx), block):
+            i, j = idx[s : s + block], owner[s : s + block]
+            mapped = self._map(fn.name(), len(i), fn)
+            vals = np.asarray(mapped(*args_of(i, j, w[i]))).reshape(-1, len(i))
+            # Unbuffered, in point order: the same sequential sums as the C loop.
+            np.add.at(sums, j, vals.T)
+        return sums
 
     def _map(self, name: str, n: int, fn: ca.Function) -> ca.Function:
         key = (name, n)
@@ -1489,40 +1483,39 @@ class BoundObjective:
 
     def value(self, rows: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """f (r,) and its rounding scale (r,) at x (r, n_var) for the models ``rows``."""
-        f, scale = np.empty(len(rows)), np.empty(len(rows))
-        poly = self.poly[rows]
-        if np.any(poly):
-            sel = rows[poly]
-            f[poly], scale[poly] = self.kernels.from_moments(
-                x[poly], self.length[sel], self.moments[sel], self.objective, full=False
-            )
-        if not np.all(poly):
-            sel = rows[~poly]
-            f[~poly] = self.kernels.value(self.lo[sel], self.hi[sel], x[~poly], self.q, self.w,
-                                          self.length[sel], self.objective)  # fmt: skip
-            scale[~poly] = np.abs(f[~poly])  # a sum of nonnegative terms
+        f, scale = self._evaluate(rows, x, full=False)
         return f, scale
 
     def derivatives(self, rows: np.ndarray, x: np.ndarray):
         """f (r,), gradient (r, n_var), Hessian nonzeros (r, nh) and rounding scale (r,)."""
-        nv = self.kernels.n_variables
-        nh = len(self.kernels.structure(self.objective)[0])
-        r = len(rows)
-        f, g, h, scale = np.empty(r), np.empty((r, nv)), np.empty((r, nh)), np.empty(r)
+        return self._evaluate(rows, x, full=True)
+
+    def _evaluate(self, rows: np.ndarray, x: np.ndarray, full: bool) -> tuple:
+        kern, r = self.kernels, len(rows)
+        nh = len(kern.structure(self.objective)[0])
+        shapes = [(r,), (r, kern.n_variables), (r, nh)] if full else [(r,)]
+        out = [np.empty(shape) for shape in [*shapes, (r,)]]  # ..., the rounding scale
         poly = self.poly[rows]
         if np.any(poly):
             sel = rows[poly]
-            f[poly], g[poly], h[poly], scale[poly] = self.kernels.from_moments(
-                x[poly], self.length[sel], self.moments[sel], self.objective
-            )
+            got = kern.from_moments(x[poly], self.length[sel], self.moments[sel],
+                                    self.objective, full=full)  # fmt: skip
+            for o, v in zip(out, got, strict=True):
+                o[poly] = v
         if not np.all(poly):
             sel = rows[~poly]
-            f[~poly], g[~poly], h[~poly] = self.kernels.derivatives(
-                self.lo[sel], self.hi[sel], x[~poly], self.q, self.w, self.length[sel],
-                self.objective,
-            )  # fmt: skip
-            scale[~poly] = np.abs(f[~poly])
-        return f, g, h, scale
+            args = (self.lo[sel], self.hi[sel], x[~poly], self.q, self.w, self.length[sel],
+                    self.objective)  # fmt: skip
+            got = kern.derivatives(*args) if full else (kern.value(*args),)
+            for o, v in zip(out[:-1], got, strict=True):
+                o[~poly] = v
+            out[-1][~poly] = np.abs(out[0][~poly])  # a sum of nonnegative terms
+        return tuple(out)
+
+
+def _raise_on(status: int) -> None:
+    if status:
+        raise RuntimeError(f"kernel evaluation failed with status {status}")
 
 
 def _contiguous(*arrays):

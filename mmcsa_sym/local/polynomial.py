@@ -229,7 +229,7 @@ def _product_derivatives(polys: list[Poly], moment, x):
     ``H = J^T (d2F) J + sum_k dF/drho_k hess rho_k``. The rounding scale is F of |rho|, |M|,
     which bounds the sum of the absolute terms of the expansion.
 
-    ``moment(e)`` is the moment of monomial e (an SX, or a callable of e).
+    ``moment(e)`` gives the moment (an SX) of the monomial with exponents e.
     """
     s = len(polys)
     d = len(next(iter(polys[0])))
@@ -320,40 +320,36 @@ def moment_functions(
     polys = residual_polynomials(model, x, length)
     if polys is None:
         return None
-    # blocks: (weight column, expansion of that column's terms)
+    # The moments: one block of degree 2 sum_l deg r_l for (3), one of degree 2 deg r_l per
+    # component (its own weight column) for the refit.
     if objective == "product":
-        total: Poly = {(0,) * d: ca.SX(1.0)}
-        for r in polys:
-            total = _mul(total, _mul(r, r))
-        blocks = [(0, total)]
+        degrees = [2 * sum(_degree(r) for r in polys)]
         n_weights = 1
     else:
-        blocks = [(j, _mul(r, r)) for j, r in enumerate(polys)]
+        degrees = [2 * _degree(r) for r in polys]
         n_weights = s
-    n_moments = sum(comb(_degree(p) + d, d) for _, p in blocks)
-    if n_moments > max_moments:
+    if sum(comb(g + d, d) for g in degrees) > max_moments:
         return None
     q = ca.SX.sym("q", d)
     w = ca.SX.sym("w", n_weights)
-    layout = [(j, e) for j, p in blocks for e in _monomials(d, _degree(p))]
+    layout = [(j, e) for j, g in enumerate(degrees) for e in _monomials(d, g)]
     mono = _monomial_values(q, [e for _, e in layout])
     acc = ca.Function(f"{name}_macc", [q, w], [ca.vertcat(*[w[j] * mono[e] for j, e in layout])])
     moments = ca.SX.sym("M", len(layout))
     index = {key: i for i, key in enumerate(layout)}
-    terms = [coef * moments[index[j, e]] for j, p in blocks for e, coef in p.items()]
-    f = ca.sum1(ca.vertcat(*terms)) if terms else ca.SX(0.0)
-    rounding = ca.sum1(ca.fabs(ca.vertcat(*terms))) if terms else ca.SX(0.0)
     opts = {"cse": True}
-    value = ca.Function(f"{name}_mf", [x, length, moments], [f, rounding], opts)
-    if objective != "product" and value.n_instructions() * nv > 2 * max_cost:
-        return None  # the Hessian by AD costs about 5-20 f's
     if objective == "product":
         f, grad, hess, rounding = _product_derivatives(
             polys, lambda e: moments[index[0, e]], x
         )
-        value = ca.Function(f"{name}_mf", [x, length, moments], [f, rounding], opts)
     else:
+        # The refit is a sum of squares: its expansion is small, and AD of it too.
+        terms = [coef * moments[index[j, e]] for j, r in enumerate(polys)
+                 for e, coef in _mul(r, r).items()]  # fmt: skip
+        f = ca.sum1(ca.vertcat(*terms))
+        rounding = ca.sum1(ca.fabs(ca.vertcat(*terms)))
         hess, grad = ca.hessian(f, x)
+    value = ca.Function(f"{name}_mf", [x, length, moments], [f, rounding], opts)
     full = [hess[int(r), int(c)] for r, c in zip(rows, cols, strict=True)]
     # An entry the per-point kernels hold structurally zero: their layout cannot hold it.
     known = {(int(r), int(c)) for r, c in zip(rows, cols, strict=True)}
