@@ -100,10 +100,7 @@ def _draw_meshes_3d(ax: Any, est: Any, max_faces: int, units: str | None) -> Non
         hi.append(m.vertices.max(axis=0))
     if lo:
         lo, hi = np.min(lo, axis=0), np.max(hi, axis=0)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
-        ax.set_box_aspect(np.maximum(hi - lo, 1e-9 * np.max(hi - lo)))
+        _true_aspect(ax, lo, hi)
     for name, setter in zip("xyz", (ax.set_xlabel, ax.set_ylabel, ax.set_zlabel), strict=True):
         setter(_units(name, units), fontsize=8)
     ax.tick_params(labelsize=7)
@@ -119,6 +116,18 @@ def _middle_and_thickness(est: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     return mid, m.faces, t
 
 
+def _true_aspect(ax: Any, lo: np.ndarray, hi: np.ndarray) -> None:
+    """3-D axes over [lo, hi] in true proportions, with fewer ticks on the shorter axes: a
+    short axis with the default six ticks prints its labels on top of each other."""
+    from matplotlib.ticker import MaxNLocator
+
+    extent = np.maximum(hi - lo, 1e-9 * np.max(hi - lo))
+    ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]))
+    ax.set_box_aspect(extent)
+    for axis, share in zip((ax.xaxis, ax.yaxis, ax.zaxis), extent / extent.max(), strict=True):
+        axis.set_major_locator(MaxNLocator(nbins=max(2, round(6 * float(share)))))
+
+
 def _draw_thickness_3d(fig: Any, ax: Any, est: Any, max_faces: int, units: str | None,
                        norm: Any, cmap: Any) -> None:
     from mpl_toolkits.mplot3d.art3d import Poly3DCollection
@@ -131,10 +140,7 @@ def _draw_thickness_3d(fig: Any, ax: Any, est: Any, max_faces: int, units: str |
         poly = Poly3DCollection(V[F[keep]], facecolor=cmap(norm(ft[keep])), edgecolor="none")
         ax.add_collection3d(poly)
         lo, hi = V.min(axis=0), V.max(axis=0)
-        ax.set_xlim(lo[0], hi[0])
-        ax.set_ylim(lo[1], hi[1])
-        ax.set_zlim(lo[2], hi[2])
-        ax.set_box_aspect(np.maximum(hi - lo, 1e-9 * np.max(hi - lo)))
+        _true_aspect(ax, lo, hi)
     elif est.thickness_.shape[1]:
         # No mesh: the thickness at the reference points.
         r, tr = est.references_, est.thickness_[:, 0]
@@ -383,8 +389,7 @@ def plot_atlas(
                                   np.ones(mine.sum())]
         ax.add_collection3d(Poly3DCollection(polys, facecolors=colours, linewidths=0))
         lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-        ax.set(xlim=(lo[0], hi[0]), ylim=(lo[1], hi[1]), zlim=(lo[2], hi[2]))
-        ax.set_box_aspect(hi - lo)
+        _true_aspect(ax, lo, hi)
         ax.view_init(*view)
         ax.set_title(f"sheet {j}: {len(patches)} patches")
         ax.set_axis_off()
