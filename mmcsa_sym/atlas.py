@@ -27,8 +27,9 @@ Charts
 Fitting a chart
     :func:`~mmcsa_sym.fitting.fit_surface` over the chart's plane (its mean normal), on the
     targets nearest the chart's vertices and those one spacing beyond it, so the spline is not
-    left free at the edge of the part that is used; knots no closer than two mesh spacings. The
-    patch is used only where it stands for the chart (:func:`_chart_support`).
+    left free at the edge of the part that is used; knots no closer than two mesh spacings
+    (further apart where the spline would leave the chart's vertices, :func:`_fit_following`).
+    The patch is used only where it stands for the chart (:func:`_chart_support`).
     Tie-breaks go to the lowest vertex index, so a rigid motion of the sheet gives the same atlas.
 
 Reported figures (each :class:`SurfacePatch`)
@@ -439,8 +440,7 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
         mine = np.isin(owner, wider)
         if mine.sum() >= 2 * (degree + 1) ** 2:
             pts = fit_pts[mine]
-    surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
-                          knot_spacing=2.0 * spacing)
+    surface = _fit_following(pts, vertices[chart], spacing, smoothing, degree, normal)
     if not np.isfinite(np.asarray(surface.spline.c)).all():
         raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices is not finite")
     # FITPACK can return a spline that follows nothing (seen on a test sphere shell: heights
@@ -453,6 +453,31 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
                             "few distinct points")
     return replace(surface, support=_chart_support(surface, vertices[chart], normals[chart],
                                                    graph_edges, kappa))
+
+
+#: Largest distance of a chart's vertices to its spline, in mesh spacings, before the knots are
+#: spread out (:func:`_fit_following`).
+CHART_DEVIATION = 0.5
+
+
+def _fit_following(pts: np.ndarray, chart_pts: np.ndarray, spacing: float,
+                   smoothing: float | None, degree: int, normal: np.ndarray) -> BSplineSurface:
+    """:func:`~mmcsa_sym.fitting.fit_surface` of a chart, knots two mesh spacings apart at
+    the closest; where the spline then leaves the chart's own vertices by more than
+    :data:`CHART_DEVIATION` spacings, again with knots 1.5x and 2.25x as far apart, keeping the
+    spline nearest the vertices. FITPACK's knot placement can leave a knot interval at the
+    chart's edge that its smoothing lets ripple: on a test sphere shell 21 spacings off at 8 of
+    a chart's 1060 vertices with knots 2 spacings apart, 0.09 and 0.02 with 2.5 and 3."""
+    best, worst = None, np.inf
+    for factor in (2.0, 3.0, 4.5):
+        surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
+                              knot_spacing=factor * spacing)  # fmt: skip
+        dev = float(np.max(surface.distance(chart_pts)))
+        if dev < worst or best is None:
+            best, worst = surface, dev
+        if worst <= CHART_DEVIATION * spacing:
+            break
+    return best
 
 
 def _chart_support(surface: BSplineSurface, pts: np.ndarray, normals: np.ndarray,

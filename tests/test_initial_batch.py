@@ -243,3 +243,18 @@ def test_handed_back_rows_do_not_depend_on_each_other(rng):
         _, alone = initial_guesses(model, q[j : j + 1], w[j : j + 1], length=length[:1],
                                    kernels=kern)  # fmt: skip
         np.testing.assert_array_equal(alone[0], together[j])
+
+
+@pytest.mark.parametrize("s", [1, 2, 3, 4])
+def test_nearest_column_is_argmin_of_abs(s):
+    from mmcsa_sym.initial import nearest_column
+
+    rng = np.random.default_rng(11)
+    a = rng.normal(size=(2000, s)).round(1)  # many ties
+    a[::7, 0] = np.nan
+    a[::11, -1] = np.nan
+    a[::13] = np.nan
+    a[::17, 0] = -a[::17, -1]  # equal magnitudes: the first wins
+    np.testing.assert_array_equal(nearest_column(a), np.argmin(np.abs(a), axis=-1))
+    b = a.reshape(40, 50, s)
+    np.testing.assert_array_equal(nearest_column(b), np.argmin(np.abs(b), axis=-1))

@@ -431,6 +431,9 @@ _DRIVER_HEAD = r"""
 /* Sums of per-point kernels over the points of many models (mmcsa_sym). */
 #include <math.h>
 #include <string.h>
+#if defined(__SSE2__)
+#include <emmintrin.h>
+#endif
 #ifndef casadi_real
 #define casadi_real double
 #endif
@@ -583,19 +586,44 @@ static int per_model(kernel_t kernel, long long nmom, long long nout, int nres,
 
 /* Half the mean pairwise distance of each of m zero-padded point sets (p: m x K x dim,
    set j its first count[j] points), the rho of the paper's weights (4); 0 below two
-   points. Not a kernel of the model, but the same O(k^2) loop for every model. */
+   points. Not a kernel of the model, but the same O(k^2) loop for every model. The
+   coordinates go column-wise into soa (K dim entries) so that two distances share one
+   SSE2 square root, and four partial sums per point break the chain of additions: the
+   square roots, not the additions' latency, bound the loop (3x the plain loop). */
 int mmcsa_half_mean_distance(long long m, long long K, long long dim, const long long* count,
-                             const double* p, double* out) {{
+                             const double* p, double* out, double* soa) {{
   for (long long j = 0; j < m; ++j) {{
     const double* a = p + j * K * dim;
     long long k = count[j];
+    for (long long i = 0; i < k; ++i)
+      for (long long c = 0; c < dim; ++c) soa[c * K + i] = a[i * dim + c];
     double total = 0.0;
     for (long long i = 1; i < k; ++i) {{
+      long long l = 0;
       double row = 0.0;
-      for (long long l = 0; l < i; ++l) {{
+#if defined(__SSE2__)
+      __m128d acc0 = _mm_setzero_pd(), acc1 = _mm_setzero_pd();
+      for (; l + 4 <= i; l += 4) {{
+        __m128d s0 = _mm_setzero_pd(), s1 = _mm_setzero_pd();
+        for (long long c = 0; c < dim; ++c) {{
+          const double* col = soa + c * K;
+          __m128d at = _mm_set1_pd(col[i]);
+          __m128d t0 = _mm_sub_pd(at, _mm_loadu_pd(col + l));
+          __m128d t1 = _mm_sub_pd(at, _mm_loadu_pd(col + l + 2));
+          s0 = _mm_add_pd(s0, _mm_mul_pd(t0, t0));
+          s1 = _mm_add_pd(s1, _mm_mul_pd(t1, t1));
+        }}
+        acc0 = _mm_add_pd(acc0, _mm_sqrt_pd(s0));
+        acc1 = _mm_add_pd(acc1, _mm_sqrt_pd(s1));
+      }}
+      double lanes[2];
+      _mm_storeu_pd(lanes, _mm_add_pd(acc0, acc1));
+      row = lanes[0] + lanes[1];
+#endif
+      for (; l < i; ++l) {{
         double s = 0.0;
         for (long long c = 0; c < dim; ++c) {{
-          double t = a[i * dim + c] - a[l * dim + c];
+          double t = soa[c * K + i] - soa[c * K + l];
           s += t * t;
         }}
         row += sqrt(s);
@@ -603,6 +631,150 @@ int mmcsa_half_mean_distance(long long m, long long K, long long dim, const long
       total += row;
     }}
     out[j] = k > 1 ? total / ((double)k * (double)(k - 1)) : 0.0;
+  }}
+  return 0;
+}}
+
+/* The Gauss weights (4) of m zero-padded point sets, as
+   mmcsa_sym.neighbourhoods.padded_weights("gauss", ...) computes them: of (p - c) * scale
+   (scale: m values, or NULL for 1), of the distance in the tangent plane where normals
+   (m x dim, or NULL) has a finite row, shifted by the row's smallest squared distance, summed
+   in point order; uniform where rho is not positive. out: m x K (0 on the padding); work: K. */
+int mmcsa_gauss_weights(long long m, long long K, long long dim, const long long* count,
+                        const double* p, const double* centers, const double* scale,
+                        const double* rho, const double* normals, double* out, double* work) {{
+  for (long long j = 0; j < m; ++j) {{
+    const double* a = p + j * K * dim;
+    const double* c = centers + j * dim;
+    const double* n = normals ? normals + j * dim : 0;
+    double f = scale ? scale[j] : 1.0;
+    double* o = out + j * K;
+    long long k = count[j];
+    memset(o, 0, sizeof(double) * K);
+    if (!(rho[j] > 0)) {{
+      for (long long i = 0; i < k; ++i) o[i] = 1.0 / (double)k;
+      continue;
+    }}
+    for (long long t = 0; n && t < dim; ++t)
+      if (!isfinite(n[t])) n = 0;
+    double low = INFINITY;
+    for (long long i = 0; i < k; ++i) {{
+      double d2 = 0.0, h = 0.0;
+      for (long long t = 0; t < dim; ++t) {{
+        double r = (scale ? a[i * dim + t] * f : a[i * dim + t]) - c[t];
+        d2 += r * r;
+        if (n) h += r * n[t];
+      }}
+      if (n) {{
+        d2 -= h * h;
+        if (d2 < 0.0) d2 = 0.0;
+      }}
+      work[i] = d2;
+      if (!(d2 >= low)) low = d2; /* a NaN makes the row NaN, as numpy's min does */
+    }}
+    double r2 = rho[j] * rho[j], total = 0.0;
+    for (long long i = 0; i < k; ++i) {{
+      o[i] = exp(-(work[i] - low) / r2);
+      total += o[i];
+    }}
+    for (long long i = 0; i < k; ++i) o[i] /= total;
+  }}
+  return 0;
+}}
+
+/* Newton's step of m small symmetric systems (mmcsa_sym.local.newton): a (m x k x k) is
+   positive definite with a margin when every Cholesky pivot exceeds floor times its largest
+   diagonal entry (and 1e-300); then ok[j] = 1 and x[j] = a[j]^-1 b[j], else ok[j] = 0 and
+   x[j] is left as it is. work: k k. */
+int mmcsa_cholesky_solve(long long m, long long k, const double* a, const double* b,
+                         double floor, long long* ok, double* x, double* work) {{
+  for (long long j = 0; j < m; ++j) {{
+    const double* aj = a + j * k * k;
+    double* low = work;
+    double margin = 0.0;
+    ok[j] = 1;
+    for (long long i = 0; i < k; ++i) {{
+      double v = fabs(aj[i * k + i]);
+      if (isnan(v)) ok[j] = 0;
+      else if (v > margin) margin = v;
+    }}
+    margin *= floor;
+    if (margin < 1e-300) margin = 1e-300;
+    for (long long c = 0; c < k && ok[j]; ++c) {{
+      double pivot = aj[c * k + c];
+      for (long long t = 0; t < c; ++t) pivot -= low[c * k + t] * low[c * k + t];
+      if (!(pivot > margin)) {{ ok[j] = 0; break; }}
+      double root = sqrt(pivot);
+      low[c * k + c] = root;
+      for (long long r = c + 1; r < k; ++r) {{
+        double v = aj[r * k + c];
+        for (long long t = 0; t < c; ++t) v -= low[r * k + t] * low[c * k + t];
+        low[r * k + c] = v / root;
+      }}
+    }}
+    if (!ok[j]) continue;
+    double* xj = x + j * k;
+    for (long long r = 0; r < k; ++r) {{
+      double v = b[j * k + r];
+      for (long long t = 0; t < r; ++t) v -= low[r * k + t] * xj[t];
+      xj[r] = v / low[r * k + r];
+    }}
+    for (long long r = k - 1; r >= 0; --r) {{
+      double v = xj[r];
+      for (long long t = r + 1; t < k; ++t) v -= low[t * k + r] * xj[t];
+      xj[r] = v / low[r * k + r];
+    }}
+  }}
+  return 0;
+}}
+
+/* Weighted, centred second moments of m zero-padded point sets (q: m x K x dim, w: m x K,
+   set j its first count[j] points): cov[j] = sum_i w_i (q_i - c)(q_i - c)^T with c the
+   weighted centroid (the checks of mmcsa_sym.local.stage._checks). cov: m x dim x dim. */
+int mmcsa_weighted_cov(long long m, long long K, long long dim, const long long* count,
+                       const double* q, const double* w, double* cov) {{
+  double c[8];
+  if (dim > 8) return 1;
+  for (long long j = 0; j < m; ++j) {{
+    const double* a = q + j * K * dim;
+    const double* wj = w + j * K;
+    double* o = cov + j * dim * dim;
+    long long k = count[j];
+    double total = 0.0;
+    for (long long t = 0; t < dim; ++t) c[t] = 0.0;
+    for (long long i = 0; i < k; ++i) {{
+      total += wj[i];
+      for (long long t = 0; t < dim; ++t) c[t] += wj[i] * a[i * dim + t];
+    }}
+    for (long long t = 0; t < dim; ++t) c[t] /= total;
+    memset(o, 0, sizeof(double) * dim * dim);
+    for (long long i = 0; i < k; ++i) {{
+      double r[8];
+      for (long long t = 0; t < dim; ++t) r[t] = a[i * dim + t] - c[t];
+      for (long long t = 0; t < dim; ++t)
+        for (long long u = 0; u <= t; ++u) o[t * dim + u] += wj[i] * r[t] * r[u];
+    }}
+    for (long long t = 0; t < dim; ++t)
+      for (long long u = 0; u < t; ++u) o[u * dim + t] = o[t * dim + u];
+  }}
+  return 0;
+}}
+
+/* out[j] = sum over the points lo[j] <= i < hi[j] of (sum_c w[i, c]) |q_i|^(2 power)
+   (q: rows of dim, w: rows of nw): the scale of the objectives (mmcsa_sym.local.newton). */
+int mmcsa_power_sums(long long m, long long dim, long long nw, long long power,
+                     const long long* lo, const long long* hi, const double* q,
+                     const double* w, double* out) {{
+  for (long long j = 0; j < m; ++j) {{
+    double total = 0.0;
+    for (long long i = lo[j]; i < hi[j]; ++i) {{
+      double ws = 0.0, sq = 0.0, term = 1.0;
+      for (long long c = 0; c < nw; ++c) ws += w[i * nw + c];
+      for (long long c = 0; c < dim; ++c) sq += q[i * dim + c] * q[i * dim + c];
+      for (long long p = 0; p < power; ++p) term *= sq;
+      total += ws * term;
+    }}
+    out[j] = total;
   }}
   return 0;
 }}
@@ -1076,10 +1248,25 @@ def _safe(name: str) -> str:
 _ARGTYPES_SUM = [ctypes.c_longlong] + [ctypes.c_void_p] * 7
 _ARGTYPES_EVAL = [ctypes.c_longlong] + [ctypes.c_void_p] * 6
 _ARGTYPES_MOMENTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 5
-_ARGTYPES_RHO = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 3
+_ARGTYPES_RHO = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 4
+_ARGTYPES_GAUSS = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 8
+_ARGTYPES_CHOLESKY = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 2 + [ctypes.c_double] + \
+    [ctypes.c_void_p] * 3
+_ARGTYPES_COV = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 4
+_ARGTYPES_POWER = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KMEANS = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KPLANES = [ctypes.c_longlong] * 5 + [ctypes.c_void_p] * 8
 _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
+#: The C loops of the library that are not kernels of the model: key, symbol, argument types.
+_LOOPS = {
+    "rho": ("mmcsa_half_mean_distance", _ARGTYPES_RHO),
+    "gauss": ("mmcsa_gauss_weights", _ARGTYPES_GAUSS),
+    "cholesky": ("mmcsa_cholesky_solve", _ARGTYPES_CHOLESKY),
+    "cov": ("mmcsa_weighted_cov", _ARGTYPES_COV),
+    "power": ("mmcsa_power_sums", _ARGTYPES_POWER),
+    "kmeans": ("mmcsa_kmeans_1d", _ARGTYPES_KMEANS),
+    "kplanes": ("mmcsa_kplanes", _ARGTYPES_KPLANES),
+}
 
 
 def _ranges(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -1126,15 +1313,10 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_eval")
             cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
             self._c["residuals", False] = cfn
-            cfn = lib.mmcsa_half_mean_distance
-            cfn.argtypes, cfn.restype = _ARGTYPES_RHO, ctypes.c_int
-            self._c["rho", False] = cfn
-            cfn = lib.mmcsa_kmeans_1d
-            cfn.argtypes, cfn.restype = _ARGTYPES_KMEANS, ctypes.c_int
-            self._c["kmeans", False] = cfn
-            cfn = lib.mmcsa_kplanes
-            cfn.argtypes, cfn.restype = _ARGTYPES_KPLANES, ctypes.c_int
-            self._c["kplanes", False] = cfn
+            for key, (symbol, argtypes) in _LOOPS.items():
+                cfn = getattr(lib, symbol)
+                cfn.argtypes, cfn.restype = argtypes, ctypes.c_int
+                self._c[key, False] = cfn
             for name, mom in self.defs.moments.items():
                 cfn = getattr(lib, mom.acc.name() + "_sum")
                 cfn.argtypes, cfn.restype = _ARGTYPES_MOMENTS, ctypes.c_int
@@ -1236,9 +1418,133 @@ class Kernels:
         m, size, dim = points.shape
         out = np.zeros(m)
         if m and size:
+            soa = np.empty(size * dim)
             self._c["rho", False](m, size, dim, count.ctypes.data, points.ctypes.data,
-                                  out.ctypes.data)  # fmt: skip
+                                  out.ctypes.data, soa.ctypes.data)  # fmt: skip
         return out
+
+    def gauss_weights(self, points: np.ndarray, centers: np.ndarray, count: np.ndarray,
+                      rho: np.ndarray, normals: np.ndarray | None = None,
+                      scale: np.ndarray | None = None) -> np.ndarray | None:  # fmt: skip
+        """:func:`~mmcsa_sym.neighbourhoods.padded_weights` ("gauss") in C, or None.
+
+        Parameters
+        ----------
+        points : (m, K, dim) float
+            Row j holds its first ``count[j]`` points.
+        centers : (m, dim) float
+        count : (m,) int
+        rho : (m,) float
+        normals : (m, dim) float, optional
+            Weights of the distance in the tangent plane (rows not finite: the 3-D distance).
+        scale : (m,) float, optional
+            The points are ``points[j] * scale[j]`` (normalised neighbourhoods).
+
+        Returns
+        -------
+        (m, K) float or None
+            The same weights to rounding (the C library's exp, not numpy's); None without
+            the compiled library.
+        """
+        if self._lib is None:
+            return None
+        points = np.ascontiguousarray(points, dtype=float)
+        m, size, dim = points.shape
+        args = [np.ascontiguousarray(count, dtype=np.int64), points,
+                np.ascontiguousarray(centers, dtype=float)]  # fmt: skip
+        opt = [None if a is None else np.ascontiguousarray(a, dtype=float)
+               for a in (scale, rho, normals)]  # fmt: skip
+        out = np.zeros((m, size))
+        work = np.empty(max(size, 1))
+        ptr = [a.ctypes.data for a in args] + [None if a is None else a.ctypes.data for a in opt]
+        if m and size:
+            _raise_on(self._c["gauss", False](m, size, dim, *ptr, out.ctypes.data,
+                                              work.ctypes.data))  # fmt: skip
+        return out
+
+    def power_sums(self, lo: np.ndarray, hi: np.ndarray, q: np.ndarray, w: np.ndarray,
+                   power: int) -> np.ndarray | None:  # fmt: skip
+        """(m,) float: sum of (sum of w's row) |q|^(2 power) over each model's points, in C;
+        or None.
+
+        Parameters
+        ----------
+        lo, hi : (m,) int
+        q : (N, dim) float
+        w : (N,) or (N, nw) float
+        power : int
+        """
+        if self._lib is None:
+            return None
+        lo, hi = (np.ascontiguousarray(a, dtype=np.int64) for a in (lo, hi))
+        q = np.ascontiguousarray(q, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
+        nw = 1 if w.ndim == 1 else w.shape[1]
+        out = np.zeros(len(lo))
+        if len(lo):
+            _raise_on(self._c["power", False](len(lo), q.shape[1], nw, int(power), lo.ctypes.data,
+                                              hi.ctypes.data, q.ctypes.data, w.ctypes.data,
+                                              out.ctypes.data))  # fmt: skip
+        return out
+
+    def weighted_cov(self, q: np.ndarray, w: np.ndarray, count: np.ndarray) -> np.ndarray | None:
+        """Weighted centred second moments of m zero-padded point sets in C, or None.
+
+        Parameters
+        ----------
+        q : (m, K, dim) float
+            Set j holds its first ``count[j]`` rows.
+        w : (m, K) float
+        count : (m,) int
+
+        Returns
+        -------
+        (m, dim, dim) float or None
+            sum_i w_i (q_i - c)(q_i - c)^T, c the weighted centroid (not divided by sum w).
+        """
+        if self._lib is None:
+            return None
+        q = np.ascontiguousarray(q, dtype=float)
+        m, size, dim = q.shape
+        w = np.ascontiguousarray(w, dtype=float)
+        count = np.ascontiguousarray(count, dtype=np.int64)
+        out = np.zeros((m, dim, dim))
+        if m and size:
+            _raise_on(self._c["cov", False](m, size, dim, count.ctypes.data, q.ctypes.data,
+                                            w.ctypes.data, out.ctypes.data))  # fmt: skip
+        return out
+
+    def cholesky_solve(self, a: np.ndarray, b: np.ndarray,
+                       floor: float) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+        """Which of m symmetric systems are positive definite with a margin, and their
+        solutions, in C; or None (see :func:`mmcsa_sym.local.newton._positive_definite`).
+
+        Parameters
+        ----------
+        a : (m, k, k) float
+        b : (m, k) float
+        floor : float
+            Every Cholesky pivot must exceed ``floor`` times the largest |diagonal entry|.
+
+        Returns
+        -------
+        ok : (m,) bool
+        x : (m, k) float
+            a^-1 b where ok, else NaN.
+        """
+        if self._lib is None:
+            return None
+        a = np.ascontiguousarray(a, dtype=float)
+        b = np.ascontiguousarray(b, dtype=float)
+        m, k = b.shape
+        ok = np.zeros(m, dtype=np.int64)
+        x = np.full((m, k), np.nan)
+        work = np.empty(max(k * k, 1))
+        if m and k:
+            _raise_on(self._c["cholesky", False](m, k, a.ctypes.data, b.ctypes.data, floor,
+                                                 ok.ctypes.data, x.ctypes.data,
+                                                 work.ctypes.data))  # fmt: skip
+        return ok.astype(bool), x
 
     def kmeans_1d(self, values: np.ndarray, w: np.ndarray, s: int,
                   n_iter: int) -> np.ndarray | None:  # fmt: skip

@@ -188,11 +188,15 @@ def newton_sphere(
         # Newton step in the tangent space. Where the reduced Hessian is not
         # positive definite it is shifted (IPOPT's inertia correction), which
         # makes the step a descent direction.
-        pd = _positive_definite(reduced)
+        fast = kernels.cholesky_solve(reduced, grad_r, _EIG_FLOOR)
+        if fast is None:
+            pd = _positive_definite(reduced)
+            step_r = np.empty_like(grad_r)
+            if np.any(pd):
+                step_r[pd] = -np.linalg.solve(reduced[pd], grad_r[pd][:, :, None])[:, :, 0]
+        else:
+            pd, step_r = fast[0], -fast[1]
         second_order = pd.copy()
-        step_r = np.empty_like(grad_r)
-        if np.any(pd):
-            step_r[pd] = -np.linalg.solve(reduced[pd], grad_r[pd][:, :, None])[:, :, 0]
         bad = np.flatnonzero(~pd)
         if bad.size:
             evals, evecs = np.linalg.eigh(reduced[bad])
@@ -265,9 +269,12 @@ _ZERO = 1e-10
 def _objective_scale(kernels, lo, hi, q, w, objective) -> np.ndarray:
     """(m,) float: the scale of f, the weighted sum of |q|^(2 s) (of |q|^2 for the refit):
     what the product of s squared residuals is for sheets through X (|q| <= 1 in a ball)."""
+    power = kernels.model.s if objective == "product" else 1
+    fast = kernels.power_sums(lo, hi, q, w, power)
+    if fast is not None:
+        return fast
     ws = w if w.ndim == 1 else w.sum(axis=1)
     sq = np.einsum("ij,ij->i", q, q)
-    power = kernels.model.s if objective == "product" else 1
     terms = ws * (sq if power == 1 else sq**power)
     csum = np.concatenate([[0.0], np.cumsum(terms)])
     return csum[hi] - csum[lo]
@@ -387,7 +394,7 @@ def newton_backend(problem: LocalProblem) -> ProblemResult:
     out = ProblemResult.empty(problem.m, problem.model.n_variables)
     for start in range(0, problem.m, block):
         rows = np.arange(start, min(problem.m, start + block))
-        sub = problem.rows(rows)
+        sub = problem if len(rows) == problem.m else problem.rows(rows)  # no copy of one block
         lo, hi, q, w = sub.flat()
         res = newton_sphere(
             kernels, lo, hi, q, w, sub.length, sub.x0,
@@ -399,6 +406,7 @@ def newton_backend(problem: LocalProblem) -> ProblemResult:
         out.nit[rows] = res.nit
         out.success[rows] = ok
         out.status[rows] = np.where(ok, int(Status.CONVERGED), int(Status.DEFERRED))
-        for r, good in zip(rows, ok, strict=True):
-            out.message[r] = STATUS_MESSAGES[Status.CONVERGED if good else Status.DEFERRED]
+        words = (STATUS_MESSAGES[Status.DEFERRED], STATUS_MESSAGES[Status.CONVERGED])
+        for r, good in zip(rows.tolist(), ok.tolist(), strict=True):
+            out.message[r] = words[good]
     return out

@@ -25,6 +25,7 @@ the same start, by the reference.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -38,6 +39,7 @@ from mmcsa_sym.initial import (
     initial_guess,
     initial_guesses,
     linear_in_parameters,
+    nearest_column,
     weighted_plane,
 )
 from mmcsa_sym.local.ipopt import nlp, nlp_problem, solver_options
@@ -73,6 +75,7 @@ __all__ = [
     "make_chunks",
     "map_chunks_of",
     "padded_rho_of",
+    "padded_weights_of",
     "process_map",
     "solve_chunk",
     "solve_local_models",
@@ -403,7 +406,8 @@ def _check(model: SymbolicModel, q, w, length) -> tuple[Status, str] | None:
     return None if status[0] < 0 else (Status(status[0]), detail[0])
 
 
-def _checks(model: SymbolicModel, q, w, length, count) -> tuple[np.ndarray, list[str]]:
+def _checks(model: SymbolicModel, q, w, length, count,
+            compiled: bool | None = False) -> tuple[np.ndarray, list[str]]:  # fmt: skip
     """Why each of m prepared, zero-padded rows cannot be solved.
 
     Parameters
@@ -412,6 +416,8 @@ def _checks(model: SymbolicModel, q, w, length, count) -> tuple[np.ndarray, list
     w : (m, K) float        0 on the padding
     length : (m,) float
     count : (m,) int
+    compiled : bool or None
+        The second moments in the model's C library (see :func:`model_kernels`).
 
     Returns
     -------
@@ -430,9 +436,12 @@ def _checks(model: SymbolicModel, q, w, length, count) -> tuple[np.ndarray, list
     if rows.size:
         # Weighted standard deviations along the principal directions, descending.
         qa, wa = q[rows], w[rows]
-        centroid = np.sum(wa[:, :, None] * qa, axis=1) / np.sum(wa, axis=1)[:, None]
-        dq = np.where(real[rows][:, :, None], qa - centroid[:, None, :], 0.0)
-        cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
+        cov = None if compiled is False else \
+            model_kernels(model, compiled=compiled).weighted_cov(qa, wa, count[rows])
+        if cov is None:
+            centroid = np.sum(wa[:, :, None] * qa, axis=1) / np.sum(wa, axis=1)[:, None]
+            dq = np.where(real[rows][:, :, None], qa - centroid[:, None, :], 0.0)
+            cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
         spread[rows] = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, ::-1], 0.0))
     coincide = np.zeros(m, dtype=bool)
     coincide[rows] = ~(spread[rows, 0] > 0)
@@ -527,7 +536,7 @@ def _pad(rows: Sequence[np.ndarray], count: np.ndarray, tail: tuple[int, ...]) -
     return out
 
 
-def _prepare_padded(model, references, points, weights, count, scales):
+def _prepare_padded(model, references, points, weights, count, scales, compiled=None):
     """:func:`prepare_neighbourhood` and :func:`_check` of m rows at once (no projection).
 
     Returns (Prepared of all m rows, status (m,) int with -1 where the row can be solved,
@@ -545,7 +554,7 @@ def _prepare_padded(model, references, points, weights, count, scales):
     with np.errstate(invalid="ignore", divide="ignore"):
         w = np.where((wsum > 0)[:, None], w / wsum[:, None], w)
         q = np.where((length > 0)[:, None, None], rel / length[:, None, None], rel)
-    status, detail = _checks(model, q, w, length, count)
+    status, detail = _checks(model, q, w, length, count, compiled)
     prep = Prepared(q=q, w=w, count=count, length=length, origin=np.array(references, float),
                     basis=None)  # fmt: skip
     return prep, status, detail
@@ -589,7 +598,7 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
         assign = np.full((len(active), size), -1, dtype=np.int64)
         counts = problem.count[active]
         mask = np.arange(size)[None, :] < counts[:, None]
-        assign[mask] = np.argmin(np.abs(r), axis=1)
+        assign[mask] = nearest_column(r)
         if rnd > 0:
             changed = np.any(assign != previous[active], axis=1)
             active, assign, mask = active[changed], assign[changed], mask[changed]
@@ -600,13 +609,12 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
         else:
             normal = x[active, : model.dim]
             normal = normal / np.linalg.norm(normal, axis=1)[:, None]
-            rel = problem.q[active] * problem.length[active, None, None]
-            wa = padded_weights(tangential[0], rel, np.zeros((len(active), model.dim)),
-                                problem.count[active], rho=tangential[1][active],
-                                normals=normal)  # fmt: skip
-        wz = np.zeros((len(active), size, s))
-        rows, cols = np.nonzero(mask)
-        wz[rows, cols, assign[rows, cols]] = wa[rows, cols]
+            wa = padded_weights_of(model, tangential[0], problem.q[active],
+                                   np.zeros((len(active), model.dim)), problem.count[active],
+                                   tangential[1][active], normals=normal,
+                                   scale=problem.length[active],
+                                   compiled=problem.options.get("compiled"))  # fmt: skip
+        wz = np.where(assign[:, :, None] == np.arange(s), wa[:, :, None], 0.0)  # -1: padding
         sub = problem.rows(active)
         sub = LocalProblem(model=model, q=sub.q, w=wz, length=sub.length, x0=x[active],
                            count=sub.count, objective="refit", options=problem.options,
@@ -649,9 +657,10 @@ def _thin_sheets(model, kernels, problem, x, rows):
     col = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)  # point in its row
     live = problem.w[rows[owner], col] > 0
     # A point as near to two sheets (coincident sheets: a single wall) counts for both.
-    near = (r <= r.min(axis=1, keepdims=True) + TIE_TOLERANCE) & live[:, None]
-    counts = np.zeros((len(rows), model.s), dtype=np.int64)
-    np.add.at(counts, owner, near.astype(np.int64))
+    low = functools.reduce(np.minimum, r.T)  # columnwise: (N, s).min(axis=1) is 5x slower
+    near = (r <= (low + TIE_TOLERANCE)[:, None]) & live[:, None]
+    counts = np.stack([np.bincount(owner[near[:, i]], minlength=len(rows))
+                       for i in range(model.s)], axis=1)  # fmt: skip
     has_points = np.bincount(owner[live], minlength=len(rows)) > 0
     out = []
     for a in np.flatnonzero(np.any(counts < need, axis=1) & has_points):
@@ -678,6 +687,24 @@ def padded_rho_of(model: SymbolicModel | ModelSpec | str, points: np.ndarray, co
     if not np.all(small):
         out[~small] = padded_rho(points[~small], count[~small])
     return out
+
+
+def padded_weights_of(model: SymbolicModel | ModelSpec | str, name: str, points: np.ndarray,
+                      centers: np.ndarray, count: np.ndarray, rho: np.ndarray, *,
+                      normals: np.ndarray | None = None, scale: np.ndarray | None = None,
+                      compiled: bool | None = None) -> np.ndarray:  # fmt: skip
+    """:func:`~mmcsa_sym.neighbourhoods.padded_weights` of ``points * scale`` (scale (m,),
+    default 1), the Gauss weights in the model's C library where it is compiled (the same
+    weights to the last bits of exp; one pass over the balls instead of numpy's nine). Like
+    :func:`padded_rho_of`, every weighing of the local stage goes through here."""
+    if name == "gauss":
+        w = model_kernels(model, compiled=compiled).gauss_weights(points, centers, count, rho,
+                                                                  normals, scale)  # fmt: skip
+        if w is not None:
+            return w
+    if scale is not None:
+        points = points * np.asarray(scale, dtype=float)[:, None, None]
+    return padded_weights(name, points, centers, count, rho=rho, normals=normals)
 
 
 def _tick(timings: dict | None, key: str, t0: float) -> float:
@@ -763,8 +790,8 @@ def _solve_prepared(model, backend, strict, prep, rot, x0, hints, refine, option
             status[j] = Status.THIN_SHEET
             message[j] = f"{STATUS_MESSAGES[Status.THIN_SHEET]}: {why}"
             succ[j] = False
-    for j in np.flatnonzero(succ):
-        message[j] = STATUS_MESSAGES[status[j]]
+    for j, st in zip(np.flatnonzero(succ).tolist(), status[succ].tolist(), strict=True):
+        message[j] = STATUS_MESSAGES[st]
     out.x[:] = x
     out.fun[:] = res.fun
     out.success[:] = succ
@@ -835,7 +862,7 @@ def _guesses(model, prep, hints, given, init, side, options):
     return rot, x0, failed
 
 
-def _prepare(model, references, neighbours, weights, scales, counts):
+def _prepare(model, references, neighbours, weights, scales, counts, compiled=None):
     """The rows of :func:`solve_rows`, normalised and checked.
 
     Returns (Prepared of all m rows, status (m,) int with -1 where the row can be
@@ -853,6 +880,7 @@ def _prepare(model, references, neighbours, weights, scales, counts):
             return _prepare_padded(
                 model, refs, np.asarray(neighbours, dtype=float),
                 np.asarray(weights, dtype=float), np.asarray(counts, dtype=np.int64), scales,
+                compiled,
             )  # fmt: skip
         except Exception:  # row by row below, so that only the failing rows fail
             pass
@@ -971,7 +999,8 @@ def solve_rows(
         return out
     t0 = time.process_time()
     use_hints = normal_hints is not None
-    prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts)
+    prep, status, detail = _prepare(model, references, neighbours, weights, scales, counts,
+                                    options.get("compiled"))  # fmt: skip
     if weight is not None and prep.basis is None:
         if rho is None:  # q L is P − X; ρ does not depend on the origin
             rho = padded_rho_of(model, prep.q * prep.length[:, None, None], prep.count,
@@ -1183,7 +1212,8 @@ def solve_chunk(
             rho = padded_rho_of(model, nbs, count, opts.get("compiled"))
         else:
             rho = chunk.rho[pending]
-        ws = padded_weights(wname, nbs, refs, count, rho=rho)
+        ws = padded_weights_of(model, wname, nbs, refs, count, rho,
+                               compiled=opts.get("compiled"))  # fmt: skip
         _tick(timings, "prepare", t0)
         res = solve_rows(
             model, refs, nbs, ws, counts=count, scales=chunk.scale[pending],

@@ -1,0 +1,128 @@
+"""The C loops of the kernel library that are not kernels of the model (rho of (4), the Gauss
+weights, the batched Cholesky solve) against their numpy references."""
+
+import numpy as np
+import pytest
+
+from mmcsa_sym.local.kernels import model_kernels
+from mmcsa_sym.local.stage import padded_rho_of, padded_weights_of
+from mmcsa_sym.neighbourhoods import padded_rho, padded_weights
+
+
+@pytest.fixture(scope="module")
+def kernels():
+    k = model_kernels("two-planes", compiled=True)
+    if k.half_mean_distance(np.zeros((1, 2, 3)), np.array([2])) is None:
+        pytest.skip("no C compiler: the numpy references are what runs")
+    return k
+
+
+def _padded(rng, m, size, dim, count):
+    pts = rng.normal(size=(m, size, dim))
+    for j in range(m):
+        pts[j, count[j]:] = 0.0
+    return pts
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_half_mean_distance_matches_pdist(kernels, dim):
+    rng = np.random.default_rng(3)
+    # Every remainder of the four-wide SIMD loop (counts 0-9) and full balls.
+    count = np.concatenate([np.arange(10), rng.integers(150, 241, 20)])
+    pts = _padded(rng, len(count), 240, dim, count)
+    got = kernels.half_mean_distance(pts, count)
+    want = padded_rho(pts, count)
+    np.testing.assert_allclose(got, want, rtol=1e-14, atol=0)
+    assert np.all(got[:2] == 0.0)
+    # A row does not depend on its batch or on its padding.
+    alone = kernels.half_mean_distance(pts[25:26, : count[25]], count[25:26])
+    assert alone[0] == got[25]
+
+
+def test_rho_of_large_balls_takes_the_subsample_rule(kernels):
+    rng = np.random.default_rng(4)
+    count = np.array([2500, 30])
+    pts = _padded(rng, 2, 2500, 3, count)
+    np.testing.assert_allclose(padded_rho_of("two-planes", pts, count), padded_rho(pts, count),
+                               rtol=1e-14)  # fmt: skip
+
+
+def _weights_case(rng):
+    m, size = 40, 60
+    count = rng.integers(1, size + 1, m)
+    count[0] = 1
+    pts = _padded(rng, m, size, 3, count)
+    centers = 0.1 * rng.normal(size=(m, 3))
+    rho = rng.uniform(0.3, 2.0, m)
+    rho[3], rho[4] = 0.0, np.nan  # uniform weights
+    normals = rng.normal(size=(m, 3))
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    normals[5] = np.nan  # the 3-D distance for this row
+    return pts, centers, count, rho, normals
+
+
+@pytest.mark.parametrize("tangential", [False, True])
+@pytest.mark.parametrize("scaled", [False, True])
+def test_gauss_weights_match_numpy(kernels, tangential, scaled):
+    rng = np.random.default_rng(5)
+    pts, centers, count, rho, normals = _weights_case(rng)
+    normals = normals if tangential else None
+    scale = rng.uniform(0.5, 2.0, len(count)) if scaled else None
+    got = kernels.gauss_weights(pts, centers, count, rho, normals, scale)
+    ref_pts = pts if scale is None else pts * scale[:, None, None]
+    want = padded_weights("gauss", ref_pts, centers, count, rho=rho, normals=normals)
+    # exp of the C library against numpy's: the last bits may differ.
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-300)
+    real = np.arange(pts.shape[1])[None, :] < count[:, None]
+    assert np.all(got[~real] == 0.0)
+    np.testing.assert_allclose(got.sum(axis=1), 1.0, rtol=1e-14)
+    assert np.all(got[3, : count[3]] == 1.0 / count[3])
+    assert np.all(got[4, : count[4]] == 1.0 / count[4])
+    if tangential:
+        # Row 5's normal is not finite: its weights are those of the 3-D distance.
+        plain = kernels.gauss_weights(pts[5:6], centers[5:6], count[5:6], rho[5:6],
+                                      None, None if scale is None else scale[5:6])  # fmt: skip
+        np.testing.assert_array_equal(got[5], plain[0])
+
+
+def test_gauss_weights_of_an_empty_row_are_zero(kernels):
+    w = kernels.gauss_weights(np.zeros((2, 3, 3)), np.zeros((2, 3)), np.array([0, 2]),
+                              np.array([1.0, 1.0]))  # fmt: skip
+    np.testing.assert_array_equal(w[0], 0.0)
+    np.testing.assert_allclose(w[1], [0.5, 0.5, 0.0])
+
+
+def test_padded_weights_of_without_the_library_is_numpy():
+    rng = np.random.default_rng(6)
+    pts, centers, count, rho, normals = _weights_case(rng)
+    scale = rng.uniform(0.5, 2.0, len(count))
+    got = padded_weights_of("two-planes", "gauss", pts, centers, count, rho, normals=normals,
+                            scale=scale, compiled=False)  # fmt: skip
+    want = padded_weights("gauss", pts * scale[:, None, None], centers, count, rho=rho,
+                          normals=normals)  # fmt: skip
+    np.testing.assert_array_equal(got, want)
+    inv = padded_weights_of("two-planes", "inverse-square", pts, centers, count, rho)
+    np.testing.assert_array_equal(inv, padded_weights("inverse-square", pts, centers, count,
+                                                      rho=rho))  # fmt: skip
+
+
+def test_cholesky_solve_matches_the_numpy_test_and_solve(kernels):
+    from mmcsa_sym.local.newton import _EIG_FLOOR, _positive_definite
+
+    rng = np.random.default_rng(7)
+    m, k = 60, 5
+    root = rng.normal(size=(m, k, k))
+    a = root @ root.transpose(0, 2, 1) + 0.1 * np.eye(k)
+    a[1] = -a[1]  # negative definite
+    a[2] = np.diag([1.0, 1.0, 1e-14, 1.0, 1.0])  # below the margin
+    a[3, 0, 0] = np.nan
+    a[4] = np.diag([1.0, 1.0, 1.0, 1.0, -1e-3])  # indefinite in the last pivot
+    v = rng.normal(size=(k, 2))
+    a[5] = v @ v.T  # semidefinite, rank 2
+    b = rng.normal(size=(m, k))
+    ok, x = kernels.cholesky_solve(a, b, _EIG_FLOOR)
+    np.testing.assert_array_equal(ok, _positive_definite(a))
+    assert not ok[1:6].any() and ok[6:].all()
+    np.testing.assert_allclose(x[ok], np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0],
+                               rtol=1e-10, atol=1e-12)  # fmt: skip
+    assert np.all(np.isnan(x[~ok]))
