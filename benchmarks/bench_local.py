@@ -42,6 +42,10 @@ model (per-model methods: each model's best of ``repeats`` runs, spread over
 the models; batched ones: the spread over repeats), the ratio of the median to
 slsqp-fd, the err (14) of the target points, and their largest distance to
 IPOPT's (the stage rows against stage-ipopt).
+
+Last, ``--paired`` rounds time slsqp-fd on an eighth of the models and then the whole
+default stage, alternately (:func:`paired_ratios`): the median and p10-p90 of those ratios
+do not move with the machine's speed between the table's rows.
 """
 
 from __future__ import annotations
@@ -306,7 +310,8 @@ def per_model_times(solve, problems, repeats):
     return best, results
 
 
-def run(name: str, grid: int, k: int, repeats: int, block_ipopt: bool) -> None:
+def run(name: str, grid: int, k: int, repeats: int, block_ipopt: bool,
+        paired: int = 0) -> None:
     data, refs, balls = neighbourhoods(name, grid, k)
     sizes = np.array([len(b) for b in balls])
     interp = LocalSolver(name, compiled=False)
@@ -395,6 +400,33 @@ def run(name: str, grid: int, k: int, repeats: int, block_ipopt: bool) -> None:
     for label, prof in profiles.items():
         parts = "  ".join(f"{key} {v * 1e3:.3f}" for key, v in prof.items())
         print(f"  {label:16s} {parts}")
+    if paired:
+        stage = lambda: solve_local_models(name, data.points, refs, balls, radius,  # noqa: E731
+                                           solver="newton", refine=3)  # fmt: skip
+        ratios = paired_ratios(lambda p: slsqp_fd(interp, p, name), stage, problems, paired)
+        lo, hi = np.percentile(ratios, [10, 90])
+        print(f"paired, stage-newton vs slsqp-fd over {len(ratios)} interleaved rounds: median "
+              f"{np.median(ratios):.1f}x (p10-p90 {lo:.1f}-{hi:.1f}x)")  # fmt: skip
+
+
+def paired_ratios(per_model, stage, problems, rounds: int, slices: int = 8) -> np.ndarray:
+    """Ratios of SLSQP-FD's time per model to the whole stage's, timed in alternation.
+
+    Each round times SLSQP-FD on one of ``slices`` interleaved slices of the models (a
+    fraction of a second) and then the whole stage once on all of them, so that both see the
+    machine at the same speed; a shared VM whose speed drifts by 2x over a minute moves the
+    table's ratio (its methods run one after the other) but not these. Returns (rounds,) of
+    (SLSQP-FD's mean time per model of the slice) / (the stage's time per model).
+    """
+    stage()  # warm: the kernel library and the solvers built outside the clock
+    out = []
+    for r in range(rounds):
+        part = problems[r % slices :: slices]
+        t_fd = sum(per_model(p)[1] for p in part) / len(part)
+        t0 = _clock()
+        stage()
+        out.append(t_fd / ((_clock() - t0) / len(problems)))
+    return np.array(out)
 
 
 def main() -> None:
@@ -410,11 +442,13 @@ def main() -> None:
         help="initial guess of every method (default: the library's)",
     )
     ap.add_argument("--no-block", action="store_true", help="leave out ipopt-block")
+    ap.add_argument("--paired", type=int, default=16, metavar="ROUNDS",
+                    help="rounds of the interleaved stage-newton vs slsqp-fd ratio (0: none)")
     args = ap.parse_args()
     global INIT
     INIT = args.init
     for name in args.models:
-        run(name, args.grid, args.k, args.repeats, not args.no_block)
+        run(name, args.grid, args.k, args.repeats, not args.no_block, args.paired)
 
 
 if __name__ == "__main__":
