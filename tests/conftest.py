@@ -28,6 +28,10 @@ if _WORKER is not None and os.environ.get("PYTEST_XDIST_TESTRUNUID"):
     os.makedirs(_cache, exist_ok=True)
     os.environ.setdefault("MMCSA_SYM_CACHE", _cache)
 os.environ.setdefault("MMCSA_SYM_CACHE", tempfile.mkdtemp(prefix="mmcsa-sym-test-cache-"))
+# Worker processes for any number of reference points (the default keeps clouds of fewer than
+# 2,048 in one process, which would leave the tests' pools unexercised); inherited by the CLI
+# subprocesses. tests/test_parallel.py checks the default rule itself.
+os.environ.setdefault("MMCSA_SYM_POOL_MIN_MODELS", "0")
 
 # Started in the background of a shell (`pytest &`, some CI runners), this process inherits
 # SIGINT ignored, and so would every CLI it starts: the interruption tests would then

@@ -72,3 +72,25 @@ def test_a_fit_on_two_threads_equals_the_fit_on_one():
     for a, b in zip(one.sheets_, two.sheets_, strict=True):
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
         assert np.array_equal(a.mesh.faces, b.mesh.faces)
+
+
+def test_few_reference_points_are_solved_without_a_pool(monkeypatch):
+    from mmcsa_sym.local import stage
+
+    data = plane_pair(n=1500, noise_fraction=0.2, grid=4, seed=7)
+    monkeypatch.delenv("MMCSA_SYM_POOL_MIN_MODELS", raising=False)
+    assert stage.pool_min_models() == stage.POOL_MIN_MODELS
+
+    def no_pool(n_jobs):
+        raise AssertionError("a pool was started for fewer than POOL_MIN_MODELS models")
+
+    monkeypatch.setattr(stage, "process_map", no_pool)
+    two = MMCSA("two-planes", n_jobs=2).fit(data.points)
+    assert len(two.references_) < stage.POOL_MIN_MODELS
+    one = MMCSA("two-planes", n_jobs=1).fit(data.points)
+    assert np.array_equal(one.targets_, two.targets_, equal_nan=True)
+    assert np.array_equal(one.labels_, two.labels_)
+    # Above the threshold the pool is asked for (here: refused, so the fit fails loudly).
+    monkeypatch.setenv("MMCSA_SYM_POOL_MIN_MODELS", "1")
+    with pytest.raises(AssertionError, match="a pool was started"):
+        MMCSA("two-planes", n_jobs=2).fit(data.points)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import os
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -1269,6 +1270,22 @@ def _empty(m: int, s: int, dim: int, steps: list[str], n_variables: int = 0) -> 
 # ----------------------------------------------------------------------------- the chunk driver
 
 
+#: Fewer reference points than this are solved in the calling process whatever ``n_jobs``:
+#: spawned workers each import CasADi and load the kernel library, about 2 s on this project's
+#: 2-core machine (the 1M-point plane pair of benchmarks/bench_end_to_end.py: the local stage
+#: of its 249 reference points took 1.0 s in one process and 2.9 s with --workers 2), more
+#: than half of what the Newton stage spends on 2,000 models with its IPOPT retries. The
+#: environment variable ``MMCSA_SYM_POOL_MIN_MODELS`` overrides it (the tests set 0, so that
+#: their small clouds still go through the pool).
+POOL_MIN_MODELS = 2048
+
+
+def pool_min_models() -> int:
+    """:data:`POOL_MIN_MODELS`, or ``MMCSA_SYM_POOL_MIN_MODELS`` where that is an integer."""
+    value = os.environ.get("MMCSA_SYM_POOL_MIN_MODELS", "")
+    return int(value) if value.strip().lstrip("-").isdigit() else POOL_MIN_MODELS
+
+
 def process_map(n_jobs: int) -> Callable[[Callable, Iterable], Iterable]:
     """``map`` over a pool of ``n_jobs`` spawned worker processes, results in order."""
     import multiprocessing as mp
@@ -1310,13 +1327,15 @@ def map_chunks_of(
     """``fn(chunk, **kwargs)`` for the chunks of the reference points, in order.
 
     The one chunk driver of the local stage (fixed models and model selection):
-    one chunk in this process when ``n_jobs == 1``; otherwise several chunks
-    per worker (they differ in cost) on :func:`process_map` or on the
-    executor hook ``map_chunks(function, iterable_of_args)``. ``fn`` must be a
-    module-level function (it is pickled by reference).
+    one chunk in this process when ``n_jobs == 1`` or when there are fewer than
+    :data:`POOL_MIN_MODELS` reference points; otherwise several chunks per worker
+    (they differ in cost) on :func:`process_map` or on the executor hook
+    ``map_chunks(function, iterable_of_args)`` (always used when given). ``fn``
+    must be a module-level function (it is pickled by reference). The results do
+    not depend on which path runs.
     """
     m = len(references)
-    if map_chunks is None and n_jobs == 1:
+    if map_chunks is None and (n_jobs == 1 or m < pool_min_models()):
         chunk = make_chunks(points, references, index, scale, 1, normals)[0]
         return [fn(chunk, progress=progress, **kwargs)]
     n_chunks = max(1, n_jobs) * 4 if map_chunks is None else max(1, min(m, 64))
