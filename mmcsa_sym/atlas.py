@@ -470,10 +470,16 @@ def _fit_following(pts: np.ndarray, chart_pts: np.ndarray, spacing: float,
     a chart's 1060 vertices with knots 2 spacings apart, 0.09 and 0.02 with 2.5 and 3."""
     best, worst = None, np.inf
     for factor in (2.0, 3.0, 4.5):
-        surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
-                              knot_spacing=factor * spacing)  # fmt: skip
+        try:
+            surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
+                                  knot_spacing=factor * spacing)  # fmt: skip
+        except SheetFitError:
+            if best is None:
+                raise  # the first fit's error is the chart's (callers act on its message)
+            break
         dev = float(np.max(surface.distance(chart_pts)))
-        if dev < worst or best is None:
+        dev = dev if np.isfinite(dev) else np.inf  # a spline that is not finite is the worst
+        if best is None or dev < worst:
             best, worst = surface, dev
         if worst <= CHART_DEVIATION * spacing:
             break

@@ -285,3 +285,38 @@ def test_a_crumpled_corner_leaves_the_rest_of_the_sheet_its_patches():
     for p in patches:
         on_patch[p.vertices] = True
     np.testing.assert_array_equal(on_patch, ~uncovered)
+
+
+def test_a_chart_spline_that_leaves_its_vertices_is_refitted_with_wider_knots(monkeypatch):
+    from mmcsa_sym import atlas
+
+    class Fake:
+        def __init__(self, dev):
+            self.dev = dev
+
+        def distance(self, pts):
+            return np.full(len(pts), self.dev)
+
+    calls = []
+
+    def fake_fit(pts, *, knot_spacing, **kw):
+        calls.append(knot_spacing)
+        return Fake({2.0: np.nan, 3.0: 0.3, 4.5: 0.8}[knot_spacing])
+
+    monkeypatch.setattr(atlas, "fit_surface", fake_fit)
+    pts = np.zeros((5, 3))
+    # The first spline is not finite at the vertices, the second is within half a spacing.
+    got = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
+    assert got.dev == 0.3 and calls == [2.0, 3.0]
+    calls.clear()
+    monkeypatch.setattr(atlas, "CHART_DEVIATION", 0.1)  # none is good enough: the nearest wins
+    got = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
+    assert got.dev == 0.3 and calls == [2.0, 3.0, 4.5]
+
+    def failing_wider(pts, *, knot_spacing, **kw):
+        if knot_spacing > 2.0:
+            raise atlas.SheetFitError("too few points for these knots")
+        return Fake(5.0)
+
+    monkeypatch.setattr(atlas, "fit_surface", failing_wider)
+    assert atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0])).dev == 5.0

@@ -126,3 +126,63 @@ def test_cholesky_solve_matches_the_numpy_test_and_solve(kernels):
     np.testing.assert_allclose(x[ok], np.linalg.solve(a[ok], b[ok][:, :, None])[:, :, 0],
                                rtol=1e-10, atol=1e-12)  # fmt: skip
     assert np.all(np.isnan(x[~ok]))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_weighted_cov_matches_numpy(kernels, dim):
+    rng = np.random.default_rng(8)
+    count = np.array([1, 2, 7, 60, 60])
+    q = _padded(rng, len(count), 60, dim, count)
+    w = np.where(np.arange(60)[None, :] < count[:, None], rng.uniform(0.0, 1.0, (5, 60)), 0.0)
+    w[3, 5] = 0.0  # a zero weight inside a row
+    got = kernels.weighted_cov(q, w, count)
+    for j, k in enumerate(count):
+        c = np.sum(w[j, :k, None] * q[j, :k], axis=0) / w[j, :k].sum()
+        dq = q[j, :k] - c
+        np.testing.assert_allclose(got[j], (dq * w[j, :k, None]).T @ dq, rtol=1e-13, atol=1e-15)
+    assert kernels.weighted_cov(np.zeros((1, 2, 9)), np.ones((1, 2)), np.array([2])) is None
+
+
+def test_power_sums_match_numpy(kernels):
+    rng = np.random.default_rng(9)
+    q = rng.normal(size=(50, 3))
+    lo, hi = np.array([0, 10, 10, 30]), np.array([10, 10, 30, 50])  # one model of no points
+    for w in (rng.uniform(size=50), rng.uniform(size=(50, 2))):
+        ws = w if w.ndim == 1 else w.sum(axis=1)
+        for power in (1, 2, 3):
+            want = [np.sum(ws[a:b] * np.sum(q[a:b] ** 2, axis=1) ** power)
+                    for a, b in zip(lo, hi, strict=True)]
+            np.testing.assert_allclose(kernels.power_sums(lo, hi, q, w, power), want, rtol=1e-13)
+
+
+def test_gauss_weights_check_their_shapes(kernels):
+    pts, centers, count = np.zeros((2, 3, 3)), np.zeros((2, 3)), np.array([3, 2])
+    with pytest.raises(ValueError, match="rho"):
+        kernels.gauss_weights(pts, centers, count, None)
+    with pytest.raises(ValueError, match="normals"):
+        kernels.gauss_weights(pts, centers, count, np.ones(2), normals=np.ones(3))
+    with pytest.raises(ValueError, match="counts"):
+        kernels.gauss_weights(pts, centers, np.array([4, 2]), np.ones(2))
+
+
+def test_padded_weights_of_without_rho_takes_the_papers(kernels):
+    rng = np.random.default_rng(10)
+    pts, centers, count, _, _ = _weights_case(rng)
+    got = padded_weights_of("two-planes", "gauss", pts, centers, count, None)
+    np.testing.assert_allclose(got, padded_weights("gauss", pts, centers, count), rtol=1e-12)
+
+
+def test_coinciding_neighbours_are_flagged_on_every_path():
+    from mmcsa_sym.local.stage import _checks
+    from mmcsa_sym.symbolic import build_model
+
+    model = build_model("two-planes")
+    rng = np.random.default_rng(12)
+    m, k = 200, 30
+    q = np.repeat(rng.uniform(-1, 1, (m, 1, 3)), k, axis=1)  # every row: one point k times
+    w = rng.uniform(0.1, 1.0, (m, k))
+    w /= w.sum(axis=1)[:, None]
+    count, length = np.full(m, k), np.ones(m)
+    for compiled in (False, None):
+        status, detail = _checks(model, q, w, length, count, compiled)
+        assert np.all(status >= 0) and set(detail) == {"the weighted neighbours coincide"}

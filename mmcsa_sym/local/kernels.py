@@ -670,7 +670,7 @@ int mmcsa_gauss_weights(long long m, long long K, long long dim, const long long
         if (d2 < 0.0) d2 = 0.0;
       }}
       work[i] = d2;
-      if (!(d2 >= low)) low = d2; /* a NaN makes the row NaN, as numpy's min does */
+      if (d2 < low) low = d2; /* a NaN point: exp(NaN) makes the row's total, so the row, NaN */
     }}
     double r2 = rho[j] * rho[j], total = 0.0;
     for (long long i = 0; i < k; ++i) {{
@@ -1450,10 +1450,19 @@ class Kernels:
             return None
         points = np.ascontiguousarray(points, dtype=float)
         m, size, dim = points.shape
-        args = [np.ascontiguousarray(count, dtype=np.int64), points,
-                np.ascontiguousarray(centers, dtype=float)]  # fmt: skip
+        count = np.ascontiguousarray(count, dtype=np.int64)
+        args = [count, points, np.ascontiguousarray(centers, dtype=float)]
         opt = [None if a is None else np.ascontiguousarray(a, dtype=float)
                for a in (scale, rho, normals)]  # fmt: skip
+        # The C loop reads these shapes as given: no broadcasting, no NULL rho.
+        shapes = {"count": (count, (m,)), "centers": (args[2], (m, dim)),
+                  "scale": (opt[0], (m,)), "rho": (opt[1], (m,)), "normals": (opt[2], (m, dim))}
+        for name, (a, shape) in shapes.items():
+            if (a is None and name in ("count", "centers", "rho")) or (
+                    a is not None and a.shape != shape):  # fmt: skip
+                raise ValueError(f"gauss_weights: {name} must have shape {shape}")
+        if m and (count.min() < 0 or count.max() > size):
+            raise ValueError(f"gauss_weights: counts must be within 0..{size}")
         out = np.zeros((m, size))
         work = np.empty(max(size, 1))
         ptr = [a.ctypes.data for a in args] + [None if a is None else a.ctypes.data for a in opt]
@@ -1502,12 +1511,14 @@ class Kernels:
         (m, dim, dim) float or None
             sum_i w_i (q_i - c)(q_i - c)^T, c the weighted centroid (not divided by sum w).
         """
-        if self._lib is None:
-            return None
         q = np.ascontiguousarray(q, dtype=float)
         m, size, dim = q.shape
+        if self._lib is None or dim > 8:  # the C loop's fixed buffers hold 8 coordinates
+            return None
         w = np.ascontiguousarray(w, dtype=float)
         count = np.ascontiguousarray(count, dtype=np.int64)
+        if w.shape != (m, size) or count.shape != (m,) or (m and count.max() > size):
+            raise ValueError("weighted_cov: w must be (m, K) and count (m,) within K")
         out = np.zeros((m, dim, dim))
         if m and size:
             _raise_on(self._c["cov", False](m, size, dim, count.ctypes.data, q.ctypes.data,

@@ -445,7 +445,13 @@ def _checks(model: SymbolicModel, q, w, length, count,
             cov = np.matmul((dq * wa[:, :, None]).transpose(0, 2, 1), dq)
         spread[rows] = np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[:, ::-1], 0.0))
     coincide = np.zeros(m, dtype=bool)
-    coincide[rows] = ~(spread[rows, 0] > 0)
+    if rows.size:
+        # Exactly, not from the spread, whose rounding depends on the summation order (numpy's
+        # or the C loop's): every weighted point equal to the first weighted one.
+        live = wa > 0
+        first = qa[np.arange(len(rows)), np.argmax(live, axis=1)]
+        coincide[rows] = np.all((qa == first[:, None, :]) | ~live[:, :, None], axis=(1, 2))
+        coincide[rows] |= ~(spread[rows, 0] > 0)
     line = np.zeros(m, dtype=bool)
     if model.dim == 3:
         line[rows] = ~coincide[rows] & (spread[rows, 1] < MIN_SURFACE_SPREAD * spread[rows, 0])
@@ -699,6 +705,9 @@ def padded_weights_of(model: SymbolicModel | ModelSpec | str, name: str, points:
     weights to the last bits of exp; one pass over the balls instead of numpy's nine). Like
     :func:`padded_rho_of`, every weighing of the local stage goes through here."""
     if name == "gauss":
+        if rho is None:  # padded_weights' default, from the points as given
+            pts = points if scale is None else points * np.asarray(scale, float)[:, None, None]
+            rho = padded_rho_of(model, pts, count, compiled)
         w = model_kernels(model, compiled=compiled).gauss_weights(points, centers, count, rho,
                                                                   normals, scale)  # fmt: skip
         if w is not None:
@@ -1282,8 +1291,10 @@ POOL_MIN_MODELS = 2048
 
 def pool_min_models() -> int:
     """:data:`POOL_MIN_MODELS`, or ``MMCSA_SYM_POOL_MIN_MODELS`` where that is an integer."""
-    value = os.environ.get("MMCSA_SYM_POOL_MIN_MODELS", "")
-    return int(value) if value.strip().lstrip("-").isdigit() else POOL_MIN_MODELS
+    try:
+        return int(os.environ.get("MMCSA_SYM_POOL_MIN_MODELS", ""))
+    except ValueError:
+        return POOL_MIN_MODELS
 
 
 def process_map(n_jobs: int) -> Callable[[Callable, Iterable], Iterable]:
