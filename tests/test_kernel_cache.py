@@ -290,3 +290,56 @@ def test_fit_over_a_truncated_kernel_is_healed_with_one_warning(fresh_cache, tmp
         assert (tmp_path / "second" / name).read_text() == (tmp_path / "first" / name).read_text()
     counts = json.loads((tmp_path / "second" / "summary.json").read_text())["warnings"]
     assert counts["by_category"] == {"CacheWarning": 1}
+
+
+def _serialized(defs):
+    return [fn.serialize() for fn in defs.functions()]
+
+
+def test_kernel_definitions_are_kept_in_the_cache(fresh_cache, monkeypatch):
+    from mmcsa_sym.symbolic import build_model
+
+    model = build_model("two-paraboloids")
+    built = []
+    real = compiled._build_defs
+
+    def counting(m):
+        built.append(m.spec.name)
+        return real(m)
+
+    monkeypatch.setattr(compiled, "_build_defs", counting)
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    first = compiled.point_kernels(model)
+    path, _ = compiled._defs_path(model)
+    assert built == ["two-paraboloids"] and path.exists()
+    # A new process (an empty in-memory cache) loads them instead of building them.
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    again = compiled.point_kernels(model)
+    assert built == ["two-paraboloids"]
+    assert _serialized(again) == _serialized(first)
+    assert {k: m.n_moments for k, m in again.moments.items()} == \
+        {k: m.n_moments for k, m in first.moments.items()}
+    # A damaged file is built again and replaced.
+    path.write_bytes(path.read_bytes()[:100])
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    healed = compiled.point_kernels(model)
+    assert len(built) == 2 and _serialized(healed) == _serialized(first)
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    compiled.point_kernels(model)
+    assert len(built) == 2
+    # Another version of the generating code has another file.
+    monkeypatch.setattr(compiled, "_GENERATOR", "another source")
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    compiled.point_kernels(model)
+    assert len(built) == 3 and compiled._defs_path(model)[0] != path
+
+
+def test_kernel_definitions_without_a_usable_cache_are_built(fresh_cache, monkeypatch):
+    from mmcsa_sym.symbolic import build_model
+
+    blocker = fresh_cache.parent / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv(compiled.CACHE_ENV, str(blocker))
+    monkeypatch.setattr(compiled, "_DEFS", {})
+    defs = compiled.point_kernels(build_model("two-planes"))
+    assert "product" in defs.objectives

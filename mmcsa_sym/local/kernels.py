@@ -392,39 +392,110 @@ def point_kernels(model: SymbolicModel) -> _KernelDefs:
     """
     key = model.spec.digest
     if key not in _DEFS:
-        nv, d, s = model.n_variables, model.dim, model.s
-        x = ca.SX.sym("x", nv)
-        q = ca.SX.sym("q", d)
-        length = ca.SX.sym("L")
-        w1 = ca.SX.sym("w")
-        ws = ca.SX.sym("w", s)
-        f, _, res = model.objective(x, q.T, w1, length)
-        refit = sum(ws[j] * r * r for j, r in enumerate(res))
-
-        def product_psi(y, w, length):
-            out = w
-            for r in _graph_residuals(model, y, length):
-                out = out * r * r
-            return out
-
-        def refit_psi(y, w, length):
-            return sum(w[j] * r * r for j, r in enumerate(_graph_residuals(model, y, length)))
-
-        tag = f"mmcsa_{key[:12]}"
-        objectives = {
-            "product": _objective(f"{tag}_product", model, x, q, w1, length, f, product_psi, 1),
-            "refit": _objective(f"{tag}_refit", model, x, q, ws, length, refit, refit_psi, s),
-        }
-        residuals = ca.Function(f"{tag}_res", [x, q, length], _dense(ca.vertcat(*res)))
-        frame = ca.Function(f"{tag}_frame", [x], _dense(_frame_quantities(x[:d], d)))
-        moments = {}
-        for name, obj in objectives.items():
-            mom = moment_functions(f"{tag}_{name}", model, name, obj.rows, obj.cols,
-                                   obj.acc.n_instructions())  # fmt: skip
-            if mom is not None:
-                moments[name] = mom
-        _DEFS[key] = _KernelDefs(objectives, residuals, frame, moments)
+        stored = _stored_defs(model)
+        _DEFS[key] = stored if stored is not None else _store_defs(model, _build_defs(model))
     return _DEFS[key]
+
+
+def _build_defs(model: SymbolicModel) -> _KernelDefs:
+    """The symbolic kernels of :func:`point_kernels`, built (1.3 s for two-paraboloids)."""
+    key = model.spec.digest
+    nv, d, s = model.n_variables, model.dim, model.s
+    x = ca.SX.sym("x", nv)
+    q = ca.SX.sym("q", d)
+    length = ca.SX.sym("L")
+    w1 = ca.SX.sym("w")
+    ws = ca.SX.sym("w", s)
+    f, _, res = model.objective(x, q.T, w1, length)
+    refit = sum(ws[j] * r * r for j, r in enumerate(res))
+
+    def product_psi(y, w, length):
+        out = w
+        for r in _graph_residuals(model, y, length):
+            out = out * r * r
+        return out
+
+    def refit_psi(y, w, length):
+        return sum(w[j] * r * r for j, r in enumerate(_graph_residuals(model, y, length)))
+
+    tag = f"mmcsa_{key[:12]}"
+    objectives = {
+        "product": _objective(f"{tag}_product", model, x, q, w1, length, f, product_psi, 1),
+        "refit": _objective(f"{tag}_refit", model, x, q, ws, length, refit, refit_psi, s),
+    }
+    residuals = ca.Function(f"{tag}_res", [x, q, length], _dense(ca.vertcat(*res)))
+    frame = ca.Function(f"{tag}_frame", [x], _dense(_frame_quantities(x[:d], d)))
+    moments = {}
+    for name, obj in objectives.items():
+        mom = moment_functions(f"{tag}_{name}", model, name, obj.rows, obj.cols,
+                               obj.acc.n_instructions())  # fmt: skip
+        if mom is not None:
+            moments[name] = mom
+    return _KernelDefs(objectives, residuals, frame, moments)
+
+
+# Every fresh process would rebuild the symbolic kernels only to find its compiled library
+# (the library's key hashes them): 1.3 s of each two-paraboloids run, most of it the moment
+# expansion, and as much in each spawned worker. They are kept in the cache folder beside the
+# libraries, keyed by the spec, casadi and this package's source, and load in 0.09 s.
+
+
+def _generator_digest() -> str:
+    """SHA-256 of this package's Python source: the code that generates the kernels."""
+    global _GENERATOR
+    if _GENERATOR is None:
+        root = Path(__file__).resolve().parents[1]
+        h = hashlib.sha256()
+        for path in sorted(root.rglob("*.py")):
+            h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+        _GENERATOR = h.hexdigest()
+    return _GENERATOR
+
+
+_GENERATOR: str | None = None
+
+
+def _defs_path(model: SymbolicModel) -> tuple[Path, str]:
+    h = hashlib.sha256()
+    for part in (_FORMAT, ca.__version__, model.spec.digest, _generator_digest()):
+        h.update(part.encode() + b"\0")
+    key = h.hexdigest()
+    return cache_dir() / f"{_safe(model.spec.name)}-defs-{key[:24]}.pickle", key
+
+
+def _stored_defs(model: SymbolicModel) -> _KernelDefs | None:
+    """The definitions from the cache folder, or None (missing, damaged, another key)."""
+    import pickle
+
+    try:
+        check_cache()  # a folder others can write is not read (see kernel_cache)
+        path, key = _defs_path(model)
+        with open(path, "rb") as fh:
+            stored_key, defs = pickle.load(fh)
+    except Exception:  # missing or unreadable: built again
+        return None
+    return defs if stored_key == key and isinstance(defs, _KernelDefs) else None
+
+
+def _store_defs(model: SymbolicModel, defs: _KernelDefs) -> _KernelDefs:
+    """Write the definitions to the cache folder, atomically; a failure only costs time."""
+    import pickle
+    import tempfile
+
+    try:
+        folder = check_cache()
+        path, key = _defs_path(model)
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".defs-", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                pickle.dump((key, defs), fh, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    except Exception:  # no cache folder, a full disk: the next process builds them again
+        pass
+    return defs
 
 
 _DRIVER_HEAD = r"""
