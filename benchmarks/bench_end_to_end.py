@@ -1,6 +1,7 @@
 """End to end: `mmcsa-sym fit` on generated two-sheet clouds of 0.25, 0.5 and 1 million points.
 
 Run:  python benchmarks/bench_end_to_end.py [--sizes 250000,500000,1000000] [--workers 1]
+      python benchmarks/bench_end_to_end.py --sizes 1000000 --workers 2 --paired 3
 
 Each size is the noisy plane pair of the paper (d = 0.02, noise 22.5 % of d, (x, y) in
 [-0.5, 0.5]^2), written to a .npy file and fitted by the command line in a fresh process
@@ -59,6 +60,7 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
             str(out),
             "--quiet",
             "--no-preview",
+            "--overwrite",
             "--workers",
             str(workers),
         ],
@@ -83,12 +85,39 @@ def run(n_points: int, workers: int, tmp: Path) -> dict:
     }
 
 
+def paired_workers(sizes: list[int], workers: int, rounds: int) -> None:
+    """The speed-up of ``--workers`` from fits that alternate with one-worker fits.
+
+    A shared VM's speed drifts by up to 2x over minutes, so a one-worker run and a
+    many-worker run minutes apart say little; alternating them, each round's ratio of wall
+    times sees both at nearly the same speed. Prints every pair and the median ratio.
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            ratios = []
+            for r in range(rounds):
+                one = run(n, 1, Path(tmp))
+                many = run(n, workers, Path(tmp))
+                ratios.append(one["wall"] / many["wall"])
+                print(f"n={n:>8d}  round {r}: workers 1 {one['wall']:.1f} s, workers {workers} "
+                      f"{many['wall']:.1f} s, x{ratios[-1]:.2f}", flush=True)  # fmt: skip
+            print(f"n={n:>8d}  --workers {workers} vs 1 over {rounds} alternating rounds: "
+                  f"median x{np.median(ratios):.2f} (min {min(ratios):.2f}, max "
+                  f"{max(ratios):.2f})")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="250000,500000,1000000")
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--paired", type=int, default=0, metavar="ROUNDS",
+                    help="instead: ROUNDS of one fit with --workers 1 then one with --workers "
+                         "N (N from --workers), alternately, for each size")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
+    if args.paired:
+        paired_workers(sizes, args.workers, args.paired)
+        return
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
