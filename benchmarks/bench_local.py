@@ -1,6 +1,6 @@
 """Time per local model: the whole local stage, and SLSQP, IPOPT and Newton solves alone.
 
-Run:  python benchmarks/bench_local.py [--grid 16] [--k 200] [--repeats 3]
+Run:  python benchmarks/bench_local.py [--grid 16] [--k 200] [--repeats 3] [--paired 16]
 
 One process, one core, the same neighbourhoods for every method. The data are
 the paper's noisy thin walls (noise 22.5 % of the offset, seed 1): the plane
@@ -43,9 +43,9 @@ the models; batched ones: the spread over repeats), the ratio of the median to
 slsqp-fd, the err (14) of the target points, and their largest distance to
 IPOPT's (the stage rows against stage-ipopt).
 
-Last, ``--paired`` rounds time slsqp-fd on an eighth of the models and then the whole
-default stage, alternately (:func:`paired_ratios`): the median and p10-p90 of those ratios
-do not move with the machine's speed between the table's rows.
+Last, ``--paired`` rounds (default 16; 0 leaves them out) time slsqp-fd on an eighth of
+the models and then the whole default stage, alternately (:func:`paired_ratios`): the median
+and p10-p90 of those ratios do not move with the machine's speed between the table's rows.
 """
 
 from __future__ import annotations
