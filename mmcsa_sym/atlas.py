@@ -440,13 +440,13 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
         mine = np.isin(owner, wider)
         if mine.sum() >= 2 * (degree + 1) ** 2:
             pts = fit_pts[mine]
-    surface = _fit_following(pts, vertices[chart], spacing, smoothing, degree, normal)
+    surface, heights = _fit_following(pts, vertices[chart], spacing, smoothing, degree, normal)
     if not np.isfinite(np.asarray(surface.spline.c)).all():
         raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices is not finite")
     # FITPACK can return a spline that follows nothing (seen on a test sphere shell: heights
     # of 600 at the chart's own vertices, on a shell 0.6 across, and support nodes 7e4 away;
     # the support test, whose tolerance grows with the RMS height, kept them all).
-    off = float(np.median(np.abs(surface.height(vertices[chart]))))
+    off = float(np.median(np.abs(heights)))
     if not off <= spacing:
         raise SheetFitError(f"the spline of the chart of {len(chart)} mesh vertices does not "
                             f"follow them (median offset {off:.3g}, {spacing:.3g} apart): too "
@@ -455,20 +455,25 @@ def _fit_chart(chart: np.ndarray, normal: np.ndarray, vertices: np.ndarray,
                                                    graph_edges, kappa))
 
 
-#: Largest distance of a chart's vertices to its spline, in mesh spacings, before the knots are
-#: spread out (:func:`_fit_following`).
+#: Largest offset of a chart's vertices from its spline along the chart's plane normal, in mesh
+#: spacings, before the knots are spread out (:func:`_fit_following`).
 CHART_DEVIATION = 0.5
 
 
 def _fit_following(pts: np.ndarray, chart_pts: np.ndarray, spacing: float,
-                   smoothing: float | None, degree: int, normal: np.ndarray) -> BSplineSurface:
+                   smoothing: float | None, degree: int,
+                   normal: np.ndarray) -> tuple[BSplineSurface, np.ndarray]:  # fmt: skip
     """:func:`~mmcsa_sym.fitting.fit_surface` of a chart, knots two mesh spacings apart at
     the closest; where the spline then leaves the chart's own vertices by more than
     :data:`CHART_DEVIATION` spacings, again with knots 1.5x and 2.25x as far apart, keeping the
-    spline nearest the vertices. FITPACK's knot placement can leave a knot interval at the
-    chart's edge that its smoothing lets ripple: on a test sphere shell 21 spacings off at 8 of
-    a chart's 1060 vertices with knots 2 spacings apart, 0.09 and 0.02 with 2.5 and 3."""
-    best, worst = None, np.inf
+    spline nearest the vertices. Returns it and the vertices' offsets from it.
+
+    The offsets are the heights over the chart's plane (the distance is at most that, and a
+    height costs one spline evaluation where a distance needs a foot-point search). FITPACK's
+    knot placement can leave a knot interval at the chart's edge that its smoothing lets
+    ripple: on a test sphere shell 21 spacings off at 8 of a chart's 1060 vertices with knots
+    2 spacings apart, 0.09 and 0.02 with 2.5 and 3."""
+    best, heights, worst = None, None, np.inf
     for factor in (2.0, 3.0, 4.5):
         try:
             surface = fit_surface(pts, smoothing=smoothing, degree=degree, normal=normal,
@@ -477,13 +482,14 @@ def _fit_following(pts: np.ndarray, chart_pts: np.ndarray, spacing: float,
             if best is None:
                 raise  # the first fit's error is the chart's (callers act on its message)
             break
-        dev = float(np.max(surface.distance(chart_pts)))
+        h = surface.height(chart_pts)
+        dev = float(np.max(np.abs(h)))
         dev = dev if np.isfinite(dev) else np.inf  # a spline that is not finite is the worst
         if best is None or dev < worst:
-            best, worst = surface, dev
+            best, heights, worst = surface, h, dev
         if worst <= CHART_DEVIATION * spacing:
             break
-    return best
+    return best, heights
 
 
 def _chart_support(surface: BSplineSurface, pts: np.ndarray, normals: np.ndarray,

@@ -294,8 +294,8 @@ def test_a_chart_spline_that_leaves_its_vertices_is_refitted_with_wider_knots(mo
         def __init__(self, dev):
             self.dev = dev
 
-        def distance(self, pts):
-            return np.full(len(pts), self.dev)
+        def height(self, pts):
+            return np.full(len(pts), -self.dev)  # below the vertices: the offset's size counts
 
     calls = []
 
@@ -306,11 +306,12 @@ def test_a_chart_spline_that_leaves_its_vertices_is_refitted_with_wider_knots(mo
     monkeypatch.setattr(atlas, "fit_surface", fake_fit)
     pts = np.zeros((5, 3))
     # The first spline is not finite at the vertices, the second is within half a spacing.
-    got = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
+    got, heights = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
     assert got.dev == 0.3 and calls == [2.0, 3.0]
+    np.testing.assert_array_equal(heights, -0.3)  # the chosen spline's, for the caller's test
     calls.clear()
     monkeypatch.setattr(atlas, "CHART_DEVIATION", 0.1)  # none is good enough: the nearest wins
-    got = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
+    got, _ = atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))
     assert got.dev == 0.3 and calls == [2.0, 3.0, 4.5]
 
     def failing_wider(pts, *, knot_spacing, **kw):
@@ -319,4 +320,4 @@ def test_a_chart_spline_that_leaves_its_vertices_is_refitted_with_wider_knots(mo
         return Fake(5.0)
 
     monkeypatch.setattr(atlas, "fit_surface", failing_wider)
-    assert atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0])).dev == 5.0
+    assert atlas._fit_following(pts, pts, 1.0, None, 3, np.array([0.0, 0.0, 1.0]))[0].dev == 5.0

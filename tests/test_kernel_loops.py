@@ -161,7 +161,7 @@ def test_gauss_weights_check_their_shapes(kernels):
         kernels.gauss_weights(pts, centers, count, None)
     with pytest.raises(ValueError, match="normals"):
         kernels.gauss_weights(pts, centers, count, np.ones(2), normals=np.ones(3))
-    with pytest.raises(ValueError, match="counts"):
+    with pytest.raises(ValueError, match="count must be"):
         kernels.gauss_weights(pts, centers, np.array([4, 2]), np.ones(2))
 
 
@@ -186,3 +186,11 @@ def test_coinciding_neighbours_are_flagged_on_every_path():
     for compiled in (False, None):
         status, detail = _checks(model, q, w, length, count, compiled)
         assert np.all(status >= 0) and set(detail) == {"the weighted neighbours coincide"}
+
+
+def test_the_padded_loops_refuse_counts_beyond_their_rows(kernels):
+    pts, count = np.zeros((2, 3, 3)), np.array([3, 4])
+    with pytest.raises(ValueError, match="half_mean_distance: count must be"):
+        kernels.half_mean_distance(pts, count)
+    with pytest.raises(ValueError, match="weighted_cov: count must be"):
+        kernels.weighted_cov(pts, np.ones((2, 3)), count)

@@ -1487,6 +1487,7 @@ class Kernels:
         points = np.ascontiguousarray(points, dtype=float)
         count = np.ascontiguousarray(count, dtype=np.int64)
         m, size, dim = points.shape
+        _check_counts(count, m, size, "half_mean_distance")
         out = np.zeros(m)
         if m and size:
             soa = np.empty(size * dim)
@@ -1525,15 +1526,14 @@ class Kernels:
         args = [count, points, np.ascontiguousarray(centers, dtype=float)]
         opt = [None if a is None else np.ascontiguousarray(a, dtype=float)
                for a in (scale, rho, normals)]  # fmt: skip
-        # The C loop reads these shapes as given: no broadcasting, no NULL rho.
-        shapes = {"count": (count, (m,)), "centers": (args[2], (m, dim)),
-                  "scale": (opt[0], (m,)), "rho": (opt[1], (m,)), "normals": (opt[2], (m, dim))}
+        # The C loop reads these shapes as given: no broadcasting, and rho is not optional.
+        _check_counts(count, m, size, "gauss_weights")
+        shapes = {"centers": (args[2], (m, dim)), "scale": (opt[0], (m,)),
+                  "rho": (opt[1], (m,)), "normals": (opt[2], (m, dim))}  # fmt: skip
         for name, (a, shape) in shapes.items():
-            if (a is None and name in ("count", "centers", "rho")) or (
+            if (a is None and name in ("centers", "rho")) or (
                     a is not None and a.shape != shape):  # fmt: skip
                 raise ValueError(f"gauss_weights: {name} must have shape {shape}")
-        if m and (count.min() < 0 or count.max() > size):
-            raise ValueError(f"gauss_weights: counts must be within 0..{size}")
         out = np.zeros((m, size))
         work = np.empty(max(size, 1))
         ptr = [a.ctypes.data for a in args] + [None if a is None else a.ctypes.data for a in opt]
@@ -1588,8 +1588,9 @@ class Kernels:
             return None
         w = np.ascontiguousarray(w, dtype=float)
         count = np.ascontiguousarray(count, dtype=np.int64)
-        if w.shape != (m, size) or count.shape != (m,) or (m and count.max() > size):
-            raise ValueError("weighted_cov: w must be (m, K) and count (m,) within K")
+        _check_counts(count, m, size, "weighted_cov")
+        if w.shape != (m, size):
+            raise ValueError(f"weighted_cov: w must have shape {(m, size)}")
         out = np.zeros((m, dim, dim))
         if m and size:
             _raise_on(self._c["cov", False](m, size, dim, count.ctypes.data, q.ctypes.data,
@@ -1899,6 +1900,12 @@ class BoundObjective:
                 o[~poly] = v
             out[-1][~poly] = np.abs(out[0][~poly])  # a sum of nonnegative terms
         return tuple(out)
+
+
+def _check_counts(count: np.ndarray, m: int, size: int, who: str) -> None:
+    """The C loops read ``count[j]`` points of row j of a padded (m, size, ...) array."""
+    if count.shape != (m,) or (m and (count.min() < 0 or count.max() > size)):
+        raise ValueError(f"{who}: count must be (m,) = ({m},) with entries within 0..{size}")
 
 
 def _raise_on(status: int) -> None:
