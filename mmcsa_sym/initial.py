@@ -348,17 +348,28 @@ def _ksum(a: np.ndarray) -> np.ndarray:
     return np.cumsum(a, axis=1)[:, -1]
 
 
-def _gram(a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray:
+def _gram(a: np.ndarray, b: np.ndarray, w: np.ndarray, kernels=None,
+          block: int = 64) -> np.ndarray:  # fmt: skip
     """Weighted sums of outer products over the points: a (m, K, p), b (m, K, q), w (m, K).
+
+    Summed in point order (the C loop of ``kernels`` where compiled, else :func:`_ksum` over
+    blocks of rows; both give the same bits): :func:`numpy.matmul` hands the sum over K to
+    BLAS, whose blocking depends on K, so a row's guess would change with the padding of its
+    chunk, and a fit with its number of workers.
 
     Returns
     -------
     (m, p, q) float
         ``sum_k w[:, k] * a[:, k, :, None] * b[:, k, None, :]``.
     """
-    if min(a.shape[2], b.shape[2]) < 2:
-        return _ksum((a * w[:, :, None])[:, :, :, None] * b[:, :, None, :])
-    return np.matmul((a * w[:, :, None]).transpose(0, 2, 1), b)
+    fast = None if kernels is None else kernels.gram(a, b, w)
+    if fast is not None:
+        return fast
+    aw = a * w[:, :, None]
+    if len(a) <= block:
+        return _ksum(aw[:, :, :, None] * b[:, :, None, :])
+    return np.concatenate([_ksum(aw[i : i + block, :, :, None] * b[i : i + block, :, None, :])
+                           for i in range(0, len(a), block)])  # fmt: skip
 
 
 def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -373,16 +384,17 @@ def _contract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _wls_batch(design: np.ndarray, y: np.ndarray, w: np.ndarray, ridge: float = 0.0,
-               augmented: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+               augmented: np.ndarray | None = None, kernels=None) -> np.ndarray:  # fmt: skip
     """Weighted least squares of m problems: design (m, K, p), y (m, K), w (m, K) -> (m, p).
 
-    ``augmented`` is ``[design, y]`` (m, K, p + 1) where the caller has it already.
+    ``augmented`` is ``[design, y]`` (m, K, p + 1) where the caller has it already;
+    ``kernels`` sums the normal equations in C (:func:`_gram`).
     """
     p = design.shape[-1]
     # y as one more column of the right factor: one product gives the normal equations.
     if augmented is None:
         augmented = np.concatenate([design, y[:, :, None]], axis=2)
-    g = _gram(design, augmented, w)
+    g = _gram(design, augmented, w, kernels)
     a, b = g[:, :, :p], g[:, :, p]
     if ridge:
         a = a + ridge * np.eye(p)
@@ -576,7 +588,7 @@ def initial_guesses(
     wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
     centroid = _ksum(wn[:, :, None] * q)
     dq = q - centroid[:, None, :]
-    cov = _gram(dq, dq, wn)
+    cov = _gram(dq, dq, wn, kernels)
     _, vecs = np.linalg.eigh(cov)
     axes = vecs[:, :, ::-1].transpose(0, 2, 1).copy()
     if normals is not None:
@@ -596,7 +608,7 @@ def initial_guesses(
     heights = qr[:, :, -1]
     coords = np.matmul(qr, frame_e.T)
     design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
-    sol = _wls_batch(design, heights, w)
+    sol = _wls_batch(design, heights, w, kernels=kernels)
     resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
     values = np.where(w > 0, resid, 0.0)
     # The clustering runs row by row in the kernel library where it is compiled (the same
@@ -636,7 +648,7 @@ def initial_guesses(
     anchor = model.spec.anchor
     for order in orders:
         m_a = members[:, :, order[anchor]]
-        sol_c = _wls_batch(design, heights, w * m_a)
+        sol_c = _wls_batch(design, heights, w * m_a, kernels=kernels)
         n_init = e_d[None, :] - _contract(sol_c[:, None, 1:], frame_e.T[None])[:, 0]
         norm = np.linalg.norm(n_init, axis=1)
         x0 = np.zeros((m, model.n_variables))
@@ -659,7 +671,7 @@ def initial_guesses(
                 continue
             # The fit of g(c; theta) to the heights h - xi0: J theta ~ r at theta = 0.
             g = _gram(jac[j], np.concatenate([jac[j], r0[:, :, j, None]], axis=2),
-                      w * members[:, :, order[j]])  # fmt: skip
+                      w * members[:, :, order[j]], kernels)  # fmt: skip
             a, b = g[:, :, :p] + ridge * np.eye(p), g[:, :, p]
             x0[:, sl] = _ridge_solve(a, b, ridge)
         lo = np.arange(m, dtype=np.int64) * size

@@ -107,6 +107,25 @@ def test_gram_is_the_weighted_sum_of_outer_products(p, q, rng):
     w = rng.uniform(size=(5, 50))
     np.testing.assert_allclose(_gram(a, b, w), np.einsum("mk,mkp,mkq->mpq", w, a, b),
                                rtol=1e-13, atol=1e-13)  # fmt: skip
+    compiled = model_kernels(build_model("two-planes")).gram(a, b, w)
+    assert compiled is not None and np.array_equal(compiled, _gram(a, b, w))
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_gram_does_not_depend_on_the_padding_or_the_batch(compiled, rng):
+    # BLAS (numpy.matmul) blocks a sum over K by K: at K = 257 a row's sums came out
+    # different from the same row padded to 300, and a fit on 2 workers from one on 1.
+    kernels = model_kernels(build_model("two-planes")) if compiled else None
+    m, k = 70, 150
+    a, b = rng.normal(size=(m, k, 3)), rng.normal(size=(m, k, 4))
+    w = rng.uniform(size=(m, k))
+    ref = _gram(a, b, w, kernels)
+    for size in (151, 200, 256, 257, 300, 513):
+        pad = ((0, 0), (0, size - k), (0, 0))
+        got = _gram(np.pad(a, pad), np.pad(b, pad), np.pad(w, pad[:2]), kernels)
+        assert np.array_equal(got, ref), size
+    for sel in (np.arange(3), np.arange(m)[::-1], np.array([69])):
+        assert np.array_equal(_gram(a[sel], b[sel], w[sel], kernels), ref[sel])
 
 
 @pytest.mark.parametrize("name", ["gauss", "inverse-square"])

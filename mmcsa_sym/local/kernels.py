@@ -831,6 +831,29 @@ int mmcsa_weighted_cov(long long m, long long K, long long dim, const long long*
   return 0;
 }}
 
+/* out[j] = sum over i = 0..K-1 in order of (a[j, i, :] w[j, i]) b[j, i, :]^T, (p, r) per row:
+   the weighted Gram matrices of mmcsa_sym.initial._gram. A running sum from the first point, so
+   that neither the padded size K nor the batch changes a bit (BLAS blocks its sums by K). */
+int mmcsa_gram(long long m, long long K, long long p, long long r, const double* a,
+               const double* b, const double* w, double* out) {{
+  for (long long j = 0; j < m; ++j) {{
+    const double* aj = a + j * K * p;
+    const double* bj = b + j * K * r;
+    const double* wj = w + j * K;
+    double* o = out + j * p * r;
+    memset(o, 0, sizeof(double) * p * r);
+    for (long long i = 0; i < K; ++i) {{
+      const double* ai = aj + i * p;
+      const double* bi = bj + i * r;
+      for (long long t = 0; t < p; ++t) {{
+        double at = ai[t] * wj[i];
+        for (long long u = 0; u < r; ++u) o[t * r + u] += at * bi[u];
+      }}
+    }}
+  }}
+  return 0;
+}}
+
 /* out[j] = sum over the points lo[j] <= i < hi[j] of (sum_c w[i, c]) |q_i|^(2 power)
    (q: rows of dim, w: rows of nw): the scale of the objectives (mmcsa_sym.local.newton). */
 int mmcsa_power_sums(long long m, long long dim, long long nw, long long power,
@@ -1324,6 +1347,7 @@ _ARGTYPES_GAUSS = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 8
 _ARGTYPES_CHOLESKY = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 2 + [ctypes.c_double] + \
     [ctypes.c_void_p] * 3
 _ARGTYPES_COV = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 4
+_ARGTYPES_GRAM = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 4
 _ARGTYPES_POWER = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KMEANS = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KPLANES = [ctypes.c_longlong] * 5 + [ctypes.c_void_p] * 8
@@ -1334,6 +1358,7 @@ _LOOPS = {
     "gauss": ("mmcsa_gauss_weights", _ARGTYPES_GAUSS),
     "cholesky": ("mmcsa_cholesky_solve", _ARGTYPES_CHOLESKY),
     "cov": ("mmcsa_weighted_cov", _ARGTYPES_COV),
+    "gram": ("mmcsa_gram", _ARGTYPES_GRAM),
     "power": ("mmcsa_power_sums", _ARGTYPES_POWER),
     "kmeans": ("mmcsa_kmeans_1d", _ARGTYPES_KMEANS),
     "kplanes": ("mmcsa_kplanes", _ARGTYPES_KPLANES),
@@ -1595,6 +1620,36 @@ class Kernels:
         if m and size:
             _raise_on(self._c["cov", False](m, size, dim, count.ctypes.data, q.ctypes.data,
                                             w.ctypes.data, out.ctypes.data))  # fmt: skip
+        return out
+
+    def gram(self, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray | None:
+        """Weighted Gram matrices of m padded point sets in C, or None (not compiled).
+
+        Parameters
+        ----------
+        a : (m, K, p) float
+        b : (m, K, r) float
+        w : (m, K) float
+
+        Returns
+        -------
+        (m, p, r) float or None
+            ``sum_k (a[:, k, :] w[:, k])[:, None] * b[:, k, None, :]``, summed in point order
+            (:func:`mmcsa_sym.initial._gram` gives the same bits without the library).
+        """
+        if self._lib is None:
+            return None
+        a = np.ascontiguousarray(a, dtype=float)
+        b = np.ascontiguousarray(b, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
+        m, size, p = a.shape
+        if b.shape[:2] != (m, size) or w.shape != (m, size):
+            raise ValueError(f"gram: b must be ({m}, {size}, r) and w ({m}, {size})")
+        r = b.shape[2]
+        out = np.zeros((m, p, r))
+        if m and size and p and r:
+            _raise_on(self._c["gram", False](m, size, p, r, a.ctypes.data, b.ctypes.data,
+                                             w.ctypes.data, out.ctypes.data))  # fmt: skip
         return out
 
     def cholesky_solve(self, a: np.ndarray, b: np.ndarray,
