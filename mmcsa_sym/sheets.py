@@ -24,8 +24,9 @@ sheet 0. It is chosen as follows:
    the references'), signed so that the points' third central moment along a is positive, the
    normals get a positive mean component along a and sheet 0 is the lower side along a. Both
    the axis and its sign move with the points under a rigid motion, so the numbering does not
-   change. A cloud symmetric to round-off (third moment 0) falls back to the coordinate axis
-   where the mean normal is largest, positive.
+   change. A cloud symmetric to round-off (third moment 0), or flat to round-off (its spread
+   along a below 1e-9 of its size), falls back to the coordinate axis where the mean normal is
+   largest, positive.
 """
 
 from __future__ import annotations
@@ -250,8 +251,12 @@ def _global_sign(X: np.ndarray, N: np.ndarray, points: np.ndarray | None = None,
         axis = vec[:, 0]
         along = centred @ axis
         m3 = np.mean(along**3)
-        scale = np.mean(along**2) ** 1.5
-        if abs(m3) > 1e-9 * scale:
+        spread = np.mean(along**2)
+        scale = spread**1.5
+        # A cloud flat to round-off has no third moment: ``along`` is then rounding noise of
+        # the eigenvector, whose m3 against its own scale is random (and changes with LAPACK).
+        flat = spread <= (1e-9**2) * np.mean(np.einsum("ij,ij->i", centred, centred))
+        if not flat and abs(m3) > 1e-9 * scale:
             axis = axis if m3 > 0 else -axis
             return 1.0 if N.mean(axis=0) @ axis >= 0 else -1.0
     mean = N.mean(axis=0)
