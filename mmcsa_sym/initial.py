@@ -602,40 +602,22 @@ def initial_guesses(
     key[tie] = normal[tie, np.argmax(np.abs(normal[tie]), axis=1)] if np.any(tie) else key[tie]
     rot[key < 0, -1] *= -1.0
     rot[np.linalg.det(rot) < 0, 0] *= -1.0
-    qr = np.matmul(q, rot.transpose(0, 2, 1))
     e_d = np.eye(d)[-1]
     frame_e = np.array(frame_vectors(e_d))  # (nc, d)
+    # The split among the sheets runs row by row in the kernel library where it is compiled
+    # (the same algorithms in one pass over each row; 3x faster than the numpy passes).
+    split = None if s == 1 else kernels.linear_split(q, w, rot, frame_e, s, KMEANS_ITER,
+                                                     KPLANES_ITER)  # fmt: skip
+    if split is None:
+        qr, design, assign = _split_rows(q, w, rot, frame_e, s, kernels)
+    else:
+        qr, design, assign, redo = split
+        for j in np.flatnonzero(redo):  # a singular fit: numpy's least-norm one, row alone
+            one = _split_rows(q[j : j + 1], w[j : j + 1], rot[j : j + 1], frame_e, s, kernels)
+            qr[j], design[j], assign[j] = (a[0] for a in one)
     heights = qr[:, :, -1]
-    coords = np.matmul(qr, frame_e.T)
-    design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
-    sol = _wls_batch(design, heights, w, kernels=kernels)
-    resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
-    values = np.where(w > 0, resid, 0.0)
-    # The clustering runs row by row in the kernel library where it is compiled (the same
-    # algorithms; 10-20x faster than the numpy passes over (m, K, s) arrays).
-    centres = kernels.kmeans_1d(values, w, s, KMEANS_ITER) if s > 1 else None
-    if centres is None:
-        centres = _kmeans_1d_batch(values, w, s, KMEANS_ITER)
-    assign = nearest_column(resid[:, :, None] - centres[:, None, :])
-    if s > 1:
-        fast = kernels.kplanes(design, heights, w, assign, s, KPLANES_ITER)
-        if fast is None:
-            assign = _cluster_sheets_batch(design, heights, w, assign, s, KPLANES_ITER)
-        else:
-            clusters, singular = fast
-            # One row at a time: numpy's fit turns to lstsq for every row of a call once one
-            # is singular, which would make a row's clusters depend on its batch.
-            for j in np.flatnonzero(singular):
-                clusters[j] = _cluster_sheets_batch(
-                    design[j : j + 1], heights[j : j + 1], w[j : j + 1], assign[j : j + 1], s,
-                    KPLANES_ITER,
-                )[0]
-            assign = clusters
     if side < 0:
         assign = s - 1 - assign
-    members = assign[:, :, None] == np.arange(s)  # (m, K, s)
-    empty = _ksum(members * w[:, :, None]) <= 0
-    members = members | empty[:, None, :]
     best_x = np.zeros((m, model.n_variables))
     best_f = np.full(m, np.inf)
     families = len({c.expr for c in model.spec.components})
@@ -645,41 +627,126 @@ def initial_guesses(
         orders = _distinct_orders(model)
     else:
         raise NotImplementedError("initial_guesses: mixed families with s > 4")
-    anchor = model.spec.anchor
+    members = None
+    lo = np.arange(m, dtype=np.int64) * size
     for order in orders:
-        m_a = members[:, :, order[anchor]]
-        sol_c = _wls_batch(design, heights, w * m_a, kernels=kernels)
-        n_init = e_d[None, :] - _contract(sol_c[:, None, 1:], frame_e.T[None])[:, 0]
-        norm = np.linalg.norm(n_init, axis=1)
-        x0 = np.zeros((m, model.n_variables))
-        x0[:, :d] = n_init / norm[:, None]
-        x0[:, d] = sol_c[:, 0] / norm
-        r0 = _residuals_padded(kernels, x0, qr, length)  # (m, K, s) at theta = 0
-        jac = [np.zeros((m, size, sl.stop - sl.start)) for sl in model.param_slices]
-        for k in range(max((sl.stop - sl.start for sl in model.param_slices), default=0)):
-            xk = x0.copy()
-            for sl in model.param_slices:
-                if sl.start + k < sl.stop:
-                    xk[:, sl.start + k] = 1.0
-            rk = _residuals_padded(kernels, xk, qr, length)
-            for j, sl in enumerate(model.param_slices):
-                if sl.start + k < sl.stop:
-                    jac[j][:, :, k] = r0[:, :, j] - rk[:, :, j]  # g(e_k) - g(0)
-        for j, sl in enumerate(model.param_slices):
-            p = sl.stop - sl.start
-            if p == 0:
-                continue
-            # The fit of g(c; theta) to the heights h - xi0: J theta ~ r at theta = 0.
-            g = _gram(jac[j], np.concatenate([jac[j], r0[:, :, j, None]], axis=2),
-                      w * members[:, :, order[j]], kernels)  # fmt: skip
-            a, b = g[:, :, :p] + ridge * np.eye(p), g[:, :, p]
-            x0[:, sl] = _ridge_solve(a, b, ridge)
-        lo = np.arange(m, dtype=np.int64) * size
+        # The least squares run row by row in the kernel library where it is compiled (one
+        # pass over each row's points; 4x faster than the numpy passes below).
+        fast = kernels.linear_fit(design, qr, w, assign, order, frame_e, length, ridge,
+                                  RIDGE_ITER)  # fmt: skip
+        if fast is None or fast[1].any():
+            if members is None:
+                members = assign[:, :, None] == np.arange(s)  # (m, K, s)
+                empty = _ksum(members * w[:, :, None]) <= 0
+                members = members | empty[:, None, :]
+        if fast is None:
+            x0 = _fit_order(model, design, heights, qr, w, members, order, frame_e, length,
+                            kernels, ridge)  # fmt: skip
+        else:
+            x0, redo = fast
+            for j in np.flatnonzero(redo):  # a singular fit: numpy's, row alone
+                sl = slice(j, j + 1)
+                x0[j] = _fit_order(model, design[sl], heights[sl], qr[sl], w[sl], members[sl],
+                                   order, frame_e, length[sl], kernels, ridge)[0]  # fmt: skip
         f = kernels.value(lo, lo + size, x0, qr.reshape(m * size, d), w.reshape(-1), length)
         better = f < best_f
         best_x[better] = x0[better]
         best_f[better] = f[better]
     return rot, best_x
+
+
+def _split_rows(q, w, rot, frame_e, s: int, kernels=None):
+    """The split of m rows' points among s sheets (numpy; the C loops of ``kernels`` inside).
+
+    The plane fit of all weighted points in the frame ``rot``, the 1-D k-means of its
+    residuals, each point to its nearest centre, then the k-planes refinement.
+
+    Parameters
+    ----------
+    q : (m, K, d) float
+    w : (m, K) float
+    rot : (m, d, d) float
+    frame_e : (d - 1, d) float
+    s : int
+
+    Returns
+    -------
+    qr : (m, K, d) float
+    design : (m, K, d) float
+        [1, tangent coordinates].
+    assign : (m, K) int
+        Sheet of each point, ordered by height at the origin.
+    """
+    m, size, _ = q.shape
+    qr = np.matmul(q, rot.transpose(0, 2, 1))
+    heights = qr[:, :, -1]
+    coords = np.matmul(qr, frame_e.T)
+    design = np.concatenate([np.ones((m, size, 1)), coords], axis=2)
+    if s == 1:
+        return qr, design, np.zeros((m, size), dtype=np.int64)
+    sol = _wls_batch(design, heights, w, kernels=kernels)
+    resid = heights - _contract(design, sol[:, None, :])[:, :, 0]
+    values = np.where(w > 0, resid, 0.0)
+    centres = None if kernels is None else kernels.kmeans_1d(values, w, s, KMEANS_ITER)
+    if centres is None:
+        centres = _kmeans_1d_batch(values, w, s, KMEANS_ITER)
+    assign = nearest_column(resid[:, :, None] - centres[:, None, :])
+    fast = None if kernels is None else kernels.kplanes(design, heights, w, assign, s,
+                                                        KPLANES_ITER)  # fmt: skip
+    if fast is None:
+        return qr, design, _cluster_sheets_batch(design, heights, w, assign, s, KPLANES_ITER)
+    clusters, singular = fast
+    # One row at a time: numpy's fit turns to lstsq for every row of a call once one is
+    # singular, which would make a row's clusters depend on its batch.
+    for j in np.flatnonzero(singular):
+        clusters[j] = _cluster_sheets_batch(design[j : j + 1], heights[j : j + 1],
+                                            w[j : j + 1], assign[j : j + 1], s,
+                                            KPLANES_ITER)[0]  # fmt: skip
+    return qr, design, clusters
+
+
+#: Gauss-Newton steps of each per-family least-squares fit of the batched guess, at most.
+RIDGE_ITER = 8
+
+
+def _fit_order(model, design, heights, qr, w, members, order, frame_e, length, kernels,
+               ridge: float) -> np.ndarray:  # fmt: skip
+    """x0 (m, n_variables) of one assignment of clusters to sheets (numpy passes).
+
+    Sheet l fits the points ``members[:, :, order[l]]``: the anchored sheet's plane fit gives
+    n and xi, then each sheet's graph g(c; theta) = g(c; 0) + J(c) theta is fitted to its
+    points, J's columns being differences of residuals at theta = 0 and theta = e_k.
+    """
+    m, size, d = qr.shape
+    e_d = np.eye(d)[-1]
+    m_a = members[:, :, order[model.spec.anchor]]
+    sol_c = _wls_batch(design, heights, w * m_a, kernels=kernels)
+    n_init = e_d[None, :] - _contract(sol_c[:, None, 1:], frame_e.T[None])[:, 0]
+    norm = np.linalg.norm(n_init, axis=1)
+    x0 = np.zeros((m, model.n_variables))
+    x0[:, :d] = n_init / norm[:, None]
+    x0[:, d] = sol_c[:, 0] / norm
+    r0 = _residuals_padded(kernels, x0, qr, length)  # (m, K, s) at theta = 0
+    jac = [np.zeros((m, size, sl.stop - sl.start)) for sl in model.param_slices]
+    for k in range(max((sl.stop - sl.start for sl in model.param_slices), default=0)):
+        xk = x0.copy()
+        for sl in model.param_slices:
+            if sl.start + k < sl.stop:
+                xk[:, sl.start + k] = 1.0
+        rk = _residuals_padded(kernels, xk, qr, length)
+        for j, sl in enumerate(model.param_slices):
+            if sl.start + k < sl.stop:
+                jac[j][:, :, k] = r0[:, :, j] - rk[:, :, j]  # g(e_k) - g(0)
+    for j, sl in enumerate(model.param_slices):
+        p = sl.stop - sl.start
+        if p == 0:
+            continue
+        # The fit of g(c; theta) to the heights h - xi0: J theta ~ r at theta = 0.
+        g = _gram(jac[j], np.concatenate([jac[j], r0[:, :, j, None]], axis=2),
+                  w * members[:, :, order[j]], kernels)  # fmt: skip
+        a, b = g[:, :, :p] + ridge * np.eye(p), g[:, :, p]
+        x0[:, sl] = _ridge_solve(a, b, ridge, RIDGE_ITER)
+    return x0
 
 
 def _ridge_solve(a: np.ndarray, b: np.ndarray, ridge: float, n_iter: int = 8) -> np.ndarray:

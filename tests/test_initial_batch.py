@@ -277,3 +277,83 @@ def test_nearest_column_is_argmin_of_abs(s):
     np.testing.assert_array_equal(nearest_column(a), np.argmin(np.abs(a), axis=-1))
     b = a.reshape(40, 50, s)
     np.testing.assert_array_equal(nearest_column(b), np.argmin(np.abs(b), axis=-1))
+
+
+def _without_linear_c(monkeypatch):
+    """Make initial_guesses take its numpy passes (the C split and least squares refuse)."""
+    from mmcsa_sym.local.kernels import Kernels
+
+    monkeypatch.setattr(Kernels, "linear_split", lambda self, *a: None)
+    monkeypatch.setattr(Kernels, "linear_fit", lambda self, *a: None)
+
+
+@pytest.mark.parametrize("name", LINEAR)
+def test_compiled_guess_is_the_numpy_guess(name, rng, monkeypatch):
+    # The split among the sheets and the per-sheet least squares in C (one pass over each
+    # row's points, the Jacobian from the graph kernel) against the numpy passes (the
+    # Jacobian as differences of residuals): the same fit to rounding.
+    model = build_model(name)
+    kernels = model_kernels(model)
+    assert kernels.compiled
+    rows = _rows(rng, model.dim, model.s, m=24)
+    q, w = _padded(rows, 7)
+    length = rng.uniform(0.5, 2.0, len(rows))
+    for side in (1, -1):
+        rot, x0 = initial_guesses(model, q, w, length=length, side=side, kernels=kernels)
+        with monkeypatch.context() as mp:
+            _without_linear_c(mp)
+            rot_np, x_np = initial_guesses(model, q, w, length=length, side=side,
+                                           kernels=kernels)  # fmt: skip
+        np.testing.assert_array_equal(rot, rot_np)
+        np.testing.assert_allclose(x0, x_np, rtol=0, atol=1e-12)
+
+
+def test_compiled_split_is_the_numpy_split(rng):
+    from mmcsa_sym.initial import KMEANS_ITER, KPLANES_ITER, _split_rows
+    from mmcsa_sym.symbolic import frame_vectors
+
+    kernels = model_kernels("two-planes")
+    rows = _rows(rng, 3, 3, m=30)
+    q, w = _padded(rows, 5)
+    rot = np.linalg.qr(rng.normal(size=(len(rows), 3, 3)))[0]
+    frame = np.array(frame_vectors(np.eye(3)[-1]))
+    qr, design, assign, redo = kernels.linear_split(q, w, rot, frame, 3, KMEANS_ITER,
+                                                    KPLANES_ITER)  # fmt: skip
+    qr_np, design_np, assign_np = _split_rows(q, w, rot, frame, 3, kernels)
+    assert not redo.any()
+    np.testing.assert_allclose(qr, qr_np, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(design, design_np, rtol=0, atol=1e-15)
+    real = w > 0
+    np.testing.assert_array_equal(assign[real], assign_np[real])
+
+
+def test_a_singular_compiled_fit_is_redone_by_numpy(rng, monkeypatch):
+    # Row 1 has 38 points on one sheet and 2 on the other, which side = -1 makes the
+    # anchored one: its plane fit is singular in C, and that row alone gets numpy's fit (the
+    # others keep the C one).
+    import mmcsa_sym.initial as initial
+
+    model = build_model("two-planes")
+    kernels = model_kernels(model)
+    rows = _rows(rng, 3, 2, m=4)
+    uv = rng.uniform(-0.5, 0.5, (40, 2))
+    z = np.where(np.arange(40) < 38, -0.15, 0.0) + 1e-3 * rng.normal(size=40)
+    rows[1] = (np.column_stack([uv, z]), np.ones(40))
+    q, w = _padded(rows)
+    calls = []
+    real_fit = initial._fit_order
+
+    def spy(*args, **kwargs):
+        out = real_fit(*args, **kwargs)
+        calls.append(out)
+        return out
+
+    monkeypatch.setattr(initial, "_fit_order", spy)
+    _, x0 = initial_guesses(model, q, w, length=np.ones(4), side=-1, kernels=kernels)
+    assert len(calls) == 1 and calls[0].shape == (1, model.n_variables)
+    np.testing.assert_array_equal(x0[1], calls[0][0])
+    # The other rows as numpy fits them. (Not row 1: its fit is singular to rounding, and the
+    # rounding of its split's coordinates, C's or numpy's, decides its digits.)
+    _without_linear_c(monkeypatch)
+    _, x_np = initial_guesses(model, q, w, length=np.ones(4), side=-1, kernels=kernels)
+    np.testing.assert_allclose(x0[[0, 2, 3]], x_np[[0, 2, 3]], rtol=0, atol=1e-12)

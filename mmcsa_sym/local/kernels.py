@@ -212,6 +212,9 @@ class _KernelDefs:
     frame: ca.Function  # x -> the frame quantities of the chain kernels (one model)
     #: The objectives that are polynomials in q (mmcsa_sym.local.polynomial).
     moments: dict[str, MomentDefs]
+    #: (x, q, L, frame) -> (r (s,), dr_l/dtheta_l of every sheet l, concatenated): the
+    #: per-sheet least squares of the batched initial guess (``Kernels.linear_fit``).
+    graph: ca.Function
 
     def functions(self) -> list[ca.Function]:
         """The functions of the compiled library."""
@@ -222,7 +225,7 @@ class _KernelDefs:
                 out.append(obj.derivatives)
         for mom in self.moments.values():
             out += [mom.acc, mom.value, mom.derivatives]
-        return [*out, self.residuals, self.frame]
+        return [*out, self.residuals, self.frame, self.graph]
 
 
 #: The objectives with kernels: (3), and the assignment refit of
@@ -367,6 +370,26 @@ def _graph_residuals(model: SymbolicModel, y, length) -> list:
     return [y[0] - y[d] - sympy_to_casadi(g, mapping) for g in model.graphs]
 
 
+def _graph_kernel(name, model: SymbolicModel, x, q, length) -> ca.Function:
+    """(x, q, L, frame) -> (r, J): the residuals of one point and, for each sheet l, the
+    derivatives of r_l in its own parameters theta_l, concatenated in the order of x.
+
+    Like the accumulated kernels, it reads the tangents from the model's frame (computed once
+    per model), not from n: a point costs its dot products and the graphs.
+    """
+    d = model.dim
+    frame = ca.SX.sym("frame", _frame_quantities(ca.SX.sym("n", d), d).numel())
+    n, tangents, _, _ = _unpack_frame(frame, d)
+    y = ca.SX.sym("y", model.n_variables)
+    res = _graph_residuals(model, y, length)
+    own = [ca.jacobian(r, y[sl]) if sl.stop > sl.start else ca.SX(1, 0)
+           for r, sl in zip(res, model.param_slices, strict=True)]  # fmt: skip
+    outputs = [ca.vertcat(*res), ca.vertcat(*[ca.vec(j) for j in own])]
+    y_val = ca.vertcat(ca.dot(q, n), *[ca.dot(q, t) for t in tangents], x[d:])
+    outputs = ca.substitute(outputs, [y], [y_val])
+    return ca.Function(name, [x, q, length, frame], _dense(*outputs), _CSE)
+
+
 def _objective(name, model, x, q, w, length, f, psi_of, n_weights: int) -> _Objective:
     hess, grad = ca.hessian(f, x)
     upper = ca.triu(hess)
@@ -425,13 +448,14 @@ def _build_defs(model: SymbolicModel) -> _KernelDefs:
     }
     residuals = ca.Function(f"{tag}_res", [x, q, length], _dense(ca.vertcat(*res)))
     frame = ca.Function(f"{tag}_frame", [x], _dense(_frame_quantities(x[:d], d)))
+    graph = _graph_kernel(f"{tag}_graph", model, x, q, length)
     moments = {}
     for name, obj in objectives.items():
         mom = moment_functions(f"{tag}_{name}", model, name, obj.rows, obj.cols,
                                obj.acc.n_instructions())  # fmt: skip
         if mom is not None:
             moments[name] = mom
-    return _KernelDefs(objectives, residuals, frame, moments)
+    return _KernelDefs(objectives, residuals, frame, moments, graph)
 
 
 # Every fresh process would rebuild the symbolic kernels only to find its compiled library
@@ -877,19 +901,35 @@ int mmcsa_power_sums(long long m, long long dim, long long nw, long long power,
    the same algorithms as its numpy versions, which remain the reference without a compiler.
    Not kernels of the model either. */
 
-/* Stable merge sort of idx[0..n) by key (ties keep index order); tmp has n entries. */
-static void sort_by_key(long long* idx, long long* tmp, long long n, const double* key) {{
+/* Stable merge sort of idx[0..n) by key (ties keep index order); tmp has n entries, ka and
+   kb n doubles each. The keys travel with the indices and each merge step is branch-free (a
+   data-dependent branch mispredicts on every other step: 1.6x slower for K = 240). */
+static void sort_by_key(long long* idx, long long* tmp, long long n, const double* key,
+                        double* ka, double* kb) {{
+  long long *src = idx, *dst = tmp;
+  double *ks = ka, *kd = kb;
+  for (long long i = 0; i < n; ++i) ks[i] = key[idx[i]];
   for (long long width = 1; width < n; width *= 2) {{
     for (long long lo = 0; lo < n; lo += 2 * width) {{
       long long mid = lo + width < n ? lo + width : n;
       long long hi = lo + 2 * width < n ? lo + 2 * width : n;
       long long i = lo, j = mid, k = lo;
-      while (i < mid && j < hi) tmp[k++] = key[idx[j]] < key[idx[i]] ? idx[j++] : idx[i++];
-      while (i < mid) tmp[k++] = idx[i++];
-      while (j < hi) tmp[k++] = idx[j++];
+      while (i < mid && j < hi) {{
+        long long t = ks[j] < ks[i];
+        long long pick = t ? j : i;  /* a conditional move, not a branch */
+        kd[k] = ks[pick];
+        dst[k] = src[pick];
+        ++k;
+        j += t;
+        i += 1 - t;
+      }}
+      for (; i < mid; ++i, ++k) {{ kd[k] = ks[i]; dst[k] = src[i]; }}
+      for (; j < hi; ++j, ++k) {{ kd[k] = ks[j]; dst[k] = src[j]; }}
     }}
-    memcpy(idx, tmp, sizeof(long long) * n);
+    long long* t = src; src = dst; dst = t;
+    double* u = ks; ks = kd; kd = u;
   }}
+  if (src != idx) memcpy(idx, src, sizeof(long long) * n);
 }}
 
 static void sort_small(double* c, long long s) {{
@@ -901,12 +941,11 @@ static void sort_small(double* c, long long s) {{
   }}
 }}
 
-/* Weighted 1-D k-means (s >= 2) of m rows of K values (zero weights are padding), as
+/* Weighted 1-D k-means (s >= 2) of one row of K values (zero weights are padding), as
    initial._kmeans_1d_batch: quantile start, then Lloyd steps on the sorted values by
-   prefix sums until the intervals stop changing. centres: m x s, sorted. work: 6 K + 2. */
-int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
-                    const double* values, const double* w, double* centres, double* work,
-                    long long* iwork) {{
+   prefix sums until the intervals stop changing. c: s, sorted. work: 6 K + 2. */
+static void kmeans_row(long long K, long long s, long long n_iter, const double* v,
+                       const double* wr, double* c, double* work, long long* iwork) {{
   double* key = work;
   double* vs = key + K;
   double* ws = vs + K;
@@ -917,63 +956,66 @@ int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
   long long* edges = tmp + K;
   long long* e = edges + s + 1;
   double mids[64];
-  if (s < 2 || s > 64) return 1;
-  for (long long r = 0; r < m; ++r) {{
-    const double* v = values + r * K;
-    const double* wr = w + r * K;
-    double* c = centres + r * s;
-    long long n_real = 0;
-    for (long long i = 0; i < K; ++i) {{
-      key[i] = wr[i] > 0 ? v[i] : INFINITY;
-      n_real += wr[i] > 0;
-      idx[i] = i;
+  long long n_real = 0;
+  for (long long i = 0; i < K; ++i) {{
+    key[i] = wr[i] > 0 ? v[i] : INFINITY;
+    n_real += wr[i] > 0;
+    idx[i] = i;
+  }}
+  sort_by_key(idx, tmp, K, key, vs, ws);  /* vs and ws are filled after it */
+  cum_w[0] = 0.0;
+  cum_wv[0] = 0.0;
+  for (long long i = 0; i < K; ++i) {{
+    vs[i] = v[idx[i]];
+    ws[i] = wr[idx[i]];
+    cum_w[i + 1] = cum_w[i] + ws[i];
+    cum_wv[i + 1] = cum_wv[i] + ws[i] * (ws[i] > 0 ? vs[i] : 0.0);
+  }}
+  double total = cum_w[K] > 0 ? cum_w[K] : 1.0;
+  for (long long j = 0; j < s; ++j) {{
+    double t = (j + 0.5) / s;
+    long long below = 0;
+    for (long long i = 0; i < K; ++i) below += cum_w[i + 1] / total < t;
+    long long hi = below < K - 1 ? below : K - 1;
+    long long lo = hi - 1 > 0 ? hi - 1 : 0;
+    double c_lo = cum_w[lo + 1] / total, c_hi = cum_w[hi + 1] / total;
+    double gap = c_hi - c_lo;
+    double frac = gap > 0 ? (t - c_lo) / gap : 1.0;
+    frac = frac < 0.0 ? 0.0 : (frac > 1.0 ? 1.0 : frac);
+    c[j] = hi == 0 ? vs[hi] : vs[lo] + frac * (vs[hi] - vs[lo]);
+  }}
+  sort_small(c, s);
+  for (long long j = 0; j <= s; ++j) edges[j] = -1;
+  for (long long it = 0; it < n_iter; ++it) {{
+    for (long long j = 0; j + 1 < s; ++j) mids[j] = 0.5 * (c[j] + c[j + 1]);
+    e[0] = 0;
+    e[s] = n_real;
+    for (long long j = 0; j + 1 < s; ++j) {{
+      long long cut = 0;
+      for (long long i = 0; i < K; ++i) cut += key[i] <= mids[j];
+      e[j + 1] = cut;
     }}
-    sort_by_key(idx, tmp, K, key);
-    cum_w[0] = 0.0;
-    cum_wv[0] = 0.0;
-    for (long long i = 0; i < K; ++i) {{
-      vs[i] = v[idx[i]];
-      ws[i] = wr[idx[i]];
-      cum_w[i + 1] = cum_w[i] + ws[i];
-      cum_wv[i + 1] = cum_wv[i] + ws[i] * (ws[i] > 0 ? vs[i] : 0.0);
+    int moved = 0;
+    for (long long j = 0; j <= s; ++j) {{
+      moved |= e[j] != edges[j];
+      edges[j] = e[j];
     }}
-    double total = cum_w[K] > 0 ? cum_w[K] : 1.0;
+    if (!moved) break;
     for (long long j = 0; j < s; ++j) {{
-      double t = (j + 0.5) / s;
-      long long below = 0;
-      for (long long i = 0; i < K; ++i) below += cum_w[i + 1] / total < t;
-      long long hi = below < K - 1 ? below : K - 1;
-      long long lo = hi - 1 > 0 ? hi - 1 : 0;
-      double c_lo = cum_w[lo + 1] / total, c_hi = cum_w[hi + 1] / total;
-      double gap = c_hi - c_lo;
-      double frac = gap > 0 ? (t - c_lo) / gap : 1.0;
-      frac = frac < 0.0 ? 0.0 : (frac > 1.0 ? 1.0 : frac);
-      c[j] = hi == 0 ? vs[hi] : vs[lo] + frac * (vs[hi] - vs[lo]);
+      double tot = cum_w[e[j + 1]] - cum_w[e[j]];
+      if (tot > 0) c[j] = (cum_wv[e[j + 1]] - cum_wv[e[j]]) / tot;
     }}
     sort_small(c, s);
-    for (long long j = 0; j <= s; ++j) edges[j] = -1;
-    for (long long it = 0; it < n_iter; ++it) {{
-      for (long long j = 0; j + 1 < s; ++j) mids[j] = 0.5 * (c[j] + c[j + 1]);
-      e[0] = 0;
-      e[s] = n_real;
-      for (long long j = 0; j + 1 < s; ++j) {{
-        long long cut = 0;
-        for (long long i = 0; i < K; ++i) cut += key[i] <= mids[j];
-        e[j + 1] = cut;
-      }}
-      int moved = 0;
-      for (long long j = 0; j <= s; ++j) {{
-        moved |= e[j] != edges[j];
-        edges[j] = e[j];
-      }}
-      if (!moved) break;
-      for (long long j = 0; j < s; ++j) {{
-        double tot = cum_w[e[j + 1]] - cum_w[e[j]];
-        if (tot > 0) c[j] = (cum_wv[e[j + 1]] - cum_wv[e[j]]) / tot;
-      }}
-      sort_small(c, s);
-    }}
   }}
+}}
+
+/* kmeans_row of m rows. centres: m x s. */
+int mmcsa_kmeans_1d(long long m, long long K, long long s, long long n_iter,
+                    const double* values, const double* w, double* centres, double* work,
+                    long long* iwork) {{
+  if (s < 2 || s > 64) return 1;
+  for (long long r = 0; r < m; ++r)
+    kmeans_row(K, s, n_iter, values + r * K, w + r * K, centres + r * s, work, iwork);
   return 0;
 }}
 
@@ -1009,82 +1051,162 @@ static int solve_small(double* a, double* b, long long p) {{
   return 0;
 }}
 
-/* k-planes of m rows, as initial._cluster_sheets_batch: points reassigned to the nearest of
-   s weighted least-squares fits h ~ design . coef until the assignment is stable. out:
-   the clusters ranked by coef[.., 0]; status 0, 1 (a cluster too small: out = init) or
-   2 (a singular fit: the caller redoes the row). coef: m x s x p. */
+/* k-planes of one row, as initial._cluster_sheets_batch: points reassigned to the nearest of
+   s weighted least-squares fits h ~ design . coef until the assignment is stable. o: the
+   clusters ranked by coef[.., 0]; returns 0, 1 (a cluster too small: o = init) or 2 (a
+   singular fit: the caller redoes the row). cr: s x p; ar: K. */
+static long long kplanes_row(long long K, long long p, long long s, long long n_iter,
+                             const double* dr, const double* hr, const double* wr,
+                             const long long* ir, long long* o, double* cr, long long* ar) {{
+  /* Every cluster's normal equations in one pass over the points (each in point order, as
+     s passes would sum them): a branch on the cluster of each point mispredicts. */
+  double a[64 * 64], b[64 * 8];
+  long long n[64];
+  long long status = 0;
+  memcpy(ar, ir, sizeof(long long) * K);
+  memset(cr, 0, sizeof(double) * s * p);
+  for (long long it = 0; it < n_iter && status == 0; ++it) {{
+    memset(a, 0, sizeof(double) * s * p * p);
+    memset(b, 0, sizeof(double) * s * p);
+    memset(n, 0, sizeof(long long) * s);
+    for (long long i = 0; i < K; ++i) {{
+      const double* di = dr + i * p;
+      double* ac = a + ar[i] * p * p;
+      double* bc = b + ar[i] * p;
+      n[ar[i]] += wr[i] > 0;
+      for (long long j = 0; j < p; ++j) {{
+        double wd = wr[i] * di[j];
+        for (long long l = 0; l < p; ++l) ac[j * p + l] += wd * di[l];
+        bc[j] += wd * hr[i];
+      }}
+    }}
+    for (long long c = 0; c < s; ++c)
+      if (n[c] < p) status = 1;
+    if (status) break;
+    for (long long c = 0; c < s && status == 0; ++c) {{
+      if (solve_small(a + c * p * p, b + c * p, p)) status = 2;
+      else memcpy(cr + c * p, b + c * p, sizeof(double) * p);
+    }}
+    if (status) break;
+    int same = 1;
+    for (long long i = 0; i < K; ++i) {{  /* the new assignment in o; o is ranked last */
+      const double* di = dr + i * p;
+      long long best = 0;
+      double best_r = INFINITY;
+      for (long long c = 0; c < s; ++c) {{
+        double fit = 0.0;
+        for (long long j = 0; j < p; ++j) fit += di[j] * cr[c * p + j];
+        double res = fabs(hr[i] - fit);
+        if (res < best_r) {{ best_r = res; best = c; }}
+      }}
+      o[i] = best;
+      if (best != ar[i] && wr[i] != 0) same = 0;
+    }}
+    if (same) break;
+    memcpy(ar, o, sizeof(long long) * K);
+  }}
+  if (status == 1) {{
+    memcpy(o, ir, sizeof(long long) * K);
+    return status;
+  }}
+  long long order[64], rank[64];
+  double k0[64];
+  for (long long c = 0; c < s; ++c) {{ order[c] = c; k0[c] = cr[c * p]; }}
+  for (long long i = 1; i < s; ++i) {{
+    long long v = order[i], j = i - 1;
+    while (j >= 0 && k0[order[j]] > k0[v]) {{ order[j + 1] = order[j]; --j; }}
+    order[j + 1] = v;
+  }}
+  for (long long c = 0; c < s; ++c) rank[order[c]] = c;
+  for (long long i = 0; i < K; ++i) o[i] = rank[ar[i]];
+  return status;
+}}
+
+/* kplanes_row of m rows: out and assign m x K, coef m x s x p, status m. */
 int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long n_iter,
                   const double* design, const double* heights, const double* w,
                   const long long* init, long long* out, double* coef, long long* status,
                   long long* assign) {{
-  double a[64], b[8];
   if (p > 8 || s > 64) return 1;
+  for (long long r = 0; r < m; ++r)
+    status[r] = kplanes_row(K, p, s, n_iter, design + r * K * p, heights + r * K, w + r * K,
+                            init + r * K, out + r * K, coef + r * s * p, assign + r * K);
+  return 0;
+}}
+
+/* The sheet split of the batched "cluster" guess (initial.initial_guesses), row by row: the
+   rotated points qr = q rot^T, the design [1, c] of the tangent coordinates c = qr frame^T
+   (frame: d - 1 rows of d), the plane fit of the heights qr[.., d - 1] over all weighted
+   points, the 1-D k-means of its residuals, each point to its nearest centre (the first of
+   ties), then the k-planes refinement. qr: m x K x d, design: m x K x d, assign: m x K.
+   status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
+   redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
+   2 (s + 1). */
+int mmcsa_linear_split(long long m, long long K, long long d, long long s, long long n_kmeans,
+                       long long n_kplanes, const double* q, const double* w,
+                       const double* rot, const double* frame, double* qr, double* design,
+                       long long* assign, long long* status, double* work,
+                       long long* iwork) {{
+  double a[64], b[8], centres[64];
+  const long long p = d;
+  if (d < 2 || d > 8 || s < 2 || s > 64) return 1;
+  double* values = work + 6 * K + 2;
+  double* coef = values + K;
+  long long* init = iwork + 2 * K + 2 * (s + 1);
+  long long* ar = init + K;
   for (long long r = 0; r < m; ++r) {{
-    const double* dr = design + r * K * p;
-    const double* hr = heights + r * K;
+    const double* qj = q + r * K * d;
+    const double* rj = rot + r * d * d;
     const double* wr = w + r * K;
-    const long long* ir = init + r * K;
-    long long* ar = assign + r * K;
-    double* cr = coef + r * s * p;
-    memcpy(ar, ir, sizeof(long long) * K);
-    memset(cr, 0, sizeof(double) * s * p);
-    status[r] = 0;
-    for (long long it = 0; it < n_iter && status[r] == 0; ++it) {{
-      for (long long c = 0; c < s; ++c) {{
-        long long n = 0;
-        for (long long i = 0; i < K; ++i) n += ar[i] == c && wr[i] > 0;
-        if (n < p) status[r] = 1;
+    double* qo = qr + r * K * d;
+    double* dr = design + r * K * p;
+    for (long long i = 0; i < K; ++i) {{
+      for (long long t = 0; t < d; ++t) {{
+        double acc = 0.0;
+        for (long long u = 0; u < d; ++u) acc += qj[i * d + u] * rj[t * d + u];
+        qo[i * d + t] = acc;
       }}
-      if (status[r]) break;
-      for (long long c = 0; c < s && status[r] == 0; ++c) {{
-        memset(a, 0, sizeof(double) * p * p);
-        memset(b, 0, sizeof(double) * p);
-        for (long long i = 0; i < K; ++i) {{
-          if (ar[i] != c) continue;
-          const double* di = dr + i * p;
-          for (long long j = 0; j < p; ++j) {{
-            double wd = wr[i] * di[j];
-            for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
-            b[j] += wd * hr[i];
-          }}
-        }}
-        if (solve_small(a, b, p)) status[r] = 2;
-        else memcpy(cr + c * p, b, sizeof(double) * p);
+      dr[i * p] = 1.0;
+      for (long long t = 0; t + 1 < d; ++t) {{
+        double acc = 0.0;
+        for (long long u = 0; u < d; ++u) acc += qo[i * d + u] * frame[t * d + u];
+        dr[i * p + 1 + t] = acc;
       }}
-      if (status[r]) break;
-      long long* fresh = out + r * K;  /* the new assignment; out is written last */
-      int same = 1;
-      for (long long i = 0; i < K; ++i) {{
-        const double* di = dr + i * p;
-        long long best = 0;
-        double best_r = INFINITY;
-        for (long long c = 0; c < s; ++c) {{
-          double fit = 0.0;
-          for (long long j = 0; j < p; ++j) fit += di[j] * cr[c * p + j];
-          double res = fabs(hr[i] - fit);
-          if (res < best_r) {{ best_r = res; best = c; }}
-        }}
-        fresh[i] = best;
-        if (best != ar[i] && wr[i] != 0) same = 0;
-      }}
-      if (same) break;
-      memcpy(ar, fresh, sizeof(long long) * K);
     }}
-    long long* o = out + r * K;
-    if (status[r] == 1) {{
-      memcpy(o, ir, sizeof(long long) * K);
+    memset(a, 0, sizeof(double) * p * p);
+    memset(b, 0, sizeof(double) * p);
+    for (long long i = 0; i < K; ++i) {{
+      const double* di = dr + i * p;
+      double h = qo[i * d + d - 1];
+      for (long long j = 0; j < p; ++j) {{
+        double wd = di[j] * wr[i];
+        for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
+        b[j] += wd * h;
+      }}
+    }}
+    if (solve_small(a, b, p)) {{
+      status[r] = 3;
       continue;
     }}
-    long long order[64], rank[64];
-    double k0[64];
-    for (long long c = 0; c < s; ++c) {{ order[c] = c; k0[c] = cr[c * p]; }}
-    for (long long i = 1; i < s; ++i) {{
-      long long v = order[i], j = i - 1;
-      while (j >= 0 && k0[order[j]] > k0[v]) {{ order[j + 1] = order[j]; --j; }}
-      order[j + 1] = v;
+    for (long long i = 0; i < K; ++i) {{
+      double fit = 0.0;
+      for (long long j = 0; j < p; ++j) fit += dr[i * p + j] * b[j];
+      values[i] = wr[i] > 0 ? qo[i * d + d - 1] - fit : 0.0;
     }}
-    for (long long c = 0; c < s; ++c) rank[order[c]] = c;
-    for (long long i = 0; i < K; ++i) o[i] = rank[ar[i]];
+    kmeans_row(K, s, n_kmeans, values, wr, centres, work, iwork);
+    for (long long i = 0; i < K; ++i) {{
+      /* nearest_column of (resid - centre): resid is the value of every point (padding: 0) */
+      long long best = 0;
+      double best_r = fabs(values[i] - centres[0]);
+      for (long long c = 1; c < s; ++c) {{
+        double res = fabs(values[i] - centres[c]);
+        if (res < best_r || (isnan(res) && !isnan(best_r))) {{ best_r = res; best = c; }}
+      }}
+      init[i] = best;
+    }}
+    double* heights = values;  /* the values are not needed any more */
+    for (long long i = 0; i < K; ++i) heights[i] = qo[i * d + d - 1];
+    status[r] = kplanes_row(K, p, s, n_kplanes, dr, heights, wr, init, assign + r * K, coef, ar);
   }}
   return 0;
 }}
@@ -1107,6 +1229,134 @@ int {res}_eval(long long m, const long long* lo, const long long* hi, const doub
       res[0] = out + row * S;
       int status = {res}(arg, res, iw, work, 0);
       if (status) return status;
+    }}
+  }}
+  return 0;
+}}
+
+int {graph}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
+
+/* The per-sheet least squares of the batched "cluster" guess (initial.initial_guesses) of a
+   model linear in its parameters, row by row. Sheet l's points are those of cluster order[l]
+   (all points where that cluster has no weight). The plane fit h ~ design . c of the
+   anchored sheet's points gives n = e_d - sum_t c[1 + t] frame_e[t] and xi (normalised by
+   |n|); then each other sheet's graph g_l(c; theta) = g_l(c; 0) + J_l theta is fitted to its
+   points by ridge-regularised Gauss-Newton steps from theta = 0 (initial._ridge_solve), with
+   J_l = -dr_l/dtheta_l from the graph kernel. design, q: m x K x D (q rotated, normalised),
+   w, assign: m x K, start/stop: the S parameter slices of x. x: m x NV (out). status: 0, or 1
+   where a fit is singular (the caller redoes the row with numpy). */
+int {res}_linear_fit(long long m, long long K, const long long* order, long long anchor,
+                     const long long* start, const long long* stop, const double* frame_e,
+                     const double* design, const double* q, const double* w,
+                     const long long* assign, const double* L, double ridge, long long n_iter,
+                     double* x, long long* status) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  casadi_real frame[NFRAME];
+  double r0[S], dr[NV], wsum[S], g[S * 72], a[64], plain[64], rhs[8], theta[8], n[D];
+  int empty[S];
+  long long off[S];
+  for (long long l = 0; l < S; ++l) {{
+    if (stop[l] - start[l] > 8) return 1;
+    off[l] = l == 0 ? 0 : off[l - 1] + (stop[l - 1] - start[l - 1]);
+  }}
+  for (long long j = 0; j < m; ++j) {{
+    const double* dj = design + j * K * D;
+    const double* qj = q + j * K * D;
+    const double* wj = w + j * K;
+    const long long* aj = assign + j * K;
+    double* xj = x + j * NV;
+    status[j] = 0;
+    for (long long c = 0; c < S; ++c) wsum[c] = 0.0;
+    for (long long i = 0; i < K; ++i) wsum[aj[i]] += wj[i];
+    for (long long c = 0; c < S; ++c) empty[c] = !(wsum[c] > 0);
+    long long ca = order[anchor];
+    memset(a, 0, sizeof(double) * D * D);
+    memset(rhs, 0, sizeof(double) * D);
+    for (long long i = 0; i < K; ++i) {{
+      double mw = (aj[i] == ca || empty[ca]) ? wj[i] : 0.0;
+      if (mw == 0.0) continue;
+      const double* di = dj + i * D;
+      for (long long t = 0; t < D; ++t) {{
+        double wd = di[t] * mw;
+        for (long long u = 0; u < D; ++u) a[t * D + u] += wd * di[u];
+        rhs[t] += wd * qj[i * D + D - 1];
+      }}
+    }}
+    if (solve_small(a, rhs, D)) {{
+      status[j] = 1;
+      continue;
+    }}
+    double norm2 = 0.0;
+    for (long long u = 0; u < D; ++u) {{
+      double acc = rhs[1] * frame_e[u];
+      for (long long t = 1; t + 1 < D; ++t) acc += rhs[1 + t] * frame_e[t * D + u];
+      n[u] = (u == D - 1 ? 1.0 : 0.0) - acc;
+      norm2 += n[u] * n[u];
+    }}
+    double norm = sqrt(norm2);
+    memset(xj, 0, sizeof(double) * NV);
+    for (long long u = 0; u < D; ++u) xj[u] = n[u] / norm;
+    xj[D] = rhs[0] / norm;
+    arg[0] = xj;
+    res[0] = frame;
+    int code = {frame}(arg, res, iw, work, 0);
+    if (code) return code;
+    memset(g, 0, sizeof(double) * S * 72);
+    arg[2] = L + j;
+    arg[3] = frame;
+    for (long long i = 0; i < K; ++i) {{
+      if (wj[i] == 0.0) continue;
+      arg[1] = qj + i * D;
+      res[0] = r0;
+      res[1] = dr;
+      code = {graph}(arg, res, iw, work, 0);
+      if (code) return code;
+      for (long long l = 0; l < S; ++l) {{
+        long long p = stop[l] - start[l];
+        if (p == 0 || !(aj[i] == order[l] || empty[order[l]])) continue;
+        const double* jl = dr + off[l];
+        double* gl = g + l * 72;
+        for (long long t = 0; t < p; ++t) {{
+          double at = -jl[t] * wj[i];
+          for (long long u = 0; u < p; ++u) gl[t * (p + 1) + u] += at * -jl[u];
+          gl[t * (p + 1) + p] += at * r0[l];
+        }}
+      }}
+    }}
+    for (long long l = 0; l < S && status[j] == 0; ++l) {{
+      long long p = stop[l] - start[l];
+      if (p == 0) continue;
+      const double* gl = g + l * 72;
+      for (long long t = 0; t < p; ++t) {{
+        theta[t] = 0.0;
+        for (long long u = 0; u < p; ++u) {{
+          double v = gl[t * (p + 1) + u] + (t == u ? ridge : 0.0);
+          plain[t * p + u] = v - (t == u ? ridge : 0.0);
+        }}
+      }}
+      for (long long it = 0; it < n_iter; ++it) {{
+        double big = 0.0;
+        for (long long t = 0; t < p; ++t) {{
+          double acc = theta[0] * plain[t * p];
+          for (long long u = 1; u < p; ++u) acc += theta[u] * plain[t * p + u];
+          rhs[t] = gl[t * (p + 1) + p] - acc;
+          for (long long u = 0; u < p; ++u)
+            a[t * p + u] = gl[t * (p + 1) + u] + (t == u ? ridge : 0.0);
+        }}
+        if (solve_small(a, rhs, p)) {{
+          status[j] = 1;
+          break;
+        }}
+        for (long long t = 0; t < p; ++t) {{
+          theta[t] += rhs[t];
+          big = fabs(rhs[t]) > big ? fabs(rhs[t]) : big;
+        }}
+        if (big < 1e-12) break;
+      }}
+      for (long long t = 0; t < p; ++t) xj[start[l] + t] = theta[t];
     }}
   }}
   return 0;
@@ -1161,6 +1411,7 @@ def _driver_source(defs: _KernelDefs, model: SymbolicModel) -> str:
         s=model.s,
         res=defs.residuals.name(),
         frame=defs.frame.name(),
+        graph=defs.graph.name(),
         nframe=defs.frame.numel_out(0),
         nacc_max=max(o.acc.numel_out(0) for o in defs.objectives.values()),
         nmom_max=max([1, *(mom.n_moments for mom in defs.moments.values())]),
@@ -1351,6 +1602,9 @@ _ARGTYPES_GRAM = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 4
 _ARGTYPES_POWER = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KMEANS = [ctypes.c_longlong] * 4 + [ctypes.c_void_p] * 5
 _ARGTYPES_KPLANES = [ctypes.c_longlong] * 5 + [ctypes.c_void_p] * 8
+_ARGTYPES_SPLIT = [ctypes.c_longlong] * 6 + [ctypes.c_void_p] * 10
+_ARGTYPES_LINEAR_FIT = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] + [ctypes.c_longlong] + \
+    [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_longlong] + [ctypes.c_void_p] * 2
 _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
 #: The C loops of the library that are not kernels of the model: key, symbol, argument types.
 _LOOPS = {
@@ -1362,6 +1616,7 @@ _LOOPS = {
     "power": ("mmcsa_power_sums", _ARGTYPES_POWER),
     "kmeans": ("mmcsa_kmeans_1d", _ARGTYPES_KMEANS),
     "kplanes": ("mmcsa_kplanes", _ARGTYPES_KPLANES),
+    "split": ("mmcsa_linear_split", _ARGTYPES_SPLIT),
 }
 
 
@@ -1409,6 +1664,9 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_eval")
             cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
             self._c["residuals", False] = cfn
+            cfn = getattr(lib, self.defs.residuals.name() + "_linear_fit")
+            cfn.argtypes, cfn.restype = _ARGTYPES_LINEAR_FIT, ctypes.c_int
+            self._c["linear_fit", False] = cfn
             for key, (symbol, argtypes) in _LOOPS.items():
                 cfn = getattr(lib, symbol)
                 cfn.argtypes, cfn.restype = argtypes, ctypes.c_int
@@ -1747,6 +2005,121 @@ class Kernels:
         args = (design, heights, w, init, out, coef, status, assign)
         code = self._c["kplanes", False](m, size, p, s, n_iter, *(a.ctypes.data for a in args))
         return (out, status == 2) if code == 0 else None
+
+    def linear_split(self, q: np.ndarray, w: np.ndarray, rot: np.ndarray, frame: np.ndarray,
+                     s: int, n_kmeans: int, n_kplanes: int) -> tuple | None:  # fmt: skip
+        """The sheet split of :func:`mmcsa_sym.initial.initial_guesses` row by row in C, or None.
+
+        The rotated points, the plane fit of all of them, the 1-D k-means of its residuals,
+        each point to its nearest centre and the k-planes refinement
+        (:func:`mmcsa_sym.initial._split_rows` in numpy), in one pass over each row.
+
+        Parameters
+        ----------
+        q : (m, K, d) float
+        w : (m, K) float
+            Zero weights are padding.
+        rot : (m, d, d) float
+        frame : (d - 1, d) float
+            The tangent vectors of e_d (:func:`mmcsa_sym.symbolic.frame_vectors`).
+        s, n_kmeans, n_kplanes : int
+
+        Returns
+        -------
+        qr : (m, K, d) float
+            ``q @ rot.T``.
+        design : (m, K, d) float
+            [1, tangent coordinates].
+        assign : (m, K) int
+        redo : (m,) bool
+            Rows with a singular fit, which the caller redoes with numpy.
+            None without the compiled library, or for d outside 2..8 or s outside 2..64.
+        """
+        q = np.ascontiguousarray(q, dtype=float)
+        m, size, d = q.shape
+        if self._lib is None or not (2 <= d <= 8 and 2 <= s <= 64):
+            return None
+        w = np.ascontiguousarray(w, dtype=float)
+        rot = np.ascontiguousarray(rot, dtype=float)
+        frame = np.ascontiguousarray(frame, dtype=float)
+        if w.shape != (m, size) or rot.shape != (m, d, d) or frame.shape != (d - 1, d):
+            raise ValueError(f"linear_split: w must be ({m}, {size}), rot ({m}, {d}, {d}) and "
+                             f"frame ({d - 1}, {d})")  # fmt: skip
+        qr = np.zeros((m, size, d))
+        design = np.zeros((m, size, d))
+        assign = np.zeros((m, size), dtype=np.int64)
+        status = np.zeros(m, dtype=np.int64)
+        if m == 0 or size == 0:
+            return qr, design, assign, status >= 2
+        work = np.empty(7 * size + 2 + s * d)
+        iwork = np.empty(4 * size + 2 * (s + 1), dtype=np.int64)
+        args = (q, w, rot, frame, qr, design, assign, status, work, iwork)
+        code = self._c["split", False](m, size, d, s, n_kmeans, n_kplanes,
+                                       *(a.ctypes.data for a in args))  # fmt: skip
+        return (qr, design, assign, status >= 2) if code == 0 else None
+
+    def linear_fit(self, design: np.ndarray, qr: np.ndarray, w: np.ndarray, assign: np.ndarray,
+                   order: np.ndarray, frame: np.ndarray, length: np.ndarray, ridge: float,
+                   n_iter: int) -> tuple[np.ndarray, np.ndarray] | None:  # fmt: skip
+        """The per-sheet least squares of :func:`mmcsa_sym.initial.initial_guesses` in C, or None.
+
+        For a model linear in its parameters: the plane fit of the anchored sheet's points
+        (n and xi), then each sheet's graph fitted to its points by the ridge-regularised
+        Gauss-Newton steps of :func:`mmcsa_sym.initial._ridge_solve`, its Jacobian from the
+        graph kernel (one evaluation per point, the frame once per row).
+
+        Parameters
+        ----------
+        design : (m, K, d) float
+            [1, tangent coordinates] of the rotated points.
+        qr : (m, K, d) float
+            The rotated, normalised points.
+        w : (m, K) float
+        assign : (m, K) int
+            Cluster of each point, 0..s-1.
+        order : (s,) int
+            Sheet l fits the points of cluster ``order[l]``.
+        frame : (d - 1, d) float
+            The tangent vectors of e_d.
+        length : (m,) float
+        ridge : float
+        n_iter : int
+
+        Returns
+        -------
+        x0 : (m, n_variables) float
+        redo : (m,) bool
+            Rows with a singular fit, which the caller redoes with numpy.
+            None without the compiled library or for a sheet of more than 8 parameters.
+        """
+        model = self.model
+        if self._lib is None or max(sl.stop - sl.start for sl in model.param_slices) > 8:
+            return None
+        design, qr, w, frame, length = (np.ascontiguousarray(a, dtype=float)
+                                        for a in (design, qr, w, frame, length))  # fmt: skip
+        assign = np.ascontiguousarray(assign, dtype=np.int64)
+        order = np.ascontiguousarray(order, dtype=np.int64)
+        m, size, d = qr.shape
+        s = model.s
+        if (design.shape != (m, size, d) or w.shape != (m, size) or assign.shape != (m, size)
+                or order.shape != (s,) or length.shape != (m,) or frame.shape != (d - 1, d)
+                or d != model.dim):  # fmt: skip
+            raise ValueError("linear_fit: the shapes of the arguments do not agree")
+        if m and size and (assign.min() < 0 or assign.max() >= s):
+            raise ValueError(f"linear_fit: assign must hold clusters 0..{s - 1}")
+        start = np.array([sl.start for sl in model.param_slices], dtype=np.int64)
+        stop = np.array([sl.stop for sl in model.param_slices], dtype=np.int64)
+        x = np.zeros((m, model.n_variables))
+        status = np.zeros(m, dtype=np.int64)
+        if m == 0:
+            return x, status > 0
+        _raise_on(self._c["linear_fit", False](
+            m, size, order.ctypes.data, int(model.spec.anchor), start.ctypes.data,
+            stop.ctypes.data, frame.ctypes.data, design.ctypes.data, qr.ctypes.data,
+            w.ctypes.data, assign.ctypes.data, length.ctypes.data, float(ridge), int(n_iter),
+            x.ctypes.data, status.ctypes.data,
+        ))  # fmt: skip
+        return x, status > 0
 
     def moment_defs(self, objective: str = "product") -> MomentDefs | None:
         """The moment kernels of an objective, or None where it is not a polynomial in q."""
