@@ -702,7 +702,8 @@ default "batch"
         self.n_neighbours_ = nb.count
 
         t0 = time.perf_counter()
-        from mmcsa_sym.neighbourhoods import neighbourhood_weights
+        real = np.arange(nb.index.shape[1])[None, :] < np.asarray(nb.count)[:, None]
+        from mmcsa_sym.local.stage import padded_weights_of
         from mmcsa_sym.surfaces import family_degree, sheet_surfaces
 
         # The meshes, thickness and errors are built in the normalised frame; a stage that
@@ -715,8 +716,10 @@ default "batch"
             targets,
             nb.index,
             # Of the distance in each tangent plane: the sides' fits are then unbiased (see
-            # padded_weights).
-            neighbourhood_weights(pn, refs, nb, self.weight, normals=normals),
+            # padded_weights). Through the model's C loops, as the local stage weighs (ρ of
+            # (4) is O(k²) per ball: 0.47 s by pdist for 250 balls of 1,024 points).
+            padded_weights_of(spec, self.weight, pn[np.where(real, nb.index, 0)], refs,
+                              nb.count, None, normals=normals),
             nb.thickness,
             nb.radius,
             kind=spec.kind,
