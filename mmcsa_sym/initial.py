@@ -328,11 +328,14 @@ def initial_guess(
 # lstsq, so a guess agrees with :func:`initial_guess` to rounding, not bit for bit.
 #
 # A row's guess must not depend on its padding or on the other rows of its batch (results
-# are identical for any number of workers). The sums over the points are matrix products
-# (BLAS): each entry is one running sum over the points in order, which exact zeros at the
-# end do not change; ``tests/test_initial.py`` checks this on random paddings and groupings.
-# Products with a side of one column would go to BLAS's matrix-vector kernels, which split a
-# sum by its length, so those take the sequential :func:`_ksum` instead.
+# are identical for any number of workers). Every sum over the points is one running sum in
+# point order, which exact zeros at the end do not change: :func:`_ksum`, and the Gram
+# matrices of :func:`_gram` (the kernel library's C loop, or :func:`_ksum` by blocks of
+# rows), not matrix products, since BLAS blocks a sum over K by K (with numpy 2.4 a row's
+# sums changed with its padding). ``tests/test_initial_batch.py`` checks this on random
+# paddings and groupings. Where the library is compiled, the split among the sheets and
+# the per-sheet least squares of a whole row run in C (``Kernels.linear_split``,
+# ``linear_fit``); :func:`_split_rows` and :func:`_fit_order` are their numpy references.
 
 
 def _ksum(a: np.ndarray) -> np.ndarray:
@@ -365,6 +368,8 @@ def _gram(a: np.ndarray, b: np.ndarray, w: np.ndarray, kernels=None,
     fast = None if kernels is None else kernels.gram(a, b, w)
     if fast is not None:
         return fast
+    if a.size == 0 or b.size == 0:
+        return np.zeros((a.shape[0], a.shape[2], b.shape[2]))
     aw = a * w[:, :, None]
     if len(a) <= block:
         return _ksum(aw[:, :, :, None] * b[:, :, None, :])

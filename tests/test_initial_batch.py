@@ -319,7 +319,7 @@ def test_compiled_split_is_the_numpy_split(rng):
     frame = np.array(frame_vectors(np.eye(3)[-1]))
     qr, design, assign, redo = kernels.linear_split(q, w, rot, frame, 3, KMEANS_ITER,
                                                     KPLANES_ITER)  # fmt: skip
-    qr_np, design_np, assign_np = _split_rows(q, w, rot, frame, 3, kernels)
+    qr_np, design_np, assign_np = _split_rows(q, w, rot, frame, 3, None)  # numpy alone
     assert not redo.any()
     np.testing.assert_allclose(qr, qr_np, rtol=0, atol=1e-15)
     np.testing.assert_allclose(design, design_np, rtol=0, atol=1e-15)
@@ -357,3 +357,65 @@ def test_a_singular_compiled_fit_is_redone_by_numpy(rng, monkeypatch):
     _without_linear_c(monkeypatch)
     _, x_np = initial_guesses(model, q, w, length=np.ones(4), side=-1, kernels=kernels)
     np.testing.assert_allclose(x0[[0, 2, 3]], x_np[[0, 2, 3]], rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", ["two-planes", "two-paraboloids", "plane-paraboloid"])
+def test_compiled_least_squares_with_empty_clusters_are_numpys(name, rng):
+    # The membership rule: a sheet whose cluster has no weight fits every point. Row 0 leaves
+    # the anchored cluster empty, row 1 another one, row 2 has no real point at all (its fit is
+    # singular and handed back), row 3 is whole.
+    from mmcsa_sym.initial import RIDGE_ITER, _fit_order, _ksum
+    from mmcsa_sym.symbolic import frame_vectors
+
+    model = build_model(name)
+    kernels = model_kernels(model)
+    s, d = model.s, model.dim
+    rows = _rows(rng, d, s, m=4)
+    q, w = _padded(rows)
+    w[2] = 0.0
+    m, size, _ = q.shape
+    frame = np.array(frame_vectors(np.eye(d)[-1]))
+    design = np.concatenate([np.ones((m, size, 1)), np.matmul(q, frame.T)], axis=2)
+    assign = (q[:, :, -1] > np.median(q[:, :, -1], axis=1, keepdims=True)).astype(np.int64)
+    assign[0] = 1  # cluster 0 (the anchored sheet's) empty
+    assign[1] = 0  # cluster 1 empty
+    length = np.ones(m)
+    for order in ([0, 1], [1, 0]):
+        order = np.array(order)
+        x0, redo = kernels.linear_fit(design, q, w, assign, order, frame, length, 1e-8,
+                                      RIDGE_ITER)  # fmt: skip
+        assert list(redo) == [False, False, True, False]
+        members = assign[:, :, None] == np.arange(s)
+        members = members | (_ksum(members * w[:, :, None]) <= 0)[:, None, :]
+        ref = _fit_order(model, design, q[:, :, -1], q, w, members, order, frame, length,
+                         kernels, 1e-8)  # fmt: skip
+        np.testing.assert_allclose(x0[[0, 1, 3]], ref[[0, 1, 3]], rtol=0, atol=1e-12)
+
+
+def test_compiled_kplanes_counts_only_weighted_points(rng):
+    # Cluster 1 holds two real points and many of zero weight: too small for a plane
+    # (3 coefficients) in C as in numpy, so the row keeps its initial split.
+    from mmcsa_sym.initial import KPLANES_ITER, _cluster_sheets_batch
+
+    design, heights, w = _clustered_rows(rng, 1, 2, size=60)
+    k = int(np.count_nonzero(w[0]))
+    init = np.zeros((1, 60), dtype=np.int64)
+    init[0, :2] = 1
+    init[0, k:] = 1  # the padding
+    clusters, _ = model_kernels("two-planes").kplanes(design, heights, w, init, 2, KPLANES_ITER)
+    np.testing.assert_array_equal(clusters, init)
+    np.testing.assert_array_equal(_cluster_sheets_batch(design, heights, w, init, 2), init)
+
+
+def test_compiled_kplanes_refuses_clusters_out_of_range(rng):
+    design, heights, w = _clustered_rows(rng, 2, 2, size=30)
+    init = np.zeros((2, 30), dtype=np.int64)
+    init[1, 3] = 2
+    with pytest.raises(ValueError, match=r"clusters 0\.\.1"):
+        model_kernels("two-planes").kplanes(design, heights, w, init, 2, 20)
+
+
+def test_gram_of_an_empty_batch():
+    a, b, w = np.zeros((0, 5, 3)), np.zeros((0, 5, 4)), np.zeros((0, 5))
+    assert _gram(a, b, w).shape == (0, 3, 4)
+    assert _gram(np.zeros((2, 0, 3)), np.zeros((2, 0, 4)), np.zeros((2, 0))).shape == (2, 3, 4)

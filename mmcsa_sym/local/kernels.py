@@ -943,7 +943,7 @@ static void sort_small(double* c, long long s) {{
 
 /* Weighted 1-D k-means (s >= 2) of one row of K values (zero weights are padding), as
    initial._kmeans_1d_batch: quantile start, then Lloyd steps on the sorted values by
-   prefix sums until the intervals stop changing. c: s, sorted. work: 6 K + 2. */
+   prefix sums until the intervals stop changing. c: s, sorted. work: 5 K + 2. */
 static void kmeans_row(long long K, long long s, long long n_iter, const double* v,
                        const double* wr, double* c, double* work, long long* iwork) {{
   double* key = work;
@@ -1140,7 +1140,7 @@ int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long 
    points, the 1-D k-means of its residuals, each point to its nearest centre (the first of
    ties), then the k-planes refinement. qr: m x K x d, design: m x K x d, assign: m x K.
    status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
-   redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
+   redoes a row of status 2 or 3 with numpy. work: 8 K + 2 + s d doubles, iwork: 4 K +
    2 (s + 1). */
 int mmcsa_linear_split(long long m, long long K, long long d, long long s, long long n_kmeans,
                        long long n_kplanes, const double* q, const double* w,
@@ -1151,7 +1151,7 @@ int mmcsa_linear_split(long long m, long long K, long long d, long long s, long 
   const long long p = d;
   if (d < 2 || d > 8 || s < 2 || s > 64) return 1;
   double* values = work + 6 * K + 2;
-  double* coef = values + K;
+  double* coef = values + 2 * K;  /* values, then the residuals */
   long long* init = iwork + 2 * K + 2 * (s + 1);
   long long* ar = init + K;
   for (long long r = 0; r < m; ++r) {{
@@ -1188,18 +1188,20 @@ int mmcsa_linear_split(long long m, long long K, long long d, long long s, long 
       status[r] = 3;
       continue;
     }}
+    double* resid = values + K;
     for (long long i = 0; i < K; ++i) {{
       double fit = 0.0;
       for (long long j = 0; j < p; ++j) fit += dr[i * p + j] * b[j];
-      values[i] = wr[i] > 0 ? qo[i * d + d - 1] - fit : 0.0;
+      resid[i] = qo[i * d + d - 1] - fit;
+      values[i] = wr[i] > 0 ? resid[i] : 0.0;
     }}
     kmeans_row(K, s, n_kmeans, values, wr, centres, work, iwork);
     for (long long i = 0; i < K; ++i) {{
-      /* nearest_column of (resid - centre): resid is the value of every point (padding: 0) */
+      /* nearest_column of (resid - centre), of every point (the padding's is its own) */
       long long best = 0;
-      double best_r = fabs(values[i] - centres[0]);
+      double best_r = fabs(resid[i] - centres[0]);
       for (long long c = 1; c < s; ++c) {{
-        double res = fabs(values[i] - centres[c]);
+        double res = fabs(resid[i] - centres[c]);
         if (res < best_r || (isnan(res) && !isnan(best_r))) {{ best_r = res; best = c; }}
       }}
       init[i] = best;
@@ -1996,6 +1998,11 @@ class Kernels:
         heights = np.ascontiguousarray(heights, dtype=float)
         w = np.ascontiguousarray(w, dtype=float)
         init = np.ascontiguousarray(init, dtype=np.int64)
+        if init.shape != (m, size):
+            raise ValueError(f"kplanes: init must have shape {(m, size)}")
+        if init.size and (init.min() < 0 or init.max() >= s):
+            # The C loop sums each point into its cluster's normal equations by that index.
+            raise ValueError(f"kplanes: init must hold clusters 0..{s - 1}")
         out = np.zeros((m, size), dtype=np.int64)
         status = np.zeros(m, dtype=np.int64)
         if m == 0 or size == 0:
@@ -2051,7 +2058,7 @@ class Kernels:
         status = np.zeros(m, dtype=np.int64)
         if m == 0 or size == 0:
             return qr, design, assign, status >= 2
-        work = np.empty(7 * size + 2 + s * d)
+        work = np.empty(8 * size + 2 + s * d)
         iwork = np.empty(4 * size + 2 * (s + 1), dtype=np.int64)
         args = (q, w, rot, frame, qr, design, assign, status, work, iwork)
         code = self._c["split", False](m, size, d, s, n_kmeans, n_kplanes,
