@@ -12,6 +12,7 @@ from __future__ import annotations
 import inspect
 import os
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
@@ -23,7 +24,7 @@ from mmcsa_sym.errors import InputError, NotFittedError
 from mmcsa_sym.params import PARAMETERS, PARAMS, validate_params
 from mmcsa_sym.spec import ModelSpec, load_model
 
-__all__ = ["FAR_OUTLIER", "MMCSA", "SOLVERS", "check_extent"]
+__all__ = ["FAR_OUTLIER", "MMCSA", "SOLVERS", "ThicknessWarning", "check_extent"]
 
 #: Built-in names accepted by ``solver=`` (the registry of :mod:`mmcsa_sym.local.registry`
 #: adds registered names; a backend callable is accepted too).
@@ -154,6 +155,31 @@ def _drop_collapsed(sol, references: np.ndarray, slab: np.ndarray) -> None:
         sol.targets[i] = np.nan
         sol.step[i] = -1
         sol.messages[i] = STATUS_MESSAGES[Status.COLLAPSED]
+
+
+class ThicknessWarning(UserWarning):
+    """The estimated wall thickness cannot be a wall: the sheets may coincide."""
+
+
+def _warn_if_thinner_than_spacing(points: np.ndarray, tree: cKDTree, thickness: float,
+                                  unit: float, sample: int = 2000) -> None:  # fmt: skip
+    """Warn where the global thickness is below the median point spacing.
+
+    Two sheets closer than the points of each are apart cannot be told from one sheet: the
+    thickness scan then found no scale at which the cloud looked like two (a clean faceted
+    scan whose faces curve within a few spacings, or a single sheet), and the local models
+    would put both sheets on one face.
+    """
+    pick = np.random.default_rng(0).choice(len(points), min(sample, len(points)), replace=False)
+    gap = float(np.median(tree.query(points[np.sort(pick)], k=2)[0][:, 1]))
+    if thickness < gap:
+        warnings.warn(
+            f"mmcsa_sym: the estimated wall thickness {thickness * unit:.4g} is below the median "
+            f"point spacing {gap * unit:.4g}: the sheets may coincide; if the wall is thicker, "
+            "pass its thickness (thickness=T, --thickness T)",
+            ThicknessWarning,
+            stacklevel=3,
+        )
 
 
 class MMCSA:
@@ -545,6 +571,8 @@ default "batch"
             thickness, fold = global_thickness(pn, tree=tree, dim_manifold=dim_manifold,
                                                return_fold=True)
             fold = fold if np.isfinite(fold) else None
+            if candidates is None and lead.s > 1:  # auto may well choose one sheet there
+                _warn_if_thinner_than_spacing(pn, tree, thickness, rms_radius)
         elif thickness != "local":
             thickness = float(thickness) / rms_radius
         if references is None:

@@ -91,6 +91,9 @@ MAX_RADIUS_FRACTION = 0.25  # largest scanned radius, as a fraction of the bound
 # far below the k0-th neighbour distance of any cloud short of 1e11 points.
 MIN_RADIUS_FRACTION = 1e-6
 GLOBAL_CENTERS = 128  # centres of the global (median) thickness estimate
+# Share of the global estimate's centres that must have measured a wall (a fixed point of
+# r = c w(r)) for the median to be over those alone (see global_thickness).
+MIN_MEASURED = 0.25
 RHO_MAX_POINTS = 2000  # above this many points, rho of (4) is computed on a stride subsample
 INVERSE_SQUARE_EPS = 0.1  # floor distance of 1/|P-X|^2, relative to rho
 
@@ -432,11 +435,12 @@ def _scan(
     r_k0: np.ndarray,
     k0: int,
     scale_factor: float,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Largest stable fixed point of r = scale_factor · w(r) on r_lo · SCAN_STEP^j <= r_hi.
 
-    Returns the width there (or at r_lo if c · w(r) < r at every scale), and the largest radius
-    a refinement may use: the scale before a fold within the consistent scales, inf elsewhere.
+    Returns the width there (or at r_lo if c · w(r) < r at every scale), the largest radius
+    a refinement may use (the scale before a fold within the consistent scales, inf elsewhere),
+    and whether a consistent scale was found at all (else the width is r_lo's, a floor).
     The frame ball of scale j (radius 2 r_j) is the ball of scale j + FRAME_LAG, so every ball
     is sampled once.
     """
@@ -504,7 +508,7 @@ def _scan(
         near_ratio[nearer], near_width[nearer], near_r[nearer] = (
             ratio[nearer], fit.width[nearer], r[nearer])
         prev_width, prev_consistent = fit.width, consistent
-    return np.where(np.isnan(best), first, best), cap
+    return np.where(np.isnan(best), first, best), cap, ~np.isnan(best)
 
 
 # ----------------------------------------------------------------------------- local frames
@@ -577,7 +581,8 @@ def estimate_thickness(
     n_iter: int = 2,
     seed: int = 0,
     return_fold: bool = False,
-) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    return_measured: bool = False,
+) -> np.ndarray | tuple[np.ndarray, ...]:
     """Local thickness of the cloud at each centre, estimated from the data.
 
     See the module notes for the width w(r) of a ball and why the scale is scanned upwards.
@@ -612,6 +617,10 @@ def estimate_thickness(
         Also return, per centre, the radius of the scale before a fold within the consistent
         scales of a surface (the module notes; inf where the scan found none, and always with
         ``prior``).
+    return_measured : bool
+        Also return, per centre, whether the scan found a scale with c · w(r) >= r (False: no
+        fixed point, and the thickness is the width of the smallest ball, a floor; always True
+        with ``prior``).
 
     Returns
     -------
@@ -621,6 +630,8 @@ def estimate_thickness(
         :func:`find_neighbourhoods`).
     fold : (m,) float
         Only with ``return_fold``.
+    measured : (m,) bool
+        Only with ``return_measured``.
     """
     pts = check_points(points)
     d = pts.shape[1]
@@ -633,10 +644,14 @@ def estimate_thickness(
     sampler = BallSampler(pts, tree, dim_manifold=dm, seed=seed)
     m = len(ctr)
 
-    def result(thickness: np.ndarray, fold: np.ndarray | None = None) -> Any:
-        if not return_fold:
-            return thickness
-        return thickness, np.full(m, np.inf) if fold is None else fold
+    def result(thickness: np.ndarray, fold: np.ndarray | None = None,
+               measured: np.ndarray | None = None) -> Any:  # fmt: skip
+        out = [thickness]
+        if return_fold:
+            out.append(np.full(m, np.inf) if fold is None else fold)
+        if return_measured:
+            out.append(np.ones(m, dtype=bool) if measured is None else measured)
+        return out[0] if len(out) == 1 else tuple(out)
 
     if m == 0:
         return result(np.empty(0))
@@ -661,18 +676,18 @@ def estimate_thickness(
         return result(width)
 
     r_lo = np.minimum(r_k0, r_hi)
-    thickness, r_cap = np.empty(m), np.empty(m)
+    thickness, r_cap, measured = np.empty(m), np.empty(m), np.empty(m, dtype=bool)
     for s in range(0, m, SCAN_CHUNK):
         sl = slice(s, s + SCAN_CHUNK)
-        thickness[sl], r_cap[sl] = _scan(sampler, ctr[sl], r_lo[sl], r_hi, r_k0[sl], k0,
-                                         scale_factor)
+        thickness[sl], r_cap[sl], measured[sl] = _scan(sampler, ctr[sl], r_lo[sl], r_hi,
+                                                       r_k0[sl], k0, scale_factor)  # fmt: skip
 
     # Refine on the fixed point r = scale_factor * w(r) the scan has bracketed; where the scan
     # found a fold and no fixed point, within the last scale before the fold.
     for _ in range(n_iter):
         r = np.clip(scale_factor * thickness, r_lo, np.maximum(r_cap, r_lo))
         thickness = fit_balls(sampler, ctr, r, r_k0, k0).width
-    return result(thickness, r_cap)
+    return result(thickness, r_cap, measured)
 
 
 def global_thickness(
@@ -713,8 +728,17 @@ def global_thickness(
     n_centers = _check_positive_int(n_centers, "n_centers")
     rng = np.random.default_rng(seed)
     pick = np.sort(rng.choice(len(pts), size=min(n_centers, len(pts)), replace=False))
-    t, fold = estimate_thickness(pts, pts[pick], tree=tree, dim_manifold=dim_manifold, seed=seed,
-                                 return_fold=True, **kwargs)
+    t, fold, measured = estimate_thickness(pts, pts[pick], tree=tree, dim_manifold=dim_manifold,
+                                           seed=seed, return_fold=True, return_measured=True,
+                                           **kwargs)  # fmt: skip
+    # A centre whose scan found no scale with c w(r) >= r measured no wall: its width is the
+    # smallest ball's, a floor. On a clean faceted scan (a CT mesh's vertices), a ball that
+    # first catches the far face bends its quadratic towards those few points, and the scan
+    # stops there as at a fold at about half the centres: the median of all centres then
+    # flips between ~0 and the wall with the sample. Where at least MIN_MEASURED of the
+    # centres measured a wall, the median is theirs; a clean single sheet measures none.
+    if measured.mean() >= MIN_MEASURED:
+        t, fold = t[measured], fold[measured]
     if return_fold:
         return float(np.median(t)), float(np.median(fold))
     return float(np.median(t))

@@ -434,3 +434,57 @@ def test_coincident_points_form_one_ball_of_radius_zero():
     np.testing.assert_array_equal(nb.radius, 0.0)
     np.testing.assert_array_equal(nb.count, 50)
     assert np.array_equal(nb.neighbours(0), np.arange(50))
+
+
+def test_global_thickness_of_a_clean_faceted_scan_is_its_wall():
+    # The airfoil of a CT-derived turbine blade (tests/data/README.md), a wall 1-2.5 thick:
+    # at about half the centres the scan stops where a ball first catches the far face and
+    # bends its quadratic towards those few points, and their widths are floors (0.002-0.04,
+    # 0.02-0.4 after the fixed-point refinement).
+    # The median of all centres flipped between those and the wall with the sample (0.56-1.98
+    # over seeds 0-4); the median over the centres that measured a wall does not.
+    from pathlib import Path
+
+    from mmcsa_sym.neighbourhoods import estimate_thickness, global_thickness
+
+    pts = np.load(Path(__file__).parent / "data" / "turbineblade-airfoil.npz")["points"]
+    pts = pts.astype(float)
+    thickness = [global_thickness(pts, seed=seed) for seed in range(5)]
+    assert min(thickness) > 1.5 and max(thickness) < 3.0, thickness
+    assert max(thickness) / min(thickness) < 1.25, thickness
+    pick = np.sort(np.random.default_rng(4).choice(len(pts), 128, replace=False))
+    t, measured = estimate_thickness(pts, pts[pick], seed=4, return_measured=True)
+    assert 0.25 < measured.mean() < 0.9
+    assert np.median(t[~measured]) < 0.5 < 1.5 < np.median(t[measured])
+
+
+def test_the_thickness_of_a_clean_single_sheet_measures_no_wall():
+    from mmcsa_sym.bench.datasets import plane_pair, single_sheet
+    from mmcsa_sym.neighbourhoods import estimate_thickness, global_thickness
+
+    clean = single_sheet(n=3000, noise=0.0, seed=2).points
+    t, measured = estimate_thickness(clean, clean[:40], return_measured=True)
+    assert not measured.any() and np.all(t < 1e-4)
+    assert global_thickness(clean) < 1e-4
+    pair = plane_pair(n=3000, noise_fraction=0.225, seed=1).points
+    t, measured = estimate_thickness(pair, pair[:40], return_measured=True)
+    assert measured.all()
+    _, fold, measured = estimate_thickness(pair, pair[:5], prior=0.03, return_fold=True,
+                                           return_measured=True)  # fmt: skip
+    assert measured.all() and np.all(np.isinf(fold))
+
+
+def test_a_two_sheet_fit_of_a_wall_thinner_than_its_spacing_warns():
+    from mmcsa_sym import MMCSA
+    from mmcsa_sym.bench.datasets import plane_pair, single_sheet
+    from mmcsa_sym.estimator import ThicknessWarning
+
+    clean = single_sheet(n=1500, noise=0.0, grid=4, seed=3).points
+    with pytest.warns(ThicknessWarning, match="below the median point spacing"):
+        MMCSA("two-planes", fit_sheets=False).fit(clean)
+    pair = plane_pair(n=1500, noise_fraction=0.225, grid=4, seed=3).points
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ThicknessWarning)
+        MMCSA("two-planes", fit_sheets=False).fit(pair)
