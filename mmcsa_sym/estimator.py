@@ -158,29 +158,39 @@ def _drop_collapsed(sol, references: np.ndarray, slab: np.ndarray) -> None:
 
 
 class ThicknessWarning(UserWarning):
-    """The estimated wall thickness cannot be a wall: the sheets may coincide."""
+    """The thickness scan measured no wall at most of its centres: the sheets may coincide.
+
+    On a single sheet, or on a scan whose faces the scan cannot tell apart (the whole CT blade,
+    whose root block holds most of the scan's centres), the automatic thickness is a floor, and
+    a model of two or more sheets puts them all on one face.
+    """
 
 
-def _warn_if_thinner_than_spacing(points: np.ndarray, tree: cKDTree, thickness: float,
-                                  unit: float, sample: int = 2000) -> None:  # fmt: skip
-    """Warn where the global thickness is below the median point spacing.
 
-    Two sheets closer than the points of each are apart cannot be told from one sheet: the
-    thickness scan then found no scale at which the cloud looked like two (a clean faceted
-    scan whose faces curve within a few spacings, or a single sheet), and the local models
-    would put both sheets on one face.
+#: A thickness scan that measured no wall warns where its floor is below this share of the
+#: median point spacing: its smallest balls saw one face (see :class:`ThicknessWarning`).
+ONE_FACE_FRACTION = 0.25
+
+
+def _warn_if_one_face(points: np.ndarray, tree: cKDTree, thickness: float, measured: float,
+                      unit: float, sample: int = 2000) -> None:  # fmt: skip
+    """Warn where the scan measured no wall and its floor is a fraction of the spacing.
+
+    Unmeasured, the thickness is the width of the smallest balls (k0 = 32 points): on a
+    sparse clean wall those already span both sheets, and their width is the wall; on one
+    face (a single clean sheet, the CT blade's root block) it is far below the point spacing.
     """
     pick = np.random.default_rng(0).choice(len(points), min(sample, len(points)), replace=False)
     gap = float(np.median(tree.query(points[np.sort(pick)], k=2)[0][:, 1]))
-    if thickness < gap:
+    if thickness < ONE_FACE_FRACTION * gap:
         warnings.warn(
-            f"mmcsa_sym: the estimated wall thickness {thickness * unit:.4g} is below the median "
-            f"point spacing {gap * unit:.4g}: the sheets may coincide; if the wall is thicker, "
-            "pass its thickness (thickness=T, --thickness T)",
+            f"mmcsa_sym: the thickness scan measured no wall at {1 - measured:.0%} of its "
+            f"centres, and its estimate {thickness * unit:.4g} is below a quarter of the point "
+            f"spacing {gap * unit:.4g}: the sheets may coincide; if the cloud has a wall, pass "
+            "its thickness (thickness=T, --thickness T)",
             ThicknessWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
-
 
 class MMCSA:
     """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
@@ -521,7 +531,12 @@ default "batch"
     def _fit(self, points: np.ndarray, references: np.ndarray | None) -> MMCSA:
         from mmcsa_sym.io import validate_points
         from mmcsa_sym.local import solve_local_models
-        from mmcsa_sym.neighbourhoods import find_neighbourhoods, global_thickness, local_frames
+        from mmcsa_sym.neighbourhoods import (
+            MIN_MEASURED,
+            find_neighbourhoods,
+            global_thickness,
+            local_frames,
+        )
         from mmcsa_sym.references import auto_references
         from mmcsa_sym.sheets import label_sheets, orient_normals, sheet_identities
         from mmcsa_sym.symbolic import build_model
@@ -568,11 +583,13 @@ default "batch"
             # wall folds within balls of a few thicknesses (a tube of 3-4 wall thicknesses),
             # no ball is wider than the scale before the fold: the balls of 2.5 thicknesses
             # span 1.4 radians of a tube of 3 d, which the local models follow poorly.
-            thickness, fold = global_thickness(pn, tree=tree, dim_manifold=dim_manifold,
-                                               return_fold=True)
+            thickness, fold, measured = global_thickness(
+                pn, tree=tree, dim_manifold=dim_manifold, return_fold=True, return_measured=True
+            )
             fold = fold if np.isfinite(fold) else None
-            if candidates is None and lead.s > 1:  # auto may well choose one sheet there
-                _warn_if_thinner_than_spacing(pn, tree, thickness, rms_radius)
+            if candidates is None and lead.s > 1 and measured < MIN_MEASURED:
+                # auto is not warned: one sheet may well be its answer there.
+                _warn_if_one_face(pn, tree, thickness, measured, rms_radius)
         elif thickness != "local":
             thickness = float(thickness) / rms_radius
         if references is None:

@@ -698,8 +698,9 @@ def global_thickness(
     n_centers: int = GLOBAL_CENTERS,
     seed: int = 0,
     return_fold: bool = False,
+    return_measured: bool = False,
     **kwargs: Any,
-) -> float | tuple[float, float]:
+) -> float | tuple[float, ...]:
     """One robust thickness for the whole cloud: the median of :func:`estimate_thickness`.
 
     Parameters
@@ -715,6 +716,10 @@ def global_thickness(
         Also return the median over the centres of the radius before a fold
         (:func:`estimate_thickness`): finite where most of the wall folds within balls of a few
         thicknesses (a narrow tube), inf elsewhere.
+    return_measured : bool
+        Also return the share of the centres that measured a wall (below
+        :data:`MIN_MEASURED`, the thickness is a floor: the median of the smallest balls'
+        widths, as on a single clean sheet).
     **kwargs
         Passed to :func:`estimate_thickness` (``k0``, ``scale_factor``, ``max_radius``, ...).
 
@@ -723,6 +728,8 @@ def global_thickness(
     thickness : float
     fold : float
         Only with ``return_fold``.
+    measured : float
+        Only with ``return_measured``.
     """
     pts = check_points(points)
     n_centers = _check_positive_int(n_centers, "n_centers")
@@ -737,11 +744,15 @@ def global_thickness(
     # stops there as at a fold at about half the centres: the median of all centres then
     # flips between ~0 and the wall with the sample. Where at least MIN_MEASURED of the
     # centres measured a wall, the median is theirs; a clean single sheet measures none.
-    if measured.mean() >= MIN_MEASURED:
+    share = float(measured.mean())
+    if share >= MIN_MEASURED:
         t, fold = t[measured], fold[measured]
+    out = [float(np.median(t))]
     if return_fold:
-        return float(np.median(t)), float(np.median(fold))
-    return float(np.median(t))
+        out.append(float(np.median(fold)))
+    if return_measured:
+        out.append(share)
+    return out[0] if len(out) == 1 else tuple(out)
 
 
 def neighbourhood_radius(

@@ -449,7 +449,10 @@ def test_global_thickness_of_a_clean_faceted_scan_is_its_wall():
 
     pts = np.load(Path(__file__).parent / "data" / "turbineblade-airfoil.npz")["points"]
     pts = pts.astype(float)
-    thickness = [global_thickness(pts, seed=seed) for seed in range(5)]
+    runs = np.array([global_thickness(pts, seed=seed, return_measured=True)
+                     for seed in range(5)])  # fmt: skip
+    thickness, measured = runs[:, 0], runs[:, 1]
+    assert all(0.25 < m < 0.9 for m in measured), measured
     assert min(thickness) > 1.5 and max(thickness) < 3.0, thickness
     assert max(thickness) / min(thickness) < 1.25, thickness
     pick = np.sort(np.random.default_rng(4).choice(len(pts), 128, replace=False))
@@ -474,17 +477,21 @@ def test_the_thickness_of_a_clean_single_sheet_measures_no_wall():
     assert measured.all() and np.all(np.isinf(fold))
 
 
-def test_a_two_sheet_fit_of_a_wall_thinner_than_its_spacing_warns():
+def test_a_two_sheet_fit_where_the_scan_measured_no_wall_warns():
     from mmcsa_sym import MMCSA
     from mmcsa_sym.bench.datasets import plane_pair, single_sheet
     from mmcsa_sym.estimator import ThicknessWarning
 
     clean = single_sheet(n=1500, noise=0.0, grid=4, seed=3).points
-    with pytest.warns(ThicknessWarning, match="below the median point spacing"):
+    with pytest.warns(ThicknessWarning, match="measured no wall"):
         MMCSA("two-planes", fit_sheets=False).fit(clean)
-    pair = plane_pair(n=1500, noise_fraction=0.225, grid=4, seed=3).points
     import warnings
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("error", ThicknessWarning)
-        MMCSA("two-planes", fit_sheets=False).fit(pair)
+    # A noisy pair, and a clean one whose offset (0.02) is below its point spacing (0.028):
+    # the scan measures the wall at (nearly) every centre, and the sheets come apart.
+    for noise in (0.225, 0.0):
+        pair = plane_pair(n=1000, noise_fraction=noise, grid=4, seed=3)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", ThicknessWarning)
+            est = MMCSA("two-planes", fit_sheets=False).fit(pair.points)
+        assert np.median(est.thickness_) == pytest.approx(0.02, rel=0.2)
