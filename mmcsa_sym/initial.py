@@ -561,10 +561,11 @@ def initial_guesses(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The "cluster" guess of :func:`initial_guess` for m neighbourhoods at once.
 
-    The per-family least squares run on the model's residual kernels: for a family
-    linear in its parameters (:func:`linear_in_parameters`, required) the graph is
-    g(c) = g(c; 0) + J(c) theta, and J's columns are differences of residuals at
-    theta = 0 and theta = e_k; the objective of each start is the kernels' own.
+    The per-family least squares run on the model's kernels: for a family linear in its
+    parameters (:func:`linear_in_parameters`, required) the graph is
+    g(c) = g(c; 0) + J(c) theta, with J from the graph kernel (``Kernels.linear_fit``, in C)
+    or as differences of residuals at theta = 0 and theta = e_k (:func:`_fit_order`, the
+    numpy reference); the objective of each start is the kernels' own.
 
     Parameters
     ----------
