@@ -166,7 +166,6 @@ class ThicknessWarning(UserWarning):
     """
 
 
-
 #: A thickness scan that measured no wall warns where its floor is below this share of the
 #: median point spacing: its smallest balls saw one face (see :class:`ThicknessWarning`).
 ONE_FACE_FRACTION = 0.25
@@ -191,6 +190,7 @@ def _warn_if_one_face(points: np.ndarray, tree: cKDTree, thickness: float, measu
             ThicknessWarning,
             stacklevel=4,
         )
+
 
 class MMCSA:
     """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
@@ -747,7 +747,6 @@ default "batch"
         self.n_neighbours_ = nb.count
 
         t0 = time.perf_counter()
-        real = np.arange(nb.index.shape[1])[None, :] < np.asarray(nb.count)[:, None]
         from mmcsa_sym.local.stage import padded_weights_of
         from mmcsa_sym.surfaces import family_degree, sheet_surfaces
 
@@ -761,9 +760,9 @@ default "batch"
             targets,
             nb.index,
             # Of the distance in each tangent plane: the sides' fits are then unbiased (see
-            # padded_weights). Through the model's C loops, as the local stage weighs (ρ of
-            # (4) is O(k²) per ball: 0.47 s by pdist for 250 balls of 1,024 points).
-            padded_weights_of(spec, self.weight, pn[np.where(real, nb.index, 0)], refs,
+            # padded_weights). Through the model's C loops, as the local stage weighs: ρ of
+            # (4) is O(k²) per ball, cheaper there than by pdist (see padded_rho_of).
+            padded_weights_of(spec, self.weight, pn[np.where(nb.mask, nb.index, 0)], refs,
                               nb.count, None, normals=normals),
             nb.thickness,
             nb.radius,

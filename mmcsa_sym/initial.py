@@ -371,8 +371,6 @@ def _gram(a: np.ndarray, b: np.ndarray, w: np.ndarray, kernels=None,
     if a.size == 0 or b.size == 0:
         return np.zeros((a.shape[0], a.shape[2], b.shape[2]))
     aw = a * w[:, :, None]
-    if len(a) <= block:
-        return _ksum(aw[:, :, :, None] * b[:, :, None, :])
     return np.concatenate([_ksum(aw[i : i + block, :, :, None] * b[i : i + block, :, None, :])
                            for i in range(0, len(a), block)])  # fmt: skip
 
@@ -755,7 +753,8 @@ def _fit_order(model, design, heights, qr, w, members, order, frame_e, length, k
     return x0
 
 
-def _ridge_solve(a: np.ndarray, b: np.ndarray, ridge: float, n_iter: int = 8) -> np.ndarray:
+def _ridge_solve(a: np.ndarray, b: np.ndarray, ridge: float,
+                 n_iter: int = RIDGE_ITER) -> np.ndarray:  # fmt: skip
     """Solve (a - ridge I) theta = b, a (m, p, p) including the ridge, by refinement.
 
     The Gauss-Newton steps of :func:`_fit_component` from theta = 0: the first is

@@ -1051,6 +1051,26 @@ static int solve_small(double* a, double* b, long long p) {{
   return 0;
 }}
 
+/* The weighted normal equations a c = b (p x p, row-major) of the heights h ~ design . c over
+   the K points of one row, in point order (h[i] read at h[i * hs]). With assign, only the
+   points of cluster `cluster` count, or all of them where `all`. */
+static void normal_equations(long long K, long long p, const double* dr, const double* h,
+                             long long hs, const double* w, const long long* assign,
+                             long long cluster, int all, double* a, double* b) {{
+  memset(a, 0, sizeof(double) * p * p);
+  memset(b, 0, sizeof(double) * p);
+  for (long long i = 0; i < K; ++i) {{
+    double wi = (assign == 0 || all || assign[i] == cluster) ? w[i] : 0.0;
+    if (wi == 0.0) continue;
+    const double* di = dr + i * p;
+    for (long long j = 0; j < p; ++j) {{
+      double wd = di[j] * wi;
+      for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
+      b[j] += wd * h[i * hs];
+    }}
+  }}
+}}
+
 /* k-planes of one row, as initial._cluster_sheets_batch: points reassigned to the nearest of
    s weighted least-squares fits h ~ design . coef until the assignment is stable. o: the
    clusters ranked by coef[.., 0]; returns 0, 1 (a cluster too small: o = init) or 2 (a
@@ -1140,7 +1160,7 @@ int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long 
    points, the 1-D k-means of its residuals, each point to its nearest centre (the first of
    ties), then the k-planes refinement. qr: m x K x d, design: m x K x d, assign: m x K.
    status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
-   redoes a row of status 2 or 3 with numpy. work: 8 K + 2 + s d doubles, iwork: 4 K +
+   redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
    2 (s + 1). */
 int mmcsa_linear_split(long long m, long long K, long long d, long long s, long long n_kmeans,
                        long long n_kplanes, const double* q, const double* w,
@@ -1150,7 +1170,7 @@ int mmcsa_linear_split(long long m, long long K, long long d, long long s, long 
   double a[64], b[8], centres[64];
   const long long p = d;
   if (d < 2 || d > 8 || s < 2 || s > 64) return 1;
-  double* values = work + 6 * K + 2;
+  double* values = work + 5 * K + 2;  /* after kmeans_row's 5 K + 2 */
   double* coef = values + 2 * K;  /* values, then the residuals */
   long long* init = iwork + 2 * K + 2 * (s + 1);
   long long* ar = init + K;
@@ -1173,17 +1193,7 @@ int mmcsa_linear_split(long long m, long long K, long long d, long long s, long 
         dr[i * p + 1 + t] = acc;
       }}
     }}
-    memset(a, 0, sizeof(double) * p * p);
-    memset(b, 0, sizeof(double) * p);
-    for (long long i = 0; i < K; ++i) {{
-      const double* di = dr + i * p;
-      double h = qo[i * d + d - 1];
-      for (long long j = 0; j < p; ++j) {{
-        double wd = di[j] * wr[i];
-        for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
-        b[j] += wd * h;
-      }}
-    }}
+    normal_equations(K, p, dr, qo + d - 1, d, wr, 0, 0, 1, a, b);
     if (solve_small(a, b, p)) {{
       status[r] = 3;
       continue;
@@ -1242,7 +1252,7 @@ int {graph}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_r
    model linear in its parameters, row by row. Sheet l's points are those of cluster order[l]
    (all points where that cluster has no weight). The plane fit h ~ design . c of the
    anchored sheet's points gives n = e_d - sum_t c[1 + t] frame_e[t] and xi (normalised by
-   |n|); then each other sheet's graph g_l(c; theta) = g_l(c; 0) + J_l theta is fitted to its
+   |n|); then each sheet's graph g_l(c; theta) = g_l(c; 0) + J_l theta is fitted to its
    points by ridge-regularised Gauss-Newton steps from theta = 0 (initial._ridge_solve), with
    J_l = -dr_l/dtheta_l from the graph kernel. design, q: m x K x D (q rotated, normalised),
    w, assign: m x K, start/stop: the S parameter slices of x. x: m x NV (out). status: 0, or 1
@@ -1275,18 +1285,7 @@ int {res}_linear_fit(long long m, long long K, const long long* order, long long
     for (long long i = 0; i < K; ++i) wsum[aj[i]] += wj[i];
     for (long long c = 0; c < S; ++c) empty[c] = !(wsum[c] > 0);
     long long ca = order[anchor];
-    memset(a, 0, sizeof(double) * D * D);
-    memset(rhs, 0, sizeof(double) * D);
-    for (long long i = 0; i < K; ++i) {{
-      double mw = (aj[i] == ca || empty[ca]) ? wj[i] : 0.0;
-      if (mw == 0.0) continue;
-      const double* di = dj + i * D;
-      for (long long t = 0; t < D; ++t) {{
-        double wd = di[t] * mw;
-        for (long long u = 0; u < D; ++u) a[t * D + u] += wd * di[u];
-        rhs[t] += wd * qj[i * D + D - 1];
-      }}
-    }}
+    normal_equations(K, D, dj, qj + D - 1, D, wj, aj, ca, empty[ca], a, rhs);
     if (solve_small(a, rhs, D)) {{
       status[j] = 1;
       continue;
@@ -1967,7 +1966,7 @@ class Kernels:
         out = np.zeros((m, s))
         if m == 0 or size == 0:
             return out
-        work = np.empty(6 * size + 2)
+        work = np.empty(5 * size + 2)
         iwork = np.empty(2 * size + 2 * (s + 1), dtype=np.int64)
         status = self._c["kmeans", False](m, size, s, n_iter, values.ctypes.data, w.ctypes.data,
                                           out.ctypes.data, work.ctypes.data, iwork.ctypes.data)
@@ -2058,7 +2057,7 @@ class Kernels:
         status = np.zeros(m, dtype=np.int64)
         if m == 0 or size == 0:
             return qr, design, assign, status >= 2
-        work = np.empty(8 * size + 2 + s * d)
+        work = np.empty(7 * size + 2 + s * d)
         iwork = np.empty(4 * size + 2 * (s + 1), dtype=np.int64)
         args = (q, w, rot, frame, qr, design, assign, status, work, iwork)
         code = self._c["split", False](m, size, d, s, n_kmeans, n_kplanes,
