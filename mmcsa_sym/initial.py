@@ -608,8 +608,8 @@ def initial_guesses(
     rot[np.linalg.det(rot) < 0, 0] *= -1.0
     e_d = np.eye(d)[-1]
     frame_e = np.array(frame_vectors(e_d))  # (nc, d)
-    # The split among the sheets runs row by row in the kernel library where it is compiled
-    # (the same algorithms in one pass over each row; 3x faster than the numpy passes).
+    # The split among the sheets runs row by row in the kernel library where it is compiled:
+    # the same algorithms in one pass over each row, not numpy passes over (m, K, ...) arrays.
     split = None if s == 1 else kernels.linear_split(q, w, rot, frame_e, s, KMEANS_ITER,
                                                      KPLANES_ITER)  # fmt: skip
     if split is None:
@@ -635,7 +635,7 @@ def initial_guesses(
     lo = np.arange(m, dtype=np.int64) * size
     for order in orders:
         # The least squares run row by row in the kernel library where it is compiled (one
-        # pass over each row's points; 4x faster than the numpy passes below).
+        # pass over each row's points, the Jacobian from the graph kernel).
         fast = kernels.linear_fit(design, qr, w, assign, order, frame_e, length, ridge,
                                   RIDGE_ITER)  # fmt: skip
         if fast is None or fast[1].any():

@@ -903,7 +903,7 @@ int mmcsa_power_sums(long long m, long long dim, long long nw, long long power,
 
 /* Stable merge sort of idx[0..n) by key (ties keep index order); tmp has n entries, ka and
    kb n doubles each. The keys travel with the indices and each merge step is branch-free (a
-   data-dependent branch mispredicts on every other step: 1.6x slower for K = 240). */
+   data-dependent branch mispredicts on about every other step of a merge). */
 static void sort_by_key(long long* idx, long long* tmp, long long n, const double* key,
                         double* ka, double* kb) {{
   long long *src = idx, *dst = tmp;
