@@ -299,13 +299,14 @@ class SheetJets:
         out = np.full((q, self.s), np.nan)
         if plan.nb.shape[1] == 0:
             return out
-        self._prepared  # built once here, not by every thread  # noqa: B018
+        self._prepared  # built once here, not by every worker  # noqa: B018
 
-        def block(sl: slice) -> None:
-            out[sl] = self._offset_block(plan.nb[sl], plan.w[sl], plan.cosine[sl],
-                                         plan.psi[sl])[0]  # fmt: skip
+        def block(sl: slice) -> np.ndarray:
+            return self._offset_block(plan.nb[sl], plan.w[sl], plan.cosine[sl],
+                                      plan.psi[sl])[0]  # fmt: skip
 
-        map_blocks(block, q, chunk)
+        for sl, part in zip(_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
+            out[sl] = part
         return out
 
     def blend(self, query: np.ndarray, *, full: bool = True, std: bool = True,
@@ -361,18 +362,17 @@ class SheetJets:
             s = len(cols)
             cov = cov[:, cols]
 
-        def block(sl: slice) -> None:
+        def block(sl: slice) -> dict[str, np.ndarray]:
             Q = query[sl]
             dist, nb = self._query(Q)
             w, normal, cosine, psi = self._plan_block(Q, dist, nb)
             off, ws, wsum, qn = self._offset_block(nb, w, cosine, psi, cols)
             have = wsum > 0
-            out["offset"][sl, at] = off
-            out["normal"][sl] = normal
+            got = {"offset": off, "normal": normal}
             with np.errstate(invalid="ignore", divide="ignore"):
-                out["weight"][sl, at] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
+                got["weight"] = np.nan_to_num(wsum / w.sum(axis=1, keepdims=True))
             if not full:
-                return
+                return got
             with np.errstate(invalid="ignore", divide="ignore"):
                 if std:
                     t = _dot_last(B[nb], (Q[:, None, :] - X[nb])[:, :, None, :])  # (c, k, q)
@@ -381,7 +381,7 @@ class SheetJets:
                     cphi = np.einsum("ckspq,ckq->cksp", cov[nb], phi)
                     var = np.einsum("cksp,ckp->cks", cphi, phi)
                     sd = np.sum(ws * np.sqrt(np.maximum(var, 0)), axis=1) / wsum
-                    out["std"][sl, at] = np.where(have, sd, np.nan)
+                    got["std"] = np.where(have, sd, np.nan)
                 # The normal of jet i's sheet, n_i − B_iᵀ ∂a/∂t, is −∇_Q (a − h): the gradient
                 # of its quadratic in Q.
                 c, k = nb.shape
@@ -390,10 +390,21 @@ class SheetJets:
                 sn /= np.sqrt(np.einsum("ckse,ckse->cks", sn, sn))[..., None]
                 sn = np.einsum("cks,ckse->cse", ws, sn)
                 sn /= np.sqrt(np.einsum("cse,cse->cs", sn, sn))[..., None]
-            out["sheet_normal"][sl, at] = np.where(have[:, :, None], sn, np.nan)
+            got["sheet_normal"] = np.where(have[:, :, None], sn, np.nan)
+            return got
 
-        map_blocks(block, q, chunk)
+        for sl, got in zip(_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
+            for key, value in got.items():
+                if key == "normal":
+                    out[key][sl] = value
+                else:
+                    out[key][sl, at] = value
         return out
+
+
+def _slices(n: int, chunk: int) -> list[slice]:
+    """The blocks of :func:`~mmcsa_sym.parallel.map_blocks` over ``range(n)``."""
+    return [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
 
 
 def _global_quadratics(coef: np.ndarray, references: np.ndarray, normals: np.ndarray,
@@ -511,7 +522,7 @@ def fit_jets(
     *,
     degree: int = 2,
     k: int = 10,
-    chunk: int = 256,
+    chunk: int = 32,
     present: np.ndarray | None = None,
 ) -> SheetJets:
     """Fit the jet of every sheet at every reference point to the points labelled with it.
@@ -556,19 +567,23 @@ def fit_jets(
     m, d = references.shape
     q = d - 1
     p = _n_features(q, degree)
-    coef = np.full((m, s, p), np.nan)
-    cov = np.full((m, s, p, p), np.nan)
-    sigma = np.full((m, s), np.nan)
-    count = np.zeros((m, s), dtype=np.int64)
     ok = np.isfinite(normals).all(axis=1)
     basis = np.full((m, q, d), np.nan)
     if ok.any():
         basis[ok] = tangent_basis(normals[ok])
-    for start in range(0, m, chunk):
-        rows = np.arange(start, min(start + chunk, m))
-        rows = rows[ok[rows]]
+
+    def block(sl: slice) -> tuple[np.ndarray, ...]:
+        # A block's own arrays, row i of the fit at row sl.start + i; every sum runs over the
+        # whole padded width of ``index``, so a row's jet does not depend on the blocks.
+        b = sl.stop - sl.start
+        coef = np.full((b, s, p), np.nan)
+        cov = np.full((b, s, p, p), np.nan)
+        sigma = np.full((b, s), np.nan)
+        count = np.zeros((b, s), dtype=np.int64)
+        loc = np.flatnonzero(ok[sl])
+        rows = loc + sl.start
         if rows.size == 0:
-            continue
+            return coef, cov, sigma, count
         lab, h, t, L = _ball_coordinates(points, labels, references, normals, index, rows)
         for j in range(s):
             mine = lab == j
@@ -576,15 +591,15 @@ def fit_jets(
                 mine &= present[rows, j][:, None]
             wj = np.where(mine, weights[rows], 0.0)
             nj = np.count_nonzero(wj > 0, axis=1)
-            count[rows, j] = nj
+            count[loc, j] = nj
             for deg in range(degree, -1, -1):
                 pd = _n_features(q, deg)
                 pick = nj >= _POINTS_PER_COEFFICIENT * pd
                 if deg < degree:
-                    pick &= ~np.isfinite(coef[rows, j, 0])
+                    pick &= ~np.isfinite(coef[loc, j, 0])
                 if not pick.any():
                     continue
-                r_ = rows[pick]
+                r_ = loc[pick]
                 A = jet_features(t[pick], deg)
                 beta, cv, sg = wls_intercepts(A, h[pick], wj[pick])
                 # Back to world tangent units: column c of degree e scales by L^-e.
@@ -600,6 +615,10 @@ def fit_jets(
                 coef[r_[good], j] = full_b[good]
                 cov[r_[good], j] = full_c[good]
                 sigma[r_[good], j] = sg[good]
+        return coef, cov, sigma, count
+
+    coef, cov, sigma, count = (np.concatenate(a) for a in zip(
+        block(slice(0, 0)), *map_blocks(block, m, chunk), strict=True))
     return SheetJets(references=references, normals=normals, basis=basis, coef=coef,
                      cov=cov, sigma=sigma, count=count,
                      radius=np.asarray(radius, dtype=float), k=k)

@@ -43,6 +43,7 @@ halvings). :func:`find_neighbourhoods` is exact: it returns every point of every
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -53,7 +54,7 @@ from scipy.spatial.distance import pdist
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.geometry import canonical_sign, fit_graphs, quadratic_design, weighted_pca
 from mmcsa_sym.io import validate_points
-from mmcsa_sym.parallel import n_threads
+from mmcsa_sym.parallel import map_blocks, n_threads
 
 __all__ = [
     "TANGENTIAL_WEIGHTS",
@@ -84,7 +85,11 @@ CURVATURE_MIN_POINTS_PER_TERM = 10  # curvature of a quadratic fit needs 10 poin
 SCAN_STEP = 2.0 ** (1 / 3)  # ratio of consecutive scan radii
 FRAME_LAG = 3  # the local frame is the PCA of a ball SCAN_STEP^FRAME_LAG = 2 times wider
 FRAME_FACTOR = SCAN_STEP**FRAME_LAG
-SCAN_CHUNK = 256  # centres per block of the scan (bounds memory)
+# Centres per block of the thickness scan and of the ball fits: the blocks the fit's workers
+# share out (mmcsa_sym.parallel), small enough that the 128 centres of the global thickness
+# and the ~250 reference points of a default fit make several, and they bound memory.
+SCAN_CHUNK = 32
+FIT_CHUNK = 64
 MAX_RADIUS_FRACTION = 0.25  # largest scanned radius, as a fraction of the bounding-box diagonal
 # Smallest scanned radius, as a fraction of the largest: k0 duplicated points put the k0-th
 # neighbour at distance 0, from where a geometric scan never starts. 1e-6 is 60 scan steps, and
@@ -215,9 +220,32 @@ class BallSampler:
 
     def tree(self, level: int) -> cKDTree:
         if level not in self._trees:
-            size = -(-self.n // 2**level)
-            self._trees[level] = cKDTree(self.points[self.perm[:size]])
+            self._trees[level] = cKDTree(self.points[self.perm[: self._size(level)]])
         return self._trees[level]
+
+    def _size(self, level: int) -> int:
+        return -(-self.n // 2**level)
+
+    def build_levels(self, n_sample: int) -> None:
+        """Build now every level that balls sampled to ``n_sample`` points may be read from.
+
+        Before the balls are shared out to forked workers (:func:`~mmcsa_sym.parallel.map_blocks`):
+        a tree a worker builds stays in that worker, so each would build its own. The trees are
+        built on :func:`~mmcsa_sym.parallel.n_threads` threads (cKDTree releases the GIL).
+        """
+        cap = min(2 * n_sample, self.n)
+        todo = []
+        level = 1
+        while self._size(level) >= max(cap, 2):
+            if level not in self._trees:
+                todo.append(level)
+            level += 1
+        if not todo:
+            return
+        with ThreadPoolExecutor(max(1, min(n_threads(), len(todo)))) as pool:
+            built = pool.map(lambda lev: cKDTree(self.points[self.perm[: self._size(lev)]]),
+                             todo)
+            self._trees.update(zip(todo, built, strict=True))
 
     def sample(
         self,
@@ -411,18 +439,25 @@ def fit_balls(
     """:func:`_local_fit` on sampled balls, in chunks of centres to bound memory.
 
     The frames come from balls of radius ``FRAME_FACTOR`` × r, sampled to ``SAMPLE_POINTS``.
+    The blocks of ``FIT_CHUNK`` centres are shared out to the fit's workers
+    (:func:`~mmcsa_sym.parallel.map_blocks`); their size does not depend on the number of
+    workers, nor therefore do the results (the padding of a block changes the last bits of its
+    sums).
     """
-    chunk = max(1, 2**18 // sampler.n_sample)
-    parts = []
-    for s in range(0, len(centers), chunk):
-        sl = slice(s, s + chunk)
+
+    def block(sl: slice) -> _LocalFit:
         idx, _ = sampler.sample(centers[sl], radii[sl], r_k0[sl], k0)
         fidx, _ = sampler.sample(
             centers[sl], FRAME_FACTOR * radii[sl], r_k0[sl], k0, n_sample=SAMPLE_POINTS
         )
-        parts.append(
-            _local_fit(sampler.points, centers[sl], idx, radii[sl], sampler.dim_manifold, fidx)
-        )
+        return _local_fit(sampler.points, centers[sl], idx, radii[sl], sampler.dim_manifold, fidx)
+
+    if len(centers) > FIT_CHUNK and n_threads() > 1:
+        sampler.build_levels(min(sampler.n_sample, SAMPLE_POINTS))
+    parts = map_blocks(block, len(centers), FIT_CHUNK)
+    if not parts:
+        return _local_fit(sampler.points, centers, np.zeros((0, 1), np.intp), radii,
+                          sampler.dim_manifold)
     return _LocalFit(*(np.concatenate([getattr(p, f) for p in parts])
                        for f in _LocalFit.__dataclass_fields__))
 
@@ -676,11 +711,11 @@ def estimate_thickness(
         return result(width)
 
     r_lo = np.minimum(r_k0, r_hi)
-    thickness, r_cap, measured = np.empty(m), np.empty(m), np.empty(m, dtype=bool)
-    for s in range(0, m, SCAN_CHUNK):
-        sl = slice(s, s + SCAN_CHUNK)
-        thickness[sl], r_cap[sl], measured[sl] = _scan(sampler, ctr[sl], r_lo[sl], r_hi,
-                                                       r_k0[sl], k0, scale_factor)  # fmt: skip
+    if m > SCAN_CHUNK and n_threads() > 1:
+        sampler.build_levels(SAMPLE_POINTS)
+    parts = map_blocks(lambda sl: _scan(sampler, ctr[sl], r_lo[sl], r_hi, r_k0[sl], k0,
+                                        scale_factor), m, SCAN_CHUNK)  # fmt: skip
+    thickness, r_cap, measured = (np.concatenate(a) for a in zip(*parts, strict=True))
 
     # Refine on the fixed point r = scale_factor * w(r) the scan has bracketed; where the scan
     # found a fold and no fixed point, within the last scale before the fold.

@@ -15,7 +15,7 @@ import numpy as np
 
 from mmcsa_sym.jets import SheetJets
 from mmcsa_sym.meshing import MiddleMesh, large_components
-from mmcsa_sym.parallel import n_threads
+from mmcsa_sym.parallel import map_blocks, n_threads
 
 __all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 
@@ -247,31 +247,35 @@ def build_sheets(
 
         vt = blend_values(jets, V, np.hstack(thickness))
         v_thick, v_tstd = vt[:, : s - 1], vt[:, s - 1:]
-    sheets = []
-    for j in range(s):
+
+    def sheet_mesh(j: int) -> SheetMesh:
         if b is None:
-            mesh = _empty_mesh(d, 3 if d == 3 else 2)
+            return _empty_mesh(d, 3 if d == 3 else 2)
+        off = b["offset"][:, j]
+        ok = np.isfinite(off) & (b["weight"][:, j] >= _MIN_WEIGHT_SHARE)
+        local = V + np.nan_to_num(off)[:, None] * np.nan_to_num(b["normal"])
+        ok &= np.isfinite(b["normal"]).all(axis=1)
+        if points is not None and labels is not None:
+            modelled = ok.copy()
+            ok[ok] = _near_own_points(local[ok], b["normal"][ok], points[labels == j],
+                                      spacing, float(np.nanmedian(jets.sigma[:, j])))
+            ok |= _pinholes(middle, modelled & ~ok, spacing, points[labels == j])
+        verts = local * scale + center
+        if j + 1 < s and thickness is not None:
+            thick, tstd = v_thick[:, j] * scale, v_tstd[:, j] * scale
+        elif j + 1 < s:
+            thick = (b["offset"][:, j + 1] - off) * scale
+            tstd = np.hypot(b["std"][:, j], b["std"][:, j + 1]) * scale
         else:
-            off = b["offset"][:, j]
-            ok = np.isfinite(off) & (b["weight"][:, j] >= _MIN_WEIGHT_SHARE)
-            local = V + np.nan_to_num(off)[:, None] * np.nan_to_num(b["normal"])
-            ok &= np.isfinite(b["normal"]).all(axis=1)
-            if points is not None and labels is not None:
-                modelled = ok.copy()
-                ok[ok] = _near_own_points(local[ok], b["normal"][ok], points[labels == j],
-                                          spacing, float(np.nanmedian(jets.sigma[:, j])))
-                ok |= _pinholes(middle, modelled & ~ok, spacing, points[labels == j])
-            verts = local * scale + center
-            if j + 1 < s and thickness is not None:
-                thick, tstd = v_thick[:, j] * scale, v_tstd[:, j] * scale
-            elif j + 1 < s:
-                thick = (b["offset"][:, j + 1] - off) * scale
-                tstd = np.hypot(b["std"][:, j], b["std"][:, j + 1]) * scale
-            else:
-                thick = np.full(len(V), np.nan)
-                tstd = np.full(len(V), np.nan)
-            mesh = _submesh(middle, ok, verts, b["sheet_normal"][:, j], thick,
-                            b["std"][:, j] * scale, tstd)
+            thick = np.full(len(V), np.nan)
+            tstd = np.full(len(V), np.nan)
+        return _submesh(middle, ok, verts, b["sheet_normal"][:, j], thick,
+                        b["std"][:, j] * scale, tstd)
+
+    # One sheet per worker: the trims build a tree of each sheet's own points.
+    meshes = map_blocks(lambda sl: [sheet_mesh(j) for j in range(sl.start, sl.stop)], s, 1)
+    sheets = []
+    for j, (mesh,) in enumerate(meshes):
         tj = targets[:, j]
         sheets.append(Sheet(index=j, kind=kind, mesh=mesh,
                             targets=tj[np.isfinite(tj).all(axis=1)],

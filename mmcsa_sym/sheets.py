@@ -603,7 +603,7 @@ def label_points(
     level = np.einsum("isd,id->is", T, N)  # T_ij·n_i
     coef = _sheet_jets(tree, X, N, T, basis) if curvature else None
 
-    def block(sl: slice) -> None:
+    def block(sl: slice) -> np.ndarray:
         P = points[sl]
         finite = np.isfinite(P).all(axis=1)
         P = np.where(finite[:, None], P, X[0])  # placeholder rows, labelled −1 below
@@ -621,10 +621,9 @@ def label_points(
             two = np.partition(blend, 1, axis=1)[:, :2]
             lab[two[:, 1] - two[:, 0] < margin * two[:, 1]] = -1
         lab[(dist[:, 0] > max_distance) | ~finite] = -1
-        labels[sl] = lab
+        return lab
 
-    map_blocks(block, n, chunk)
-    return labels
+    return np.concatenate([labels[:0], *map_blocks(block, n, chunk)])
 
 
 def _jet_features(t: np.ndarray) -> np.ndarray:

@@ -36,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets, fit_jets, fit_wall_thickness
 from mmcsa_sym.meshing import grid_spacing, mesh_middle
-from mmcsa_sym.parallel import n_threads
+from mmcsa_sym.parallel import map_blocks, n_threads
 from mmcsa_sym.sheet import Sheet, build_sheets
 from mmcsa_sym.spec import ModelSpec
 
@@ -118,6 +118,8 @@ def default_spacing(thickness: np.ndarray, slab: np.ndarray,
 #: ratio: log(1.1), the chosen side less than 10 % more likely than the other (a posterior
 #: below 52.4 % with equal priors).
 LABEL_MARGIN = float(np.log(1.1))
+#: Points per block of a one-pass labelling (the blocks of the fit's workers).
+LABEL_BLOCK = 1 << 14
 
 
 def sheet_noise(jets: SheetJets) -> np.ndarray:
@@ -169,20 +171,36 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
     tree, ok = jets._tree()
     if len(ok) == 0:
         return np.array(labels, copy=True)
+    sigma = sheet_noise(jets)
+    radius = np.asarray(radius)[ok]
+    if cache is None:
+        # One pass: every block of points goes from its nearest reference to its labels on
+        # one worker, and only the labels come back.
+        def block(sl: slice) -> np.ndarray:
+            P = points[sl]
+            out = np.array(labels[sl], copy=True)
+            dist_ref, near = tree.query(P)
+            inside = dist_ref <= radius[near]
+            if inside.any():
+                out[inside] = _likeliest_sheet(jets, jets.plan(P[inside]), sigma, margin,
+                                               max_offset)  # fmt: skip
+            return out
+
+        jets._prepared  # built once here, not by every worker  # noqa: B018
+        return np.concatenate([np.array(labels[:0]),
+                               *map_blocks(block, len(points), LABEL_BLOCK)])
     key = (ok.tobytes(), jets.k, len(points))
-    if cache is not None and cache.get("key") == key:
+    if cache.get("key") == key:
         inside, plan = cache["inside"], cache["plan"]
     else:
         dist_ref, near = tree.query(points, workers=n_threads())
-        inside = dist_ref <= np.asarray(radius)[ok][near]
+        inside = dist_ref <= radius[near]
         plan = jets.plan(points[inside])
-        if cache is not None:
-            cache.update(key=key, inside=inside, plan=plan)
+        cache.update(key=key, inside=inside, plan=plan)
     out = np.array(labels, copy=True)
     if not inside.any():
         return out
-    new = _likeliest_sheet(jets, plan, sheet_noise(jets), margin, max_offset)
-    out[inside] = new
+    out[inside] = _likeliest_sheet(jets, plan, sigma, margin, max_offset)
     return out
 
 

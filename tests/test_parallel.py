@@ -1,37 +1,81 @@
-"""Threads after the local solves (mmcsa_sym.parallel): the same results on any number of them."""
+"""Workers outside the local solves (mmcsa_sym.parallel): the same results on any number of them."""
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
+import warnings
 
 import numpy as np
 import pytest
 
-from mmcsa_sym import MMCSA
+from mmcsa_sym import MMCSA, parallel
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.parallel import map_blocks, n_threads, threads
 from mmcsa_sym.sheets import label_points
 
 
-def test_map_blocks_runs_every_slice_once_in_order_on_the_threads_asked_for():
-    seen = []
+def _where(sl):
+    assert n_threads() == 1  # a block starts no workers of its own
+    return (sl.start, sl.stop, os.getpid(), threading.get_ident())
 
-    def fn(sl):
-        seen.append(threading.get_ident())
-        assert n_threads() == 1  # a block starts no threads of its own
-        return (sl.start, sl.stop)
 
+@pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
+def test_map_blocks_runs_every_slice_once_in_order_on_the_workers_asked_for(monkeypatch, fork):
+    if fork and not parallel.FORK:
+        pytest.skip("this platform runs the blocks on threads")
+    monkeypatch.setattr(parallel, "FORK", fork)
     assert n_threads() == 1
     with threads(3):
         assert n_threads() == 3
-        got = map_blocks(fn, 10, 3)
+        got = map_blocks(_where, 10, 3)
+        assert n_threads() == 3  # the calling process's own share did not reset it
     assert n_threads() == 1
-    assert got == [(0, 3), (3, 6), (6, 9), (9, 10)]
-    assert threading.get_ident() not in seen  # the blocks ran on the pool's threads
-    assert map_blocks(fn, 0, 4) == []
-    for bad in (0, -2, True, "2", None):  # n_jobs before validation: one thread
+    assert [g[:2] for g in got] == [(0, 3), (3, 6), (6, 9), (9, 10)]
+    if fork:
+        # The calling process runs the first share, two forks the others.
+        assert got[0][2] == os.getpid()
+        assert len({g[2] for g in got}) == 3
+    else:
+        assert threading.get_ident() not in {g[3] for g in got}
+    assert map_blocks(_where, 0, 4) == []
+    for bad in (0, -2, True, "2", None):  # n_jobs before validation: one worker
         with threads(bad):
             assert n_threads() == 1
+
+
+class _Odd(ValueError):
+    pass
+
+
+def _fails_on_the_last_block(sl):
+    if sl.stop == 10:
+        raise _Odd(f"block {sl.start}")
+    warnings.warn(f"seen in block {sl.start}", RuntimeWarning, stacklevel=1)
+    return sl.start
+
+
+@pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
+def test_a_forked_block_sends_back_its_exception_and_its_warnings():
+    with threads(2):
+        with pytest.raises(_Odd, match="block 8"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            map_blocks(_fails_on_the_last_block, 10, 2)  # the last block is a fork's
+        with pytest.warns(RuntimeWarning) as seen:
+            assert map_blocks(_fails_on_the_last_block, 8, 2) == [0, 2, 4, 6]
+    assert sorted(str(w.message) for w in seen) == [f"seen in block {i}" for i in (0, 2, 4, 6)]
+
+
+@pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
+def test_a_fork_that_dies_is_an_error_not_a_hang():
+    def die(sl):
+        if sl.start:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return sl.start
+
+    with threads(2), pytest.raises(RuntimeError, match="killed by signal 9"):
+        map_blocks(die, 4, 2)
 
 
 def test_blends_and_labels_do_not_depend_on_the_threads():
