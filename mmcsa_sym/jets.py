@@ -136,6 +136,10 @@ class BlendPlan:
     cosine: np.ndarray
     psi: np.ndarray
 
+    def __getitem__(self, rows: slice) -> BlendPlan:
+        """The plan of the query points ``rows``."""
+        return BlendPlan(self.nb[rows], self.w[rows], self.cosine[rows], self.psi[rows])
+
 
 @dataclass
 class SheetJets:

@@ -40,7 +40,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets
-from mmcsa_sym.parallel import n_threads
+from mmcsa_sym.parallel import map_blocks, n_threads
 
 __all__ = [
     "MAX_CELLS",
@@ -204,12 +204,14 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
     ok = np.flatnonzero(mid.valid[:, 0])
     ref_tree = cKDTree(mid.references[ok])
     far = 10.0 * h
-    verts, faces, n_verts = [], [], 0
-    for corner in corners[np.isfinite(near_block)]:
+    active = corners[np.isfinite(near_block)]
+
+    def block(corner: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The vertices (world) and faces (numbered in the block) of one grid block."""
         start = corner * B
         size = np.minimum(B + 1, shape - start)
         if np.any(size < 2):
-            continue
+            return None
         idx = np.stack(np.meshgrid(*[np.arange(s) for s in size], indexing="ij"), axis=-1)
         nodes = lo + (start + idx.reshape(-1, 3)) * h
         # Sub-blocks of S³ cubes whose centre is far from the surface hold no node near it.
@@ -225,12 +227,12 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
         keep_sub = np.abs(_nearest_estimate(mid, ref_tree, ok, sub_centre)) < reach
         cand = keep_sub[sub_id]
         if not cand.any():
-            continue
+            return None
         f1 = np.full(len(nodes), far)
         f1[cand] = _nearest_estimate(mid, ref_tree, ok, nodes[cand])
         near = cand & (np.abs(f1) < _NEAR * h)
         if not near.any():
-            continue
+            return None
         dist, _ = tree.query(nodes[near], distance_upper_bound=tau, workers=n_threads())
         vol = np.where(f1 < 0, -far, far)
         fn = _implicit(mid, nodes[near])
@@ -240,15 +242,24 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
         vol = vol.reshape(size)
         mask = mask.reshape(size)
         if not mask.any() or not (vol[mask].min() < 0 < vol[mask].max()):
-            continue
+            return None
         try:
             v, f, _, _ = marching_cubes(vol, 0.0, spacing=(h, h, h), mask=mask,
                                         allow_degenerate=False)
         except (ValueError, RuntimeError):
-            continue
+            return None
         if len(f) == 0:
+            return None
+        return v + lo + start * h, f
+
+    # The blocks are shared out to the fit's workers and joined in their order.
+    mid._prepared  # built once here, not by every worker  # noqa: B018
+    verts, faces, n_verts = [], [], 0
+    for part in map_blocks(lambda sl: [block(c) for c in active[sl]], len(active), 1):
+        if part[0] is None:
             continue
-        verts.append(v + lo + start * h)
+        v, f = part[0]
+        verts.append(v)
         faces.append(f + n_verts)
         n_verts += len(v)
     if not faces:

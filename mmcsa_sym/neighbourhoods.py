@@ -90,6 +90,9 @@ FRAME_FACTOR = SCAN_STEP**FRAME_LAG
 # and the ~250 reference points of a default fit make several, and they bound memory.
 SCAN_CHUNK = 32
 FIT_CHUNK = 64
+# Rows and (rows x largest ball) entries per block of find_neighbourhoods' ball cutting.
+BALL_CHUNK_ROWS = 32
+BALL_CHUNK_ENTRIES = 1_000_000
 MAX_RADIUS_FRACTION = 0.25  # largest scanned radius, as a fraction of the bounding-box diagonal
 # Smallest scanned radius, as a fraction of the largest: k0 duplicated points put the k0-th
 # neighbour at distance 0, from where a geometric scan never starts. 1e-6 is 60 scan steps, and
@@ -953,20 +956,26 @@ def find_neighbourhoods(
     ).reshape(m)
     kmax = int(counts.max(initial=0))
     width = kmax if max_k is None else min(kmax, max_k)
-    index = np.full((m, width), -1, dtype=np.intp)
-    # Chunks of similar counts, so that one k-NN query per chunk wastes little memory.
+    # Chunks of similar counts, so that one k-NN query per chunk wastes little memory; they
+    # are the blocks the fit's workers share out, and every row is cut the same whatever
+    # chunk it is in.
     order = np.argsort(counts, kind="stable")
-    budget = 4_000_000
+    chunks = []
     s = 0
     while s < m:
         e = s + 1
-        while e < m and (e - s + 1) * int(counts[order[e]]) <= budget:
+        while e < m and e - s < BALL_CHUNK_ROWS and \
+                (e - s + 1) * int(counts[order[e]]) <= BALL_CHUNK_ENTRIES:
             e += 1
-        rows = order[s:e]
+        chunks.append(order[s:e])
         s = e
+
+    def cut(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The ball of every row: (r, width) indices, −1 padded, and (r,) counts."""
+        out = np.full((len(rows), width), -1, dtype=np.intp)
         k_chunk = int(counts[rows].max())
         if k_chunk == 0:
-            continue
+            return out, np.zeros(len(rows), dtype=np.intp)
         bound = float(_search_bound(radius[rows].max()))
         _, idx = tree.query(refs[rows], k=[*range(1, k_chunk + 1)], distance_upper_bound=bound,
                             workers=n_threads())
@@ -988,10 +997,16 @@ def find_neighbourhoods(
             ).astype(np.intp)
             picked = np.take_along_axis(idx_sorted, np.minimum(pos, k_chunk - 1), axis=1)
             picked[~thin[:, None] & (ranks[None, :] >= cnt[:, None])] = -1
-            index[rows, :max_k] = picked
+            out[:, :max_k] = picked
             cnt = np.minimum(cnt, max_k)
         else:
-            index[rows, :k_chunk] = idx_sorted
+            out[:, :k_chunk] = idx_sorted
+        return out, cnt
+
+    index = np.full((m, width), -1, dtype=np.intp)
+    cuts = map_blocks(lambda sl: [cut(rows) for rows in chunks[sl]], len(chunks), 1)
+    for rows, ((block, cnt),) in zip(chunks, cuts, strict=True):
+        index[rows] = block
         counts[rows] = cnt
     index = index[:, : int(counts.max(initial=0))]
     return Neighbourhoods(index=index, count=counts, radius=radius, thickness=thick)

@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["map_blocks", "n_threads", "threads"]
+__all__ = ["map_blocks", "map_rows", "n_threads", "threads"]
 
 _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_threads", default=1)
 
@@ -81,6 +81,23 @@ def map_blocks(fn: Callable[[slice], Any], n: int, block: int) -> list[Any]:
     ctx = contextvars.copy_context()
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(lambda sl: ctx.copy().run(_serial, fn, [sl])[0], slices))
+
+
+def map_rows(fn: Callable[[int, int], None], n: int) -> None:
+    """``fn(lo, hi)`` on :func:`n_threads` contiguous ranges of ``range(n)``, on threads.
+
+    For loops that release the GIL (a C loop called through ctypes) and write their rows of
+    a shared output in place: threads, not forks, so that the writes land in this process.
+    """
+    workers = max(1, min(n_threads(), n))
+    bounds = np.linspace(0, n, workers + 1).round().astype(int)
+    ranges = [(int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+    if len(ranges) <= 1:
+        for a, b in ranges:
+            fn(a, b)
+        return
+    with ThreadPoolExecutor(len(ranges)) as pool:
+        list(pool.map(lambda r: fn(*r), ranges))
 
 
 def _serial(fn: Callable[[slice], Any], slices: Sequence[slice]) -> list[Any]:

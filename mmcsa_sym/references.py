@@ -111,7 +111,13 @@ def poisson_disk(points: Any, spacing: float, *, seed: int = 0) -> np.ndarray:
     # mean, and rounding alone would pick one (another one for a translated or scaled copy of
     # the cloud). Equal distances go to the coordinates instead.
     dist = np.round(np.linalg.norm(pts - means[inverse], axis=1) * cell, 9)
-    order = np.lexsort((*pts.T[::-1], dist, inverse))
+    # The first of every voxel in the order (voxel, distance, coordinates): the points at their
+    # voxel's least distance (about one per voxel), sorted. A sort of all the points by those
+    # five keys gives the same, at 20 times the cost.
+    least = np.full(n_cells, np.inf)
+    np.minimum.at(least, inverse, dist)
+    at_least = np.flatnonzero(dist == least[inverse])
+    order = at_least[np.lexsort((*pts[at_least].T[::-1], inverse[at_least]))]
     first = np.ones(len(order), dtype=bool)
     first[1:] = inverse[order[1:]] != inverse[order[:-1]]
     cand = order[first]  # one per voxel, voxels in lexicographic order (np.unique's order)

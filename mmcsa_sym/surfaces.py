@@ -200,7 +200,10 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
     out = np.array(labels, copy=True)
     if not inside.any():
         return out
-    out[inside] = _likeliest_sheet(jets, plan, sigma, margin, max_offset)
+    jets._prepared  # built once here, not by every worker  # noqa: B018
+    out[inside] = np.concatenate(map_blocks(
+        lambda sl: _likeliest_sheet(jets, plan[sl], sigma, margin, max_offset),
+        len(plan.nb), LABEL_BLOCK))
     return out
 
 

@@ -58,6 +58,7 @@ import numpy as np
 from mmcsa_sym import kernel_cache
 from mmcsa_sym.local.polynomial import MomentDefs, moment_functions
 from mmcsa_sym.local.problem import DEFAULT_IPOPT_OPTIONS, padded_size
+from mmcsa_sym.parallel import map_rows
 from mmcsa_sym.spec import ModelSpec, load_model
 from mmcsa_sym.symbolic import (
     LENGTH,
@@ -1773,10 +1774,18 @@ class Kernels:
         m, size, dim = points.shape
         _check_counts(count, m, size, "half_mean_distance")
         out = np.zeros(m)
-        if m and size:
+        if not (m and size):
+            return out
+
+        def rows(lo: int, hi: int) -> None:
             soa = np.empty(size * dim)
-            self._c["rho", False](m, size, dim, count.ctypes.data, points.ctypes.data,
-                                  out.ctypes.data, soa.ctypes.data)  # fmt: skip
+            self._c["rho", False](hi - lo, size, dim, count[lo:].ctypes.data,
+                                  points[lo:].ctypes.data, out[lo:].ctypes.data,
+                                  soa.ctypes.data)  # fmt: skip
+
+        # O(K^2) per set: the fit's threads share the sets (ctypes releases the GIL), each
+        # set summed by the same loop wherever it runs.
+        map_rows(rows, m)
         return out
 
     def gauss_weights(self, points: np.ndarray, centers: np.ndarray, count: np.ndarray,
