@@ -637,7 +637,7 @@ def fit_wall_thickness(
     weights: np.ndarray,
     s: int,
     *,
-    chunk: int = 256,
+    chunk: int = 32,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Thickness between adjacent sheets on every normal line, from one joint fit of all sheets.
 
@@ -674,11 +674,15 @@ def fit_wall_thickness(
     if s < 2:
         return thick, std
     ok = np.isfinite(normals).all(axis=1)
-    for start in range(0, m, chunk):
-        rows = np.arange(start, min(start + chunk, m))
-        rows = rows[ok[rows]]
+
+    def block(sl: slice) -> tuple[np.ndarray, np.ndarray]:
+        # As fit_jets: a block's own rows, sums over the whole padded width of ``index``.
+        thick = np.full((sl.stop - sl.start, s - 1), np.nan)
+        std = np.full_like(thick, np.nan)
+        loc = np.flatnonzero(ok[sl])
+        rows = loc + sl.start
         if rows.size == 0:
-            continue
+            return thick, std
         lab, h, t, _ = _ball_coordinates(points, labels, references, normals, index, rows)
         feats = jet_features(t, 2)  # 1, t..., quadratic...
         w = np.where(lab >= 0, weights[rows], 0.0)
@@ -696,6 +700,10 @@ def fit_wall_thickness(
                 counts[:, j + 1] >= _POINTS_PER_COEFFICIENT * per)
             var = cov[:, a, a] + cov[:, b, b] - 2 * cov[:, a, b]
             good = enough & np.isfinite(var)
-            thick[rows[good], j] = beta[good, b] - beta[good, a]
-            std[rows[good], j] = np.sqrt(np.maximum(var[good], 0.0))
+            thick[loc[good], j] = beta[good, b] - beta[good, a]
+            std[loc[good], j] = np.sqrt(np.maximum(var[good], 0.0))
+        return thick, std
+
+    thick, std = (np.concatenate(a) for a in zip(
+        block(slice(0, 0)), *map_blocks(block, m, chunk), strict=True))
     return thick, std

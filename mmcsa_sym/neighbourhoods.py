@@ -587,21 +587,31 @@ def local_frames(
     ctr = _check_centers(centers, d)
     dm = check_dim_manifold(d, dim_manifold)
     tree = tree_for(pts, tree)
+    def frames(idx: np.ndarray, centers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        valid = idx >= 0
+        q = pts[np.maximum(idx, 0)] - centers[:, None, :]
+        _, _, vecs = weighted_pca(q, valid)
+        return (canonical_sign(vecs[:, 0, :]),
+                canonical_sign(vecs[:, d - dm:, :][:, ::-1, :]))  # fmt: skip
+
     if isinstance(radius_or_k, int | np.integer) and not isinstance(radius_or_k, bool):
         k = min(_check_positive_int(radius_or_k, "radius_or_k"), n)
         _, idx = tree.query(ctr, k=[*range(1, k + 1)], workers=n_threads())
-    else:
-        radii = np.broadcast_to(np.asarray(radius_or_k, dtype=float), (len(ctr),)).copy()
-        if not np.all(np.isfinite(radii) & (radii > 0)):
-            raise InputError("radius_or_k: radii must be finite and positive")
-        sampler = BallSampler(pts, tree, dim_manifold=dm, n_sample=SAMPLE_POINTS)
-        r_k0 = k_nearest_distance(tree, ctr, DEFAULT_K0)
-        idx, _ = sampler.sample(ctr, radii, r_k0, DEFAULT_K0)
-    valid = idx >= 0
-    q = pts[np.maximum(idx, 0)] - ctr[:, None, :]
-    _, _, vecs = weighted_pca(q, valid)
-    normals = canonical_sign(vecs[:, 0, :])
-    tangents = canonical_sign(vecs[:, d - dm:, :][:, ::-1, :])
+        return frames(idx, ctr)
+    radii = np.broadcast_to(np.asarray(radius_or_k, dtype=float), (len(ctr),)).copy()
+    if not np.all(np.isfinite(radii) & (radii > 0)):
+        raise InputError("radius_or_k: radii must be finite and positive")
+    sampler = BallSampler(pts, tree, dim_manifold=dm, n_sample=SAMPLE_POINTS)
+    r_k0 = k_nearest_distance(tree, ctr, DEFAULT_K0)
+
+    def block(sl: slice) -> tuple[np.ndarray, np.ndarray]:
+        return frames(sampler.sample(ctr[sl], radii[sl], r_k0[sl], DEFAULT_K0)[0], ctr[sl])
+
+    # Blocks of FIT_CHUNK centres on the workers, as fit_balls.
+    if len(ctr) > FIT_CHUNK and n_threads() > 1:
+        sampler.build_levels(SAMPLE_POINTS)
+    parts = [block(slice(0, 0)), *map_blocks(block, len(ctr), FIT_CHUNK)]
+    normals, tangents = (np.concatenate(a) for a in zip(*parts, strict=True))
     return normals, tangents
 
 

@@ -39,7 +39,11 @@ _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_thread
 
 #: Blocks run in forked processes here (else on threads). Linux only: macOS can fork, but
 #: its system libraries (Accelerate, the Objective-C runtime) are not safe in a forked child.
-FORK = sys.platform.startswith("linux") and hasattr(os, "fork")
+#: ``MMCSA_SYM_FORK=0`` asks for threads: a program that runs other threads of its own while
+#: it fits (a fork copies only the calling thread, and a lock another thread holds stays held
+#: in the copy) can take them.
+FORK = (sys.platform.startswith("linux") and hasattr(os, "fork")
+        and os.environ.get("MMCSA_SYM_FORK", "1") != "0")
 
 
 @contextmanager

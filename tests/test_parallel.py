@@ -78,7 +78,9 @@ def test_a_fork_that_dies_is_an_error_not_a_hang():
         map_blocks(die, 4, 2)
 
 
-def test_blends_and_labels_do_not_depend_on_the_threads():
+@pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
+def test_blends_and_labels_do_not_depend_on_the_workers(monkeypatch, fork):
+    monkeypatch.setattr(parallel, "FORK", fork and parallel.FORK)
     data = plane_pair(n=4000, noise_fraction=0.2, grid=4, seed=5)
     est = MMCSA("two-planes").fit(data.points)
     sheet = est.sheets_[0]
@@ -105,8 +107,32 @@ def test_blends_and_labels_do_not_depend_on_the_threads():
     assert np.array_equal(lab1, lab2)
 
 
+@pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
+def test_a_fit_in_small_blocks_on_three_workers_equals_the_fit_on_one(monkeypatch, fork):
+    from mmcsa_sym import neighbourhoods, surfaces
+
+    monkeypatch.setattr(parallel, "FORK", fork and parallel.FORK)
+    # Small blocks, so that every stage that shares blocks out has several on this cloud:
+    # the thickness scan and ball fits, the balls, the labels in one pass and in rounds.
+    monkeypatch.setattr(neighbourhoods, "FIT_CHUNK", 8)
+    monkeypatch.setattr(neighbourhoods, "SCAN_CHUNK", 8)
+    monkeypatch.setattr(neighbourhoods, "BALL_CHUNK_ROWS", 4)
+    monkeypatch.setattr(surfaces, "LABEL_BLOCK", 512)
+    data = plane_pair(n=3000, noise_fraction=0.2, grid=4, seed=8)
+    one = MMCSA("two-paraboloids", n_jobs=1).fit(data.points)
+    three = MMCSA("two-paraboloids", n_jobs=3).fit(data.points)
+    assert len(one.references_) > 64  # several blocks of the jets' fits (32 rows) too
+    assert np.array_equal(one.references_, three.references_)
+    assert np.array_equal(one.labels_, three.labels_)
+    assert np.array_equal(one.targets_, three.targets_, equal_nan=True)
+    assert np.array_equal(one.thickness_, three.thickness_, equal_nan=True)
+    for a, b in zip(one.sheets_, three.sheets_, strict=True):
+        assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
+        assert np.array_equal(a.mesh.faces, b.mesh.faces)
+
+
 @pytest.mark.slow
-def test_a_fit_on_two_threads_equals_the_fit_on_one():
+def test_a_fit_on_two_workers_equals_the_fit_on_one():
     data = plane_pair(n=20000, noise_fraction=0.2, grid=4, seed=6)
     one = MMCSA("two-planes", n_jobs=1).fit(data.points)
     two = MMCSA("two-planes", n_jobs=2).fit(data.points)
