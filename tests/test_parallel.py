@@ -122,11 +122,15 @@ def test_a_fit_in_small_blocks_on_three_workers_equals_the_fit_on_one(monkeypatc
     one = MMCSA("two-paraboloids", n_jobs=1).fit(data.points)
     three = MMCSA("two-paraboloids", n_jobs=3).fit(data.points)
     assert len(one.references_) > 64  # several blocks of the jets' fits (32 rows) too
-    assert np.array_equal(one.references_, three.references_)
-    assert np.array_equal(one.labels_, three.labels_)
-    assert np.array_equal(one.targets_, three.targets_, equal_nan=True)
-    assert np.array_equal(one.thickness_, three.thickness_, equal_nan=True)
-    for a, b in zip(one.sheets_, three.sheets_, strict=True):
+    _assert_same_fit(one, three)
+
+
+def _assert_same_fit(one: MMCSA, other: MMCSA) -> None:
+    assert np.array_equal(one.references_, other.references_)
+    assert np.array_equal(one.labels_, other.labels_)
+    assert np.array_equal(one.targets_, other.targets_, equal_nan=True)
+    assert np.array_equal(one.thickness_, other.thickness_, equal_nan=True)
+    for a, b in zip(one.sheets_, other.sheets_, strict=True):
         assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
         assert np.array_equal(a.mesh.faces, b.mesh.faces)
 
@@ -136,12 +140,7 @@ def test_a_fit_on_two_workers_equals_the_fit_on_one():
     data = plane_pair(n=20000, noise_fraction=0.2, grid=4, seed=6)
     one = MMCSA("two-planes", n_jobs=1).fit(data.points)
     two = MMCSA("two-planes", n_jobs=2).fit(data.points)
-    assert np.array_equal(one.labels_, two.labels_)
-    assert np.array_equal(one.targets_, two.targets_, equal_nan=True)
-    assert np.array_equal(one.thickness_, two.thickness_, equal_nan=True)
-    for a, b in zip(one.sheets_, two.sheets_, strict=True):
-        assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
-        assert np.array_equal(a.mesh.faces, b.mesh.faces)
+    _assert_same_fit(one, two)
 
 
 def test_few_reference_points_are_solved_without_a_pool(monkeypatch):
