@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import InputError, NotFittedError
+from mmcsa_sym.parallel import map_blocks
 from mmcsa_sym.params import PARAMETERS, PARAMS, validate_params
 from mmcsa_sym.spec import ModelSpec, load_model
 
@@ -277,7 +278,9 @@ default "batch"
         Retry a failed local model with inverse-square weights, then from the
         other side (see :mod:`mmcsa_sym.local`).
     n_jobs : int, default 1
-        Worker processes for the local solves. Results do not depend on it.
+        Workers: processes for the local solves, and for every other stage
+        forked copies of this process on Linux, threads elsewhere (see
+        :mod:`mmcsa_sym.parallel`). Results do not depend on it.
         ``--workers`` (or ``--jobs``) on the command line.
     executor : {"processes", "dask"} or callable, optional
         Where the local solves run. "dask": a dask ``LocalCluster`` of
@@ -1005,7 +1008,10 @@ default "batch"
             "thickness": self._thickness_summary(),
             "mesh": {
                 "spacing": float(self.mesh_spacing_),
-                "sheets": [_mesh_summary(sh) for sh in self.sheets_],
+                # One sheet per worker: the topology of a large mesh takes a while.
+                "sheets": [m for part in map_blocks(
+                    lambda sl: [_mesh_summary(sh) for sh in self.sheets_[sl]],
+                    len(self.sheets_), 1) for m in part],
             },
             "sheets": [
                 {

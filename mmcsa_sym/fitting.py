@@ -41,6 +41,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spannin
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import FitError, InputError
+from mmcsa_sym.parallel import map_blocks
 
 try:  # SciPy >= 1.15
     from scipy.interpolate import make_splprep
@@ -696,14 +697,18 @@ def fit_sheets(
     if targets.ndim != 3:
         raise InputError(f"targets: expected an (m, s, d) array, got shape {targets.shape}")
     fit = fit_curve if kind == "curve" else fit_surface
-    out: list[BSplineCurve | BSplineSurface | SheetFitError] = []
-    for j in range(targets.shape[1]):
+
+    def one(j: int) -> BSplineCurve | BSplineSurface | SheetFitError:
         pts = targets[:, j]
         pts = pts[np.isfinite(pts).all(axis=1)]
         try:
-            out.append(fit(pts, smoothing=smoothing, degree=degree))
+            return fit(pts, smoothing=smoothing, degree=degree)
         except SheetFitError as err:
-            out.append(SheetFitError(f"sheet {j}: {err}"))
+            return SheetFitError(f"sheet {j}: {err}")
+
+    # One sheet per worker of the fit (mmcsa_sym.parallel).
+    out = [f for part in map_blocks(lambda sl: [one(j) for j in range(sl.start, sl.stop)],
+                                    targets.shape[1], 1) for f in part]  # fmt: skip
     return out
 
 

@@ -245,7 +245,7 @@ PARAMETERS: tuple[Param, ...] = (
         "n_jobs",
         1,
         (Interval("integer", 1, None, "left"),),
-        "worker processes for the local solves (results do not depend on it)",
+        "worker processes for every stage (results do not depend on it)",
         ("--workers", "--jobs"),
         "N",
     ),
