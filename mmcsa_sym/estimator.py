@@ -79,8 +79,8 @@ def canonical_order(points: np.ndarray) -> np.ndarray:
     -------
     (n,) int
         ``np.lexsort((*points.T[::-1], norm))``, computed as a sort by the distance alone
-        and a sort by all keys of the points whose distance is tied (the full sort of a million
-        points by four keys took 0.8 s, the sort by distance 0.14 s).
+        and a sort by all keys of the points whose distance is tied: a sort by four keys of
+        every point costs several sorts by one.
     """
     r = np.linalg.norm(points, axis=1)
     order = np.argsort(r, kind="stable")

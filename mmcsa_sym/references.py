@@ -113,7 +113,7 @@ def poisson_disk(points: Any, spacing: float, *, seed: int = 0) -> np.ndarray:
     dist = np.round(np.linalg.norm(pts - means[inverse], axis=1) * cell, 9)
     # The first of every voxel in the order (voxel, distance, coordinates): the points at their
     # voxel's least distance (about one per voxel), sorted. A sort of all the points by those
-    # five keys gives the same, at 20 times the cost.
+    # five keys gives the same, at the cost of five sorts of every point.
     least = np.full(n_cells, np.inf)
     np.minimum.at(least, inverse, dist)
     at_least = np.flatnonzero(dist == least[inverse])
