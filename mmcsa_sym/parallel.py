@@ -4,12 +4,12 @@ The local solves run in worker processes of their own (:mod:`mmcsa_sym.local.sta
 of a fit, pulling the reference points onto the wall, cutting the balls, blending the jets at
 every input point and mesh vertex, labelling, is numpy and SciPy work over many small arrays.
 Threads do not share that out: each numpy call is short and holds the GIL around it, so two
-threads gave 1.2x on two cores (benchmarks/README.md). :func:`map_blocks` therefore forks: ``MMCSA(n_jobs=N)``
-(``--workers N``) runs its blocks on the calling process and N − 1 forked copies of it, which
-see the cloud and every array as they are at the fork (copy-on-write, nothing is pickled on the
-way out) and send their blocks' results back through a pipe. A fork copies page tables, not
-memory, so even beside a million-point fit it is cheap. Where the platform does not fork safely (Windows, macOS),
-the blocks run on threads instead.
+threads gave 1.2x on two cores (benchmarks/README.md). :func:`map_blocks` therefore forks:
+``MMCSA(n_jobs=N)`` (``--workers N``) runs its blocks on the calling process and N − 1 forked
+copies of it, which see the cloud and every array as they are at the fork (copy-on-write,
+nothing is pickled on the way out) and send their blocks' results back through a pipe. A fork
+copies page tables, not memory, so even beside a million-point fit it is cheap. Where the
+platform does not fork safely (Windows, macOS), the blocks run on threads instead.
 
 :func:`threads` sets the count for a fit and the writing of its files; the stages read it with
 :func:`n_threads`. Every block is computed by the same code whatever worker runs it and comes
