@@ -8,12 +8,26 @@ Exit status: 0 on success, 2 on bad input or usage (one line on stderr naming
 the file, line or key, no traceback), 1 on an internal error.
 """
 
+# ruff: noqa: E402 - the imports after the signals are held (below)
 from __future__ import annotations
+
+import signal
+import sys
+
+# Run as the program: a SIGINT or SIGTERM that arrives while the modules below load is held
+# until main() starts, which then exits 130 with nothing written. Raised inside a C
+# extension's initialisation (numpy's, 0.2 s into a run under load), the KeyboardInterrupt
+# would come out as an ImportError with a traceback. An ignored signal stays ignored.
+_EARLY: list[int] = []
+_EARLY_PREVIOUS: dict[int, object] = {}
+if __name__ == "__main__":
+    for _sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(_sig) is not signal.SIG_IGN:
+            _EARLY_PREVIOUS[_sig] = signal.signal(_sig, lambda signum, frame: _EARLY.append(signum))
 
 import argparse
 import contextlib
 import os
-import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -426,6 +440,12 @@ _INTERRUPTED = f"{PROG}: interrupted; no partial output was written"
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mmcsa-sym``; returns the exit status."""
+    for sig, previous in _EARLY_PREVIOUS.items():
+        signal.signal(sig, previous)
+    _EARLY_PREVIOUS.clear()
+    if _EARLY:  # a signal held while the modules loaded
+        print(_INTERRUPTED, file=sys.stderr)
+        return 130
     try:
         return _main(argv)
     except KeyboardInterrupt:

@@ -129,3 +129,26 @@ def test_asynchronous_signals_under_load_20_times(tmp_path, busy):
         assert leftovers == [], context
     # The moments did reach the work, not only the start-up and the end.
     assert any(rc == 130 for _, _, rc in outcomes), outcomes
+
+
+def test_a_signal_while_the_command_line_loads_its_modules_exits_130():
+    # SIGINT sent just before numpy's import, deterministically: held until main() runs,
+    # where it exits 130 (raised inside numpy's C initialisation it was an ImportError).
+    code = (
+        "import importlib.abc, os, runpy, signal, sys\n"
+        "class Hook(importlib.abc.MetaPathFinder):\n"
+        "    def find_spec(self, name, path, target=None):\n"
+        "        if name == 'numpy':\n"
+        "            sys.meta_path.remove(self)\n"
+        "            os.kill(os.getpid(), signal.SIGINT)\n"
+        "        return None\n"
+        "sys.meta_path.insert(0, Hook())\n"
+        "sys.argv = ['mmcsa-sym', 'models']\n"
+        "runpy.run_module('mmcsa_sym.cli', run_name='__main__', alter_sys=True)\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=_env(),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "mmcsa-sym: interrupted; no partial output was written"]
+    assert proc.stdout == ""  # the command never ran
