@@ -239,6 +239,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         require_cad()
         check_unit(args.step_unit)
     est.fit(pf.points, references=refs)
+    if _signalled["hit"]:
+        # The signal's Interrupted did not come up: CasADi catches an exception raised while
+        # IPOPT runs and ends that solve as failed ("NonIpopt_Exception_Thrown"), and the fit
+        # went on without the model. Interrupted all the same: nothing is written.
+        raise Interrupted
     extra = {
         "input": {
             "path": str(args.input),

@@ -152,3 +152,26 @@ def test_a_signal_while_the_command_line_loads_its_modules_exits_130():
     assert proc.stderr.strip().splitlines() == [
         "mmcsa-sym: interrupted; no partial output was written"]
     assert proc.stdout == ""  # the command never ran
+
+
+def test_a_signal_that_a_solver_swallowed_still_interrupts_the_run(tmp_path, monkeypatch):
+    # CasADi catches the Interrupted that the handler raises while IPOPT runs, and ends that
+    # solve as failed: the fit returns. The command line must still stop, writing nothing.
+    from mmcsa_sym import cli
+    from mmcsa_sym.estimator import MMCSA
+
+    data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=12)
+    np.save(tmp_path / "a.npy", data.points)
+    fit = MMCSA.fit
+
+    def swallowed(self, *args, **kwargs):
+        out = fit(self, *args, **kwargs)
+        cli._signalled["hit"] = True  # what cli._terminate records before raising
+        return out
+
+    monkeypatch.setattr(MMCSA, "fit", swallowed)
+    out = tmp_path / "out"
+    status = cli.main(["fit", str(tmp_path / "a.npy"), "--model", "two-planes", "--out",
+                       str(out), "--quiet", "--no-preview"])
+    assert status == 130
+    assert not out.exists()
