@@ -23,6 +23,7 @@ import itertools
 import os
 import pickle
 import signal
+import struct
 import sys
 import traceback
 import warnings
@@ -59,6 +60,7 @@ def threads(n: int) -> Iterator[None]:
         yield
     finally:
         _THREADS.reset(token)
+        _reap_exited(wait=True)
 
 
 def n_threads() -> int:
@@ -109,76 +111,206 @@ def _serial(fn: Callable[[slice], Any], slices: Sequence[slice]) -> list[Any]:
     return [fn(sl) for sl in slices]
 
 
+#: A ticket is a block's index, 4 bytes in a pipe. A pipe holds 64 KiB on Linux, and every
+#: ticket is written before the first worker starts, so at most this many go in; more blocks
+#: than this are handed out in runs of consecutive ones.
+_MAX_TICKETS = 16384 // 4
+
+
 def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> list[Any]:
-    # Contiguous shares of the blocks; this process runs the first while the forks run the rest.
-    bounds = np.linspace(0, len(slices), workers + 1).round().astype(int)
-    shares = [slices[a:b] for a, b in itertools.pairwise(bounds)]
+    # Whoever is free takes the next block: its index is read from a pipe that holds them all,
+    # and a read of 4 bytes from a pipe is atomic, so no block is taken twice. Static shares
+    # left one worker idle while another still ran its slower blocks (the calling process's
+    # share took 5.4 s of a 1M-point fit on two workers, the fork's waited 0.1 s).
+    _reap_exited()
+    run = -(-len(slices) // _MAX_TICKETS)
+    runs = [slices[i : i + run] for i in range(0, len(slices), run)]
+    tickets, fill = os.pipe()
+    try:
+        os.write(fill, np.arange(len(runs), dtype=np.int32).tobytes())
+    finally:
+        os.close(fill)  # once the tickets are gone, a read returns b"": no more work
     children: list[tuple[int, int]] = []
     try:
         with warnings.catch_warnings():
             # Python >= 3.12 warns on any fork of a process with threads (BLAS keeps some);
             # the child runs only this module's code and leaves by os._exit.
             warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*fork")
-            for share in shares[1:]:
+            for _ in range(workers - 1):
                 read, write = os.pipe()
                 pid = os.fork()
                 if pid == 0:  # pragma: no cover - runs in the child, reported through the pipe
                     os.close(read)
-                    _child(fn, share, write)
+                    _child(fn, runs, tickets, write)
                 os.close(write)
                 children.append((pid, read))
-        # In a copy of the context: _serial sets the count to 1 for its blocks only.
-        results = contextvars.copy_context().run(_serial, fn, shares[0])
-        while children:
-            pid, read = children.pop(0)
-            results += _collect(pid, read)  # closes and reaps it, even when it raises
+        # In a copy of the context: the blocks run with a count of 1, this process keeps its own.
+        done = contextvars.copy_context().run(_take, fn, runs, tickets)
+        for pid, read in children:
+            done.update(_collect(pid, read))  # closes and reaps it, even when it raises
+        children = []
     except BaseException:
         for pid, read in children:
             _reap(pid, read)
         raise
+    finally:
+        os.close(tickets)
+    return _in_order(done, len(runs))
+
+
+def _take(fn: Callable[[slice], Any], runs: list[list[slice]], tickets: int) -> dict:
+    """Run the blocks whose tickets this worker reads, until none are left or one fails.
+
+    Returns ``{index: (results, warnings, error)}``: what each block of the run ``index``
+    returned (or raised) and the warnings it gave, recorded to be given again in block order,
+    so that which worker ran a block changes neither their order nor which error is raised.
+    """
+    _THREADS.set(1)
+    done: dict[int, tuple[list[Any], list[tuple], BaseException | None]] = {}
+    while True:
+        raw = os.read(tickets, 4)
+        if not raw:
+            return done
+        index = int(np.frombuffer(raw, dtype=np.int32)[0])
+        out: list[Any] = []
+        error = None
+        with warnings.catch_warnings(record=True) as caught:
+            try:
+                for sl in runs[index]:
+                    out.append(fn(sl))
+            except Exception as exc:  # a KeyboardInterrupt is not a block's result
+                error = exc
+        sent = [(w.message, w.category, w.filename, w.lineno) for w in caught]
+        done[index] = (out, sent, error)
+        if error is not None:
+            # The blocks after a failed one are never wanted: take their tickets, so that
+            # every worker stops after its current block.
+            while os.read(tickets, 4096):
+                pass
+            return done
+
+
+def _in_order(done: dict, n_runs: int) -> list[Any]:
+    """The results of the runs in order, their warnings given again, the first error raised.
+
+    Every run below the first that failed was taken before it and finished: a worker stops
+    only after a failure of its own, and takes its tickets in order.
+    """
+    registry: dict = {}  # a warning seen in many blocks is shown once, as in one process
+    results: list[Any] = []
+    for index in range(n_runs):
+        if index not in done:
+            raise RuntimeError(f"block {index} of {n_runs} was never run")  # pragma: no cover
+        out, sent, error = done[index]
+        for message, category, filename, lineno in sent:
+            warnings.warn_explicit(message, category, filename, lineno, registry=registry)
+        if error is not None:
+            raise error
+        results += out
     return results
 
 
-def _child(fn: Callable[[slice], Any], share: list[slice], write: int) -> None:
-    """Run ``share`` and send the results, its warnings or its exception; never returns."""
+def _child(fn: Callable[[slice], Any], runs: list[list[slice]], tickets: int, write: int) -> None:
+    """Run blocks until the tickets run out and send what they gave; never returns."""
     status = 0
     try:
-        with warnings.catch_warnings(record=True) as caught:
-            out = _serial(fn, share)
-        sent = [(w.message, w.category, w.filename, w.lineno) for w in caught]
-        payload = ("ok", out, sent)
-        data = pickle.dumps(payload, protocol=pickle.HIGHEST_PROTOCOL)
+        done = _take(fn, runs, tickets)
+        try:
+            parts = _dumps(("ok", done, None))
+        except Exception:
+            # An exception that does not pickle still reaches the caller, as its repr.
+            done = {i: (out, sent, None if err is None else RuntimeError(
+                f"a worker process failed: {err!r}")) for i, (out, sent, err) in done.items()}
+            parts = _dumps(("ok", done, None))
     except BaseException as exc:
         status = 1
         text = traceback.format_exc()
         try:
-            data = pickle.dumps(("error", exc, text), protocol=pickle.HIGHEST_PROTOCOL)
+            parts = _dumps(("error", exc, text))
         except Exception:
-            data = pickle.dumps(("error", None, text), protocol=pickle.HIGHEST_PROTOCOL)
+            parts = _dumps(("error", None, text))
     try:
-        with os.fdopen(write, "wb") as pipe:
-            pipe.write(data)
+        _widen(write)
+        for part in parts:
+            view = memoryview(part).cast("B")
+            while view.nbytes:
+                view = view[os.write(write, view):]
+        os.close(write)
     finally:
         os._exit(status)
 
 
-def _collect(pid: int, read: int) -> list[Any]:
+def _dumps(payload: Any) -> list[Any]:
+    """``payload`` as a header, its pickle and the raw buffers of its arrays.
+
+    Pickle protocol 5 leaves the arrays' memory out of the pickle: it is written to the pipe as
+    it is and read into buffers the arrays then use, instead of being copied into the pickle
+    and out of it again (a block's plan of 16,384 blends is 4.6 MB; a pipe of the default
+    size and a pickle of it cost more than computing it).
+    """
+    buffers: list[pickle.PickleBuffer] = []
+    head = pickle.dumps(payload, protocol=5, buffer_callback=buffers.append)
+    raws = [b.raw() for b in buffers]
+    sizes = [len(head), *(r.nbytes for r in raws)]
+    return [struct.pack(f"<Q{len(sizes)}Q", len(sizes), *sizes), head, *raws]
+
+
+def _read(fd: int, n: int) -> bytearray | None:
+    """Exactly ``n`` bytes from ``fd``, or None if it ends first."""
+    buf = bytearray(n)
+    view = memoryview(buf)
+    while view.nbytes:
+        got = os.readv(fd, [view])
+        if got == 0:
+            return None
+        view = view[got:]
+    return buf
+
+
+def _widen(fd: int) -> None:
+    # A pipe of 1 MiB instead of 64 KiB: 16 times fewer switches between writer and reader.
     try:
-        with os.fdopen(read, "rb") as pipe:
-            data = pipe.read()
+        import fcntl
+
+        fcntl.fcntl(fd, fcntl.F_SETPIPE_SZ, 1 << 20)
+    except (ImportError, AttributeError, OSError):
+        pass
+
+
+#: Workers whose results have been read but that may still be exiting: tearing down a copy
+#: of a large process takes milliseconds that the caller need not wait for.
+_EXITING: list[int] = []
+
+
+def _reap_exited(wait: bool = False) -> None:
+    for pid in list(_EXITING):
+        try:
+            done, _ = os.waitpid(pid, 0 if wait else os.WNOHANG)
+        except ChildProcessError:
+            done = pid
+        if done:
+            _EXITING.remove(pid)
+
+
+def _collect(pid: int, read: int) -> dict:
+    try:
+        count = _read(read, 8)
+        head = None if count is None else _read(read, 8 * struct.unpack("<Q", count)[0])
+        sizes = None if head is None else struct.unpack(f"<{len(head) // 8}Q", head)
+        parts = None if sizes is None else [_read(read, n) for n in sizes]
     finally:
+        os.close(read)
+    if parts is None or any(p is None for p in parts):
         _, status = os.waitpid(pid, 0)
-    if not data:
         sig = os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
         how = f"was killed by signal {sig}" if sig else f"exited with status {status}"
         raise RuntimeError(f"a worker process {how} before it sent its results")
-    kind, value, extra = pickle.loads(data)
+    _EXITING.append(pid)
+    kind, value, extra = pickle.loads(parts[0], buffers=parts[1:])
     if kind == "error":
         if value is None:
             raise RuntimeError(f"a worker process failed:\n{extra}")
         raise value
-    for message, category, filename, lineno in extra:
-        warnings.warn_explicit(message, category, filename, lineno)
     return value
 
 

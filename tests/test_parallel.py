@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import signal
 import threading
+import time
 import warnings
 
 import numpy as np
@@ -21,23 +22,41 @@ def _where(sl):
     return (sl.start, sl.stop, os.getpid(), threading.get_ident())
 
 
+def _meeting(folder, n, timeout=30.0):
+    """A block that waits until ``n`` workers each hold one, then says where it ran."""
+
+    def block(sl):
+        (folder / f"{os.getpid()}-{threading.get_ident()}").touch()
+        deadline = time.monotonic() + timeout
+        while len(list(folder.iterdir())) < n and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return _where(sl)
+
+    return block
+
+
 @pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
-def test_map_blocks_runs_every_slice_once_in_order_on_the_workers_asked_for(monkeypatch, fork):
+def test_map_blocks_runs_every_slice_once_in_order_on_the_workers_asked_for(
+    monkeypatch, fork, tmp_path
+):
     if fork and not parallel.FORK:
         pytest.skip("this platform runs the blocks on threads")
     monkeypatch.setattr(parallel, "FORK", fork)
     assert n_threads() == 1
     with threads(3):
         assert n_threads() == 3
-        got = map_blocks(_where, 10, 3)
-        assert n_threads() == 3  # the calling process's own share did not reset it
+        # Each of the first three blocks waits for the other two: they can only finish on
+        # three workers at once, so three workers must be running.
+        got = map_blocks(_meeting(tmp_path, 3), 10, 3)
+        assert n_threads() == 3  # the calling process's own blocks did not reset it
     assert n_threads() == 1
     assert [g[:2] for g in got] == [(0, 3), (3, 6), (6, 9), (9, 10)]
     if fork:
-        # The calling process runs the first share, two forks the others.
-        assert got[0][2] == os.getpid()
-        assert len({g[2] for g in got}) == 3
+        # The calling process and two forks, whichever took which block.
+        assert len({g[2] for g in got[:3]}) == 3
+        assert {g[2] for g in got} <= {g[2] for g in got[:3]}
     else:
+        assert len({g[3] for g in got[:3]}) == 3
         assert threading.get_ident() not in {g[3] for g in got}
     assert map_blocks(_where, 0, 4) == []
     for bad in (0, -2, True, "2", None):  # n_jobs before validation: one worker
@@ -49,29 +68,42 @@ class _Odd(ValueError):
     pass
 
 
-def _fails_on_the_last_block(sl):
-    if sl.stop == 10:
-        raise _Odd(f"block {sl.start}")
-    warnings.warn(f"seen in block {sl.start}", RuntimeWarning, stacklevel=1)
-    return sl.start
+def _fails_on_blocks(*starts):
+    def block(sl):
+        time.sleep(0.01 * (sl.start % 3))  # the blocks end out of order
+        if sl.start in starts:
+            raise _Odd(f"block {sl.start}")
+        warnings.warn(f"seen in block {sl.start}", RuntimeWarning, stacklevel=1)
+        return sl.start
+
+    return block
 
 
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
 def test_a_forked_block_sends_back_its_exception_and_its_warnings():
     with threads(2):
-        with pytest.raises(_Odd, match="block 8"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            map_blocks(_fails_on_the_last_block, 10, 2)  # the last block is a fork's
+        for starts in [(8,), (4, 8), (2, 4, 6, 8)]:
+            with pytest.raises(_Odd, match=f"block {starts[0]}$"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                map_blocks(_fails_on_blocks(*starts), 10, 2)  # the first failure, as in order
         with pytest.warns(RuntimeWarning) as seen:
-            assert map_blocks(_fails_on_the_last_block, 8, 2) == [0, 2, 4, 6]
-    assert sorted(str(w.message) for w in seen) == [f"seen in block {i}" for i in (0, 2, 4, 6)]
+            assert map_blocks(_fails_on_blocks(), 8, 2) == [0, 2, 4, 6]
+    # In block order, whichever process ran each block.
+    assert [str(w.message) for w in seen] == [f"seen in block {i}" for i in (0, 2, 4, 6)]
 
 
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
-def test_a_fork_that_dies_is_an_error_not_a_hang():
+def test_a_fork_that_dies_is_an_error_not_a_hang(tmp_path):
+    caller = os.getpid()
+    died = tmp_path / "died"
+
     def die(sl):
-        if sl.start:
+        if os.getpid() != caller:
+            died.touch()
             os.kill(os.getpid(), signal.SIGKILL)
+        deadline = time.monotonic() + 30.0
+        while not died.exists() and time.monotonic() < deadline:  # until the fork has a block
+            time.sleep(0.005)
         return sl.start
 
     with threads(2), pytest.raises(RuntimeError, match="killed by signal 9"):
