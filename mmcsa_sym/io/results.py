@@ -23,6 +23,8 @@ from mmcsa_sym.io.writers import (
 )
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from mmcsa_sym.estimator import MMCSA
 
 __all__ = [
@@ -160,6 +162,16 @@ def write_fit(
                           mesh_format=mesh_format)
 
 
+def _last_wall(sheets: list, j: int, d: int) -> np.ndarray | None:
+    """The wall thickness written with sheet ``j``: the last sheet has no next one, so its
+    thickness is the previous pair's, seen from this side (None for the others)."""
+    if j == len(sheets) - 1 and j > 0 and d == 3:
+        sheet = sheets[j]
+        return -sheets[j - 1].distance(sheet.mesh.vertices) if sheet.mesh.n_vertices \
+            else np.zeros(0)
+    return None
+
+
 def _write_fit(est, out_dir, *, overwrite, preview, points, extra, step, step_unit,
                mesh_format) -> list[Path]:
     """:func:`write_fit` on the threads it set."""
@@ -170,29 +182,37 @@ def _write_fit(est, out_dir, *, overwrite, preview, points, extra, step, step_un
         from mmcsa_sym.io.step import require_cad
 
         require_cad()
+    from mmcsa_sym.parallel import map_blocks
+
     names = []
     with staged_output(out_dir, overwrite=overwrite) as stage:
-        header, rows = targets_table(est)
-        write_csv(stage / "targets.csv", header, rows)
-        names.append("targets.csv")
-        labels = np.column_stack([np.arange(len(est.labels_)), est.labels_])
-        write_csv(stage / "labels.csv", ["index", "sheet"], labels)
-        names.append("labels.csv")
         d = est.targets_.shape[2]
         ext = mesh_format if d == 3 else "csv"
         pext = "ply" if d == 3 else "csv"
         sheets = est.sheets_
+        # One file per job, on the fit's workers: each is written by the same code wherever
+        # it runs. The side points first: each blends every point of its side (the costliest).
+        jobs: list[tuple[str, Callable[[Path], None]]] = []
+        if points is not None:
+            for j, sheet in enumerate(sheets):
+                side = points[est.labels_ == j]
+                jobs.append((f"points-{j}.{pext}",
+                             lambda path, sheet=sheet, side=side: write_side_points(path, sheet,
+                                                                                    side)))
+        jobs.append(("labels.csv", lambda path: write_csv(
+            path, ["index", "sheet"], np.column_stack([np.arange(len(est.labels_)),
+                                                       est.labels_]))))
         for j, sheet in enumerate(sheets):
-            wall = None
-            if j == len(sheets) - 1 and j > 0 and d == 3:
-                # The last sheet has no next one; its wall thickness is the previous pair's,
-                # seen from this side.
-                wall = -sheets[j - 1].distance(sheet.mesh.vertices) if sheet.mesh.n_vertices \
-                    else np.zeros(0)
-            write_sheet(stage / f"sheet-{j}.{ext}", sheet, wall)
+            jobs.append((f"sheet-{j}.{ext}", lambda path, j=j, sheet=sheet: write_sheet(
+                path, sheet, _last_wall(sheets, j, d))))
+        jobs.append(("targets.csv", lambda path: write_csv(path, *targets_table(est))))
+        map_blocks(lambda sl: [jobs[i][1](stage / jobs[i][0]) for i in range(sl.start, sl.stop)],
+                   len(jobs), 1)
+        # Listed as before the jobs were shared out: the tables, then each sheet and its side.
+        names += ["targets.csv", "labels.csv"]
+        for j in range(len(sheets)):
             names.append(f"sheet-{j}.{ext}")
             if points is not None:
-                write_side_points(stage / f"points-{j}.{pext}", sheet, points[est.labels_ == j])
                 names.append(f"points-{j}.{pext}")
         if step:
             from mmcsa_sym.atlas import sheet_patches
