@@ -567,6 +567,7 @@ default "batch"
         from mmcsa_sym.local import solve_local_models
         from mmcsa_sym.neighbourhoods import (
             MIN_MEASURED,
+            cloud_tree,
             find_neighbourhoods,
             global_thickness,
             local_frames,
@@ -607,7 +608,9 @@ default "batch"
         order = canonical_order(rel)
         pn = rel[order]
         dim_manifold = lead.local_dim - 1
-        tree = cKDTree(pn)
+        # The tree of the cloud also keeps the ball samplers' coarser levels, built once for
+        # all stages (beside the tree itself on more than one worker).
+        tree = cloud_tree(pn)
 
         t0 = time.perf_counter()
         thickness = self.thickness  # validated: a number > 0, "global", "local" or None

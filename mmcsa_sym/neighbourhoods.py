@@ -59,7 +59,9 @@ from mmcsa_sym.parallel import map_blocks, n_threads
 __all__ = [
     "TANGENTIAL_WEIGHTS",
     "WEIGHTS",
+    "CloudTree",
     "Neighbourhoods",
+    "cloud_tree",
     "estimate_thickness",
     "find_neighbourhoods",
     "gauss_weights",
@@ -194,6 +196,48 @@ def k_nearest_distance(tree: cKDTree, centers: np.ndarray, k: int) -> np.ndarray
     return dist[:, 0] * (1 + 1e-9)
 
 
+class CloudTree(cKDTree):
+    """A KD-tree of a cloud that also keeps the subsample levels of the :class:`BallSampler`
+    built on it.
+
+    The thickness scan, the pull of the reference points and the local frames each sample
+    balls of the same cloud with the same seed; on this tree they build each coarser level
+    once. ``pyramids`` maps a seed to its permutation and its trees by level.
+    """
+
+    def __init__(self, data: np.ndarray, *args: Any, **kwargs: Any) -> None:
+        super().__init__(data, *args, **kwargs)
+        self.pyramids: dict[int, tuple[np.ndarray, dict[int, cKDTree]]] = {}
+
+
+def cloud_tree(points: np.ndarray, *, seed: int = 0) -> CloudTree:
+    """The :class:`CloudTree` of ``points``, with the levels of the seed ``seed`` built.
+
+    On :func:`~mmcsa_sym.parallel.n_threads` threads the levels are built beside the tree
+    itself (cKDTree releases the GIL): their points add up to about the cloud's once more,
+    so on two threads both cost about what the tree alone does. On one thread they are left
+    to be built when a ball is first read from them.
+    """
+    pts = np.asarray(points, dtype=float)
+    n = len(pts)
+    cap = min(2 * SAMPLE_POINTS, n)
+    sizes = []
+    level = 1
+    while -(-n // 2**level) >= max(cap, 2):
+        sizes.append((level, -(-n // 2**level)))
+        level += 1
+    if n_threads() <= 1 or not sizes:
+        return CloudTree(pts)
+    perm = np.random.default_rng(seed).permutation(n)
+    with ThreadPoolExecutor(n_threads()) as pool:
+        whole = pool.submit(CloudTree, pts)
+        built = list(pool.map(lambda ls: cKDTree(pts[perm[: ls[1]]]), sizes))
+        tree = whole.result()
+    tree.pyramids[seed] = (perm, {0: tree, **{lev: t for (lev, _), t in zip(sizes, built,
+                                                                             strict=True)}})
+    return tree
+
+
 class BallSampler:
     """Uniform samples of at most about ``n_sample`` points from balls B(c, r) of any size.
 
@@ -217,9 +261,16 @@ class BallSampler:
         self.n = len(points)
         self.dim_manifold = dim_manifold
         self.n_sample = n_sample
-        rng = np.random.default_rng(seed)
-        self.perm = rng.permutation(self.n)
-        self._trees: dict[int, cKDTree] = {0: tree_for(points, tree)}
+        tree = tree_for(points, tree)
+        shared = getattr(tree, "pyramids", None)
+        if shared is not None and seed in shared:
+            self.perm, self._trees = shared[seed]
+            return
+        self.perm = np.random.default_rng(seed).permutation(self.n)
+        self._trees: dict[int, cKDTree] = {0: tree}
+        if shared is not None:
+            # Every sampler of this seed on this tree now reads and fills the same levels.
+            shared[seed] = (self.perm, self._trees)
 
     def tree(self, level: int) -> cKDTree:
         if level not in self._trees:
