@@ -238,7 +238,16 @@ def _cmd_fit(args: argparse.Namespace) -> int:
 
         require_cad()
         check_unit(args.step_unit)
-    est.fit(pf.points, references=refs)
+    try:
+        est.fit(pf.points, references=refs)
+    except InputError as exc:
+        # The estimator names its arrays; here they are files. It checks the cloud's extent
+        # (far outliers, coordinates too large) first, so the command line need not as well.
+        msg = str(exc)
+        for name, path in (("points", args.input), ("references", args.references)):
+            if path and msg.startswith(f"{name}: "):
+                raise InputError(f"{path}: {msg[len(name) + 2:]}") from None
+        raise
     if _signalled["hit"]:
         # The signal's Interrupted did not come up: CasADi catches an exception raised while
         # IPOPT runs and ends that solve as failed ("NonIpopt_Exception_Thrown"), and the fit
@@ -282,9 +291,6 @@ def _check_dims(spec, points, path: str, refs, refs_path: str | None) -> None:
         raise InputError(f"{path}: model '{spec.name}' expects {want} points, got {dim}-D")
     if not (points.max(axis=0) > points.min(axis=0)).any():
         raise InputError(f"{path}: all points coincide")
-    from mmcsa_sym.estimator import check_extent
-
-    check_extent(points, name=path)
     if refs is not None and refs.shape[1] != dim:
         raise InputError(
             f"{refs_path}: expected {dim}-D reference points like {path}, got {refs.shape[1]}-D"

@@ -121,9 +121,10 @@ def check_extent(points: np.ndarray, name: str = "points") -> None:
     """
     center = np.median(points, axis=0)
     diff = points - center
+    spread = float(np.abs(diff).max(initial=0.0))
     if points.shape[1] == 1:
         dist = np.abs(diff[:, 0])
-    elif np.abs(diff).max(initial=0.0) < 1e150:
+    elif spread < 1e150:
         dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
     else:
         # hypot: no overflow for coordinates up to the largest float (and 5x the cost).
@@ -141,7 +142,10 @@ def check_extent(points: np.ndarray, name: str = "points") -> None:
                 f"{dist[i]:.3g} from the median of the cloud, more than {FAR_OUTLIER:g} times "
                 f"its typical distance {typical:.3g}; remove them"
             )
-    if not np.isfinite(np.sum((points - points.mean(axis=0)) ** 2)):
+    # Every coordinate is within 2 spread of the mean, so the sum of squares about the mean
+    # is at most 4 n d spread²: summed only where that bound does not show it finite.
+    if (spread > 0 and np.log10(4.0 * points.size) + 2.0 * np.log10(spread) > 307.0
+            and not np.isfinite(np.sum((points - points.mean(axis=0)) ** 2))):
         raise InputError(f"{name}: coordinates too large (|x| up to "
                          f"{np.abs(points).max():.3g}); rescale the points")  # fmt: skip
 

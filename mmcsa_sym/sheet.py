@@ -23,6 +23,10 @@ __all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 # reference points that have sheet j (model="auto" can have fewer sheets in some regions).
 _MIN_WEIGHT_SHARE = 0.5
 
+#: Mesh vertices per block of the blends at them (the workers' unit; a blend of a vertex
+#: does not depend on the others in its block).
+VERTEX_BLOCK = 4096
+
 
 @dataclass(frozen=True)
 class SheetMesh:
@@ -241,11 +245,12 @@ def build_sheets(
     s = jets.s
     V = middle.vertices
     d = targets.shape[2]
-    b = jets.blend(V) if len(V) else None
+    # A middle mesh has some ten thousand vertices: blocks of a few thousand share them out.
+    b = jets.blend(V, chunk=VERTEX_BLOCK) if len(V) else None
     if b is not None and thickness is not None and s > 1:
         from mmcsa_sym.jets import blend_values
 
-        vt = blend_values(jets, V, np.hstack(thickness))
+        vt = blend_values(jets, V, np.hstack(thickness), chunk=VERTEX_BLOCK)
         v_thick, v_tstd = vt[:, : s - 1], vt[:, s - 1:]
 
     def sheet_mesh(j: int) -> SheetMesh:

@@ -519,7 +519,7 @@ def label_points(
     max_distance: float | None = None,
     curvature: bool = True,
     tree: cKDTree | None = None,
-    chunk: int = 1 << 17,
+    chunk: int = 1 << 14,
 ) -> np.ndarray:
     """Index of the sheet every point lies on, −1 where undecided.
 
@@ -556,7 +556,9 @@ def label_points(
         A tree over the valid references ``references[valid_references(normals, targets)]`` (in
         that order), to reuse one already built; built when None.
     chunk : int
-        Points processed at a time (bounds the memory used).
+        Points processed at a time, one block of the workers each (bounds the memory used;
+        blocks this small keep their temporaries in cache, which two workers sharing the
+        memory bus need).
 
     Returns
     -------

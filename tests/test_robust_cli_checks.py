@@ -146,6 +146,23 @@ def test_far_outliers_are_refused_by_the_estimator_too():
         MMCSA("two-planes").fit(pts)
 
 
+@pytest.mark.parametrize("scale", [1e100, 1e152, 1e153, 1e154, 1e200])
+def test_coordinates_whose_squares_overflow_are_refused_and_large_ones_are_not(scale):
+    from mmcsa_sym.errors import InputError
+    from mmcsa_sym.estimator import check_extent
+
+    pts = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=5).points * scale
+    # Refused exactly where the squared distances about the mean, summed, overflow: near
+    # 1e153 for this cloud of size 1 (1e100 never does, 1e200 always).
+    overflows = not np.isfinite(np.sum((pts - pts.mean(axis=0)) ** 2))
+    assert overflows in ((False,) if scale < 1e150 else (True,) if scale > 1e160 else (0, 1))
+    if overflows:
+        with pytest.raises(InputError, match=r"^points: coordinates too large \(\|x\| up to "):
+            check_extent(pts)
+    else:
+        check_extent(pts)
+
+
 def test_a_large_but_plausible_spread_is_accepted(tmp_path, cloud, capsys):
     # A cloud 1e8 away from the origin, or 1e5 times its size away from a lone point, is
     # not refused: only points beyond FAR_OUTLIER times the typical distance are.
