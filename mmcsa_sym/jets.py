@@ -282,20 +282,31 @@ class SheetJets:
         and valid set (the rounds of a relabelling), it saves the tree queries and the
         weights.
         """
+        parts = self.plan_blocks(query, chunk)
+        if len(parts) == 1:
+            return parts[0]
+        return BlendPlan(*(np.concatenate(a) for a in zip(*(
+            (p.nb, p.w, p.cosine, p.psi) for p in parts), strict=True)))
+
+    def plan_blocks(self, query: np.ndarray, chunk: int = 1 << 14) -> list[BlendPlan]:
+        """:meth:`plan` as the plans of the consecutive blocks of ``chunk`` query points.
+
+        Work shared out in the same blocks reads each one as it is, without the copy that
+        joins them.
+        """
         query = np.asarray(query, dtype=float)
         _, ok = self._tree()
         if len(ok) == 0 or len(query) == 0:
-            return BlendPlan(np.zeros((len(query), 0), np.int32), np.zeros((len(query), 0)),
-                             np.zeros((len(query), 0)), np.zeros((len(query), 0)))
+            return [BlendPlan(np.zeros((len(query), 0), np.int32), np.zeros((len(query), 0)),
+                              np.zeros((len(query), 0)), np.zeros((len(query), 0)))]
 
-        def block(sl: slice) -> tuple:
+        def block(sl: slice) -> BlendPlan:
             Q = query[sl]
             dist, nb = self._query(Q)
             w, _, cosine, psi = self._plan_block(Q, dist, nb)
-            return nb.astype(np.int32), w, cosine, psi
+            return BlendPlan(nb.astype(np.int32), w, cosine, psi)
 
-        parts = map_blocks(block, len(query), chunk)
-        return BlendPlan(*(np.concatenate(a) for a in zip(*parts, strict=True)))
+        return map_blocks(block, len(query), chunk)
 
     def offsets(self, plan: BlendPlan, chunk: int = 1 << 14) -> np.ndarray:
         """``blend(query)["offset"]`` from a :meth:`plan` of the query points: (q, s)."""

@@ -160,9 +160,9 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
         Log-likelihood margin of an undecided point.
     max_offset : float
     cache : dict, optional
-        Filled with the blend plan of the points (:meth:`SheetJets.plan`) and reused by the
-        next call with jets of the same references, points and valid set (the rounds of a
-        relabelling).
+        Filled with the blend plan of the points, in blocks (:meth:`SheetJets.plan_blocks`),
+        and reused by the next call with jets of the same references, points and valid set
+        (the rounds of a relabelling).
 
     Returns
     -------
@@ -191,19 +191,20 @@ def jet_labels(jets: SheetJets, points: np.ndarray, labels: np.ndarray, radius: 
                                *map_blocks(block, len(points), LABEL_BLOCK)])
     key = (ok.tobytes(), jets.k, len(points))
     if cache.get("key") == key:
-        inside, plan = cache["inside"], cache["plan"]
+        inside, plans = cache["inside"], cache["plans"]
     else:
         dist_ref, near = tree.query(points, workers=n_threads())
         inside = dist_ref <= radius[near]
-        plan = jets.plan(points[inside])
-        cache.update(key=key, inside=inside, plan=plan)
+        plans = jets.plan_blocks(points[inside], LABEL_BLOCK)
+        cache.update(key=key, inside=inside, plans=plans)
     out = np.array(labels, copy=True)
     if not inside.any():
         return out
     jets._prepared  # built once here, not by every worker  # noqa: B018
+    # A block of labels per block of the plan, as it was computed (blocks of LABEL_BLOCK).
     out[inside] = np.concatenate(map_blocks(
-        lambda sl: _likeliest_sheet(jets, plan[sl], sigma, margin, max_offset),
-        len(plan.nb), LABEL_BLOCK))
+        lambda sl: _likeliest_sheet(jets, plans[sl.start], sigma, margin, max_offset),
+        len(plans), 1))
     return out
 
 
