@@ -417,6 +417,10 @@ class SheetJets:
         return out
 
 
+#: Reference points per block of the jets' fits (the workers' unit).
+JET_BLOCK = 32
+
+
 def _slices(n: int, chunk: int) -> list[slice]:
     """The blocks of :func:`~mmcsa_sym.parallel.map_blocks` over ``range(n)``."""
     return [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
@@ -515,7 +519,7 @@ def _ball_coordinates(points: np.ndarray, labels: np.ndarray, references: np.nda
     """Labels, heights along n_i, tangent coordinates in units of the ball and that unit, for the
     balls of ``rows``: (r, k), (r, k), (r, k, q), (r,)."""
     idx = index[rows]
-    lab = np.append(np.asarray(labels), -1)[idx]  # index −1 (padding) reads the appended −1
+    lab = np.where(idx >= 0, np.asarray(labels)[np.maximum(idx, 0)], -1)  # padding: −1
     rel = points[np.maximum(idx, 0)] - references[rows, None, :]
     h = np.einsum("rkd,rd->rk", rel, normals[rows])
     t = np.einsum("rqd,rkd->rkq", tangent_basis(normals[rows]), rel)
@@ -537,7 +541,7 @@ def fit_jets(
     *,
     degree: int = 2,
     k: int = 10,
-    chunk: int = 32,
+    chunk: int = JET_BLOCK,
     present: np.ndarray | None = None,
 ) -> SheetJets:
     """Fit the jet of every sheet at every reference point to the points labelled with it.
@@ -576,20 +580,48 @@ def fit_jets(
     -------
     SheetJets
     """
-    points = np.asarray(points, dtype=float)
-    references = np.asarray(references, dtype=float)
-    normals = np.asarray(normals, dtype=float)
-    m, d = references.shape
-    q = d - 1
-    p = _n_features(q, degree)
-    ok = np.isfinite(normals).all(axis=1)
-    basis = np.full((m, q, d), np.nan)
-    if ok.any():
-        basis[ok] = tangent_basis(normals[ok])
+    fitter = JetFitter(points, references, normals, index, weights, s, radius, degree=degree,
+                       k=k, present=present)
+    return fitter.jets(map_blocks(lambda sl: fitter.block(labels, sl), len(fitter.references),
+                                  chunk))
 
-    def block(sl: slice) -> tuple[np.ndarray, ...]:
-        # A block's own arrays, row i of the fit at row sl.start + i; every sum runs over the
-        # whole padded width of ``index``, so a row's jet does not depend on the blocks.
+
+class JetFitter:
+    """:func:`fit_jets` of one cloud, references and balls, for any labels.
+
+    A relabelling fits the jets of the same balls again and again with new labels; its
+    workers keep one of these (:func:`~mmcsa_sym.parallel.workers`) and are sent the labels.
+    The parameters are those of :func:`fit_jets`.
+    """
+
+    def __init__(self, points: np.ndarray, references: np.ndarray, normals: np.ndarray,
+                 index: np.ndarray, weights: np.ndarray, s: int, radius: np.ndarray, *,
+                 degree: int = 2, k: int = 10, present: np.ndarray | None = None) -> None:
+        self.points = np.asarray(points, dtype=float)
+        self.references = np.asarray(references, dtype=float)
+        self.normals = np.asarray(normals, dtype=float)
+        self.index, self.weights, self.s = index, weights, s
+        self.radius = np.asarray(radius, dtype=float)
+        self.degree, self.k, self.present = degree, k, present
+        m, d = self.references.shape
+        self.ok = np.isfinite(self.normals).all(axis=1)
+        self.basis = np.full((m, d - 1, d), np.nan)
+        if self.ok.any():
+            self.basis[self.ok] = tangent_basis(self.normals[self.ok])
+
+    def block(self, labels: np.ndarray, sl: slice) -> tuple[np.ndarray, ...]:
+        """The jets of the references ``sl``: coef, cov, sigma and count, row i for sl.start + i.
+
+        labels : (n,) int, the sheet of every point (−1 undecided)
+        """
+        points, references, normals = self.points, self.references, self.normals
+        index, weights, s, degree, present = (self.index, self.weights, self.s, self.degree,
+                                              self.present)
+        ok = self.ok
+        q = references.shape[1] - 1
+        p = _n_features(q, degree)
+        # A block's own arrays; every sum runs over the whole padded width of ``index``, so a
+        # row's jet does not depend on the blocks.
         b = sl.stop - sl.start
         coef = np.full((b, s, p), np.nan)
         cov = np.full((b, s, p, p), np.nan)
@@ -632,11 +664,13 @@ def fit_jets(
                 sigma[r_[good], j] = sg[good]
         return coef, cov, sigma, count
 
-    coef, cov, sigma, count = (np.concatenate(a) for a in zip(
-        block(slice(0, 0)), *map_blocks(block, m, chunk), strict=True))
-    return SheetJets(references=references, normals=normals, basis=basis, coef=coef,
-                     cov=cov, sigma=sigma, count=count,
-                     radius=np.asarray(radius, dtype=float), k=k)
+    def jets(self, parts: list[tuple[np.ndarray, ...]]) -> SheetJets:
+        """The :class:`SheetJets` of the blocks' results, in order."""
+        coef, cov, sigma, count = (np.concatenate(a) for a in zip(
+            self.block(np.zeros(0, dtype=np.int64), slice(0, 0)), *parts, strict=True))
+        return SheetJets(references=self.references, normals=self.normals, basis=self.basis,
+                         coef=coef, cov=cov, sigma=sigma, count=count, radius=self.radius,
+                         k=self.k)
 
 
 def fit_wall_thickness(

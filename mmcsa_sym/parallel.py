@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["map_blocks", "map_rows", "n_threads", "threads"]
+__all__ = ["Workers", "map_blocks", "map_rows", "n_threads", "threads", "workers"]
 
 _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_threads", default=1)
 
@@ -106,6 +106,148 @@ def map_rows(fn: Callable[[int, int], None], n: int) -> None:
         list(pool.map(lambda r: fn(*r), ranges))
 
 
+@contextmanager
+def workers(*fns: Callable[[Any, slice], Any]) -> Iterator[Workers]:
+    """Workers forked once for a loop of :meth:`Workers.map` calls of ``fns``.
+
+    :func:`map_blocks` forks for every call, and each fork costs the caller a copy of its
+    page tables and then a fault on every page it writes while the fork lives: tens of
+    milliseconds on a large cloud. A loop that shares out many short calls on the same data
+    (the rounds of a relabelling) forks once here instead. ``fns[k](state, slice)`` must
+    exist before the workers are forked, since a worker runs its own copy of them; what
+    changes between calls is sent as ``state``.
+    """
+    pool = Workers(fns)
+    try:
+        yield pool
+    except BaseException:
+        pool.close(kill=True)
+        raise
+    pool.close()
+
+
+class Workers:
+    """The workers of :func:`workers`: on :func:`n_threads` processes, or serial on one.
+
+    Where the platform does not fork (:data:`FORK`), the calls run on threads as
+    :func:`map_blocks` does.
+    """
+
+    def __init__(self, fns: Sequence[Callable[[Any, slice], Any]]) -> None:
+        self.fns = list(fns)
+        self.n = n_threads()
+        # (pid, command pipe, result pipe) of every forked worker
+        self._children: list[tuple[int, int, int]] = []
+        self._tickets: tuple[int, int] | None = None
+        if FORK and self.n > 1:
+            self._fork()
+
+    def _fork(self) -> None:
+        _reap_exited()
+        self._tickets = os.pipe()
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*fork")
+            for _ in range(self.n - 1):
+                cmd_read, cmd_write = os.pipe()
+                res_read, res_write = os.pipe()
+                pid = os.fork()
+                if pid == 0:  # pragma: no cover - runs in the child, reported through the pipe
+                    for _, c, r in self._children:  # the other workers' ends
+                        os.close(c)
+                        os.close(r)
+                    os.close(cmd_write)
+                    os.close(res_read)
+                    os.close(self._tickets[1])
+                    _serve(self.fns, self._tickets[0], cmd_read, res_write)
+                os.close(cmd_read)
+                os.close(res_write)
+                _widen(cmd_write)
+                self._children.append((pid, cmd_write, res_read))
+
+    def map(self, k: int, n: int, block: int, state: Any = None) -> list[Any]:
+        """``fns[k](state, sl)`` of the consecutive slices ``sl`` of ``range(n)`` of length
+        ``block``, results in order, as :func:`map_blocks` gives them."""
+        fn = self.fns[k]
+        slices = [slice(start, min(start + block, n)) for start in range(0, n, block)]
+        if not self._children:
+            if self.n > 1 and not FORK:
+                with threads(self.n):
+                    return map_blocks(lambda sl: fn(state, sl), n, block)
+            return [fn(state, sl) for sl in slices]
+        if not slices:
+            return []
+        workers = len(self._children) + 1
+        run = -(-len(slices) // (_MAX_TICKETS - workers))
+        runs = [slices[i : i + run] for i in range(0, len(slices), run)]
+        assert self._tickets is not None
+        # The tickets, then one end mark per worker: each stops at the first it reads.
+        marks = np.concatenate([np.arange(len(runs)), np.full(workers, -1)]).astype("<i4")
+        os.write(self._tickets[1], marks.tobytes())
+        message = _dumps(("call", k, runs, state))
+        try:
+            for _, cmd, _ in self._children:
+                _send(cmd, message)
+        except OSError:
+            raise RuntimeError("a worker process ended before it was given its work") from None
+        done = contextvars.copy_context().run(_take, lambda sl: fn(state, sl), runs,
+                                              self._tickets[0])
+        for child in list(self._children):
+            pid, cmd, res = child
+            try:
+                done.update(_unpack(_receive(res)))
+            except EOFError:
+                self._children.remove(child)
+                os.close(cmd)
+                os.close(res)
+                status = os.waitpid(pid, 0)[1]
+                raise _died(status) from None
+        return _in_order(done, len(runs))
+
+    def close(self, kill: bool = False) -> None:
+        """Let the workers go (or kill them); they are reaped without waiting."""
+        for pid, cmd, res in self._children:
+            if kill:
+                _reap(pid, res)
+            else:
+                try:
+                    _send(cmd, _dumps(("stop",)))
+                except OSError:
+                    pass
+                os.close(res)
+                _EXITING.append(pid)
+            os.close(cmd)
+        self._children = []
+        if self._tickets is not None:
+            for fd in self._tickets:
+                os.close(fd)
+            self._tickets = None
+
+
+def _serve(fns: list[Callable[[Any, slice], Any]], tickets: int, cmd: int, res: int) -> None:
+    """A worker of :class:`Workers`: run every call it is given until told to stop."""
+    status = 0
+    _widen(res)
+    try:
+        while True:
+            message = _receive(cmd)
+            if message[0] == "stop":
+                break
+            _, k, runs, state = message
+            fn = fns[k]
+            _send(res, _results(_take(lambda sl, fn=fn, state=state: fn(state, sl), runs,
+                                      tickets)))
+    except EOFError:
+        pass  # the caller is gone
+    except BaseException as exc:
+        status = 1
+        try:
+            _send(res, _failure(exc))
+        except OSError:
+            pass
+    finally:
+        os._exit(status)
+
+
 def _serial(fn: Callable[[slice], Any], slices: Sequence[slice]) -> list[Any]:
     _THREADS.set(1)
     return [fn(sl) for sl in slices]
@@ -127,7 +269,7 @@ def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> 
     runs = [slices[i : i + run] for i in range(0, len(slices), run)]
     tickets, fill = os.pipe()
     try:
-        os.write(fill, np.arange(len(runs), dtype=np.int32).tobytes())
+        os.write(fill, np.arange(len(runs), dtype="<i4").tobytes())
     finally:
         os.close(fill)  # once the tickets are gone, a read returns b"": no more work
     children: list[tuple[int, int]] = []
@@ -168,10 +310,9 @@ def _take(fn: Callable[[slice], Any], runs: list[list[slice]], tickets: int) -> 
     _THREADS.set(1)
     done: dict[int, tuple[list[Any], list[tuple], BaseException | None]] = {}
     while True:
-        raw = os.read(tickets, 4)
-        if not raw:
+        index = _ticket(tickets)
+        if index is None:
             return done
-        index = int(np.frombuffer(raw, dtype=np.int32)[0])
         out: list[Any] = []
         error = None
         with warnings.catch_warnings(record=True) as caught:
@@ -185,9 +326,20 @@ def _take(fn: Callable[[slice], Any], runs: list[list[slice]], tickets: int) -> 
         if error is not None:
             # The blocks after a failed one are never wanted: take their tickets, so that
             # every worker stops after its current block.
-            while os.read(tickets, 4096):
+            while _ticket(tickets) is not None:
                 pass
             return done
+
+
+def _ticket(tickets: int) -> int | None:
+    """The next block's index, or None at the end of the call's tickets.
+
+    The end is the pipe's end (:func:`_fork_map`) or an end mark, one per worker, after the
+    tickets of a call of :class:`Workers`, whose pipe stays open for the next call.
+    """
+    raw = os.read(tickets, 4)
+    index = int.from_bytes(raw, "little", signed=True) if raw else -1
+    return None if index < 0 else index
 
 
 def _in_order(done: dict, n_runs: int) -> list[Any]:
@@ -214,30 +366,52 @@ def _child(fn: Callable[[slice], Any], runs: list[list[slice]], tickets: int, wr
     """Run blocks until the tickets run out and send what they gave; never returns."""
     status = 0
     try:
-        done = _take(fn, runs, tickets)
-        try:
-            parts = _dumps(("ok", done, None))
-        except Exception:
-            # An exception that does not pickle still reaches the caller, as its repr.
-            done = {i: (out, sent, None if err is None else RuntimeError(
-                f"a worker process failed: {err!r}")) for i, (out, sent, err) in done.items()}
-            parts = _dumps(("ok", done, None))
+        parts = _results(_take(fn, runs, tickets))
     except BaseException as exc:
         status = 1
-        text = traceback.format_exc()
-        try:
-            parts = _dumps(("error", exc, text))
-        except Exception:
-            parts = _dumps(("error", None, text))
+        parts = _failure(exc)
     try:
         _widen(write)
-        for part in parts:
-            view = memoryview(part).cast("B")
-            while view.nbytes:
-                view = view[os.write(write, view):]
+        _send(write, parts)
         os.close(write)
     finally:
         os._exit(status)
+
+
+def _results(done: dict) -> list[Any]:
+    try:
+        return _dumps(("ok", done, None))
+    except Exception:
+        # An exception that does not pickle still reaches the caller, as its repr.
+        done = {i: (out, sent, None if err is None else RuntimeError(
+            f"a worker process failed: {err!r}")) for i, (out, sent, err) in done.items()}
+        return _dumps(("ok", done, None))
+
+
+def _failure(exc: BaseException) -> list[Any]:
+    text = traceback.format_exc()
+    try:
+        return _dumps(("error", exc, text))
+    except Exception:
+        return _dumps(("error", None, text))
+
+
+def _send(fd: int, parts: list[Any]) -> None:
+    for part in parts:
+        view = memoryview(part).cast("B")
+        while view.nbytes:
+            view = view[os.write(fd, view):]
+
+
+def _receive(fd: int) -> Any:
+    """One message of :func:`_dumps` read from ``fd``; raises EOFError if it ends first."""
+    count = _read(fd, 8)
+    head = None if count is None else _read(fd, 8 * struct.unpack("<Q", count)[0])
+    sizes = None if head is None else struct.unpack(f"<{len(head) // 8}Q", head)
+    parts = None if sizes is None else [_read(fd, n) for n in sizes]
+    if parts is None or any(p is None for p in parts):
+        raise EOFError
+    return pickle.loads(parts[0], buffers=parts[1:])
 
 
 def _dumps(payload: Any) -> list[Any]:
@@ -294,19 +468,24 @@ def _reap_exited(wait: bool = False) -> None:
 
 def _collect(pid: int, read: int) -> dict:
     try:
-        count = _read(read, 8)
-        head = None if count is None else _read(read, 8 * struct.unpack("<Q", count)[0])
-        sizes = None if head is None else struct.unpack(f"<{len(head) // 8}Q", head)
-        parts = None if sizes is None else [_read(read, n) for n in sizes]
+        message = _receive(read)
+    except EOFError:
+        _, status = os.waitpid(pid, 0)
+        raise _died(status) from None
     finally:
         os.close(read)
-    if parts is None or any(p is None for p in parts):
-        _, status = os.waitpid(pid, 0)
-        sig = os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
-        how = f"was killed by signal {sig}" if sig else f"exited with status {status}"
-        raise RuntimeError(f"a worker process {how} before it sent its results")
     _EXITING.append(pid)
-    kind, value, extra = pickle.loads(parts[0], buffers=parts[1:])
+    return _unpack(message)
+
+
+def _died(status: int) -> RuntimeError:
+    sig = os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
+    how = f"was killed by signal {sig}" if sig else f"exited with status {status}"
+    return RuntimeError(f"a worker process {how} before it sent its results")
+
+
+def _unpack(message: tuple) -> dict:
+    kind, value, extra = message
     if kind == "error":
         if value is None:
             raise RuntimeError(f"a worker process failed:\n{extra}")

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mmcsa_sym.jets import SheetJets, fit_jets, fit_wall_thickness
+from mmcsa_sym.jets import JET_BLOCK, JetFitter, SheetJets, fit_jets, fit_wall_thickness
 from mmcsa_sym.meshing import grid_spacing, mesh_middle
 from mmcsa_sym.parallel import map_blocks, n_threads
 from mmcsa_sym.sheet import Sheet, build_sheets
@@ -231,6 +231,64 @@ def _likeliest_sheet(jets: SheetJets, plan, sigma: np.ndarray, margin: float,
     return out
 
 
+def _relabel(fitter: JetFitter, jets: SheetJets, labels: np.ndarray, sub: np.ndarray,
+             radius: np.ndarray, wall: float, rounds: int) -> tuple:
+    """Up to ``rounds`` of :func:`jet_labels` of the points ``sub`` and :func:`fit_jets`.
+
+    Stops at the fixed point, where no label changes. The rounds are short calls on the same
+    data, so their blocks go to workers forked once (:func:`~mmcsa_sym.parallel.workers`),
+    sent the jets and the labels of each round; the same labels and jets as
+    ``jet_labels(..., cache=...)`` and ``fit_jets`` in turn. Returns the labels, the last jets
+    and ``(jets, max_offset)`` of the last labelling (None without a round).
+    """
+    from mmcsa_sym.parallel import workers
+
+    labels = np.array(labels, copy=True)
+    P = fitter.points[sub]
+    m = len(fitter.references)
+    # The jets read labels as sheet numbers only: sent to the workers as bytes where they fit.
+    small = np.int8 if fitter.s < 127 else labels.dtype
+    last = None
+    done = 0
+    while done < rounds:
+        # The blend plan holds while the references with a jet stay the same; where they
+        # change, it is made again for the new ones, with new workers.
+        tree, ok = jets._tree()
+        if len(ok) == 0:
+            sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
+            return labels, jets, (jets, 0.5 * wall + 4.0 * sigma)
+        dist_ref, near = tree.query(P, workers=n_threads())
+        inside = dist_ref <= np.asarray(radius)[ok][near]
+        plans = jets.plan_blocks(P[inside], LABEL_BLOCK)
+
+        def label_block(state: tuple, sl: slice, plans: list = plans) -> np.ndarray:
+            jets_r, sigma_r, max_offset = state
+            return _likeliest_sheet(jets_r, plans[sl.start], sigma_r, LABEL_MARGIN, max_offset)
+
+        def fit_block(state: np.ndarray, sl: slice) -> tuple:
+            return fitter.block(state, sl)
+
+        with workers(label_block, fit_block) as pool:
+            while done < rounds:
+                done += 1
+                sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() \
+                    else 0.0
+                max_offset = 0.5 * wall + 4.0 * sigma
+                new = labels[sub]
+                if inside.any():
+                    jets._prepared  # built once here, not by every worker  # noqa: B018
+                    new[inside] = np.concatenate(pool.map(
+                        0, len(plans), 1, state=(jets, sheet_noise(jets), max_offset)))
+                last = (jets, max_offset)
+                if np.array_equal(new, labels[sub]):
+                    return labels, jets, last
+                labels[sub] = new
+                jets = fitter.jets(pool.map(1, m, JET_BLOCK, state=labels.astype(small)))
+                if not np.array_equal(jets._tree()[1], ok):
+                    break
+    return labels, jets, last
+
+
 def sheet_surfaces(
     points: np.ndarray,
     labels: np.ndarray,
@@ -311,20 +369,8 @@ def sheet_surfaces(
     in_balls = np.zeros(len(points), dtype=bool)
     in_balls[index[index >= 0]] = True
     sub = np.flatnonzero(in_balls)
-    cache: dict = {}
-    labels = np.array(labels, copy=True)
-    last = None
-    for _ in range(relabel):
-        sigma = float(np.nanmedian(jets.sigma)) if np.isfinite(jets.sigma).any() else 0.0
-        max_offset = 0.5 * wall + 4.0 * sigma
-        new = jet_labels(jets, points[sub], labels[sub], radius, max_offset=max_offset,
-                         cache=cache)  # fmt: skip
-        last = (jets, max_offset)
-        if np.array_equal(new, labels[sub]):
-            break
-        labels[sub] = new
-        jets = fit_jets(points, labels, references, normals, index, weights, s, radius,
-                        present=ok_t)
+    fitter = JetFitter(points, references, normals, index, weights, s, radius, present=ok_t)
+    labels, jets, last = _relabel(fitter, jets, labels, sub, radius, wall, relabel)
     if last is not None and len(sub) < len(points):
         rest = np.flatnonzero(~in_balls)
         labels[rest] = jet_labels(last[0], points[rest], labels[rest], radius,

@@ -195,3 +195,63 @@ def test_few_reference_points_are_solved_without_a_pool(monkeypatch):
     monkeypatch.setenv("MMCSA_SYM_POOL_MIN_MODELS", "1")
     with pytest.raises(AssertionError, match="a pool was started"):
         MMCSA("two-planes", n_jobs=2).fit(data.points)
+
+
+def _block_and_pid(state, sl):
+    assert n_threads() == 1
+    return (state, sl.start, sl.stop, os.getpid())
+
+
+@pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
+def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fork):
+    if fork and not parallel.FORK:
+        pytest.skip("this platform runs the blocks on threads")
+    monkeypatch.setattr(parallel, "FORK", fork)
+
+    def square(state, sl):
+        return [state * i * i for i in range(sl.start, sl.stop)]
+
+    with threads(2), parallel.workers(square, _block_and_pid) as pool:
+        for call in range(5):
+            got = pool.map(0, 23, 4, state=call + 1)
+            assert sum(got, []) == [(call + 1) * i * i for i in range(23)]
+        seen = set()
+        for call in range(20):
+            got = pool.map(1, 12, 1, state=call)
+            assert [g[:3] for g in got] == [(call, i, i + 1) for i in range(12)]
+            seen |= {g[3] for g in got}
+        assert pool.map(0, 0, 4, state=0) == []
+    if fork:
+        # The same two processes served every call: no fork per call.
+        assert len(seen) == 2 and os.getpid() in seen
+    with threads(1), parallel.workers(_block_and_pid) as pool:
+        assert [g[3] for g in pool.map(0, 3, 1, state=0)] == [os.getpid()] * 3
+
+
+@pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
+def test_workers_report_the_first_failing_block_and_a_dead_worker():
+    def fails(starts, sl):
+        time.sleep(0.01 * (sl.start % 3))
+        if sl.start in starts:
+            raise _Odd(f"block {sl.start}")
+        return sl.start
+
+    with threads(2), parallel.workers(fails) as pool:
+        assert pool.map(0, 10, 2, state=()) == [0, 2, 4, 6, 8]
+        for starts in [(8,), (4, 8), (2, 4, 6, 8)]:
+            with pytest.raises(_Odd, match=f"block {starts[0]}$"):
+                with parallel.workers(fails) as inner:
+                    inner.map(0, 10, 2, state=starts)
+        assert pool.map(0, 6, 2, state=()) == [0, 2, 4]  # the outer workers still serve
+    caller = os.getpid()
+
+    def die(state, sl):
+        if os.getpid() != caller:
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(0.05)
+        return sl.start
+
+    with threads(2), pytest.raises(RuntimeError, match="killed by signal 9"):
+        with parallel.workers(die) as pool:
+            for _ in range(50):  # until the fork takes a block
+                pool.map(0, 4, 1)

@@ -154,7 +154,8 @@ def test_coordinates_whose_squares_overflow_are_refused_and_large_ones_are_not(s
     pts = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=5).points * scale
     # Refused exactly where the squared distances about the mean, summed, overflow: near
     # 1e153 for this cloud of size 1 (1e100 never does, 1e200 always).
-    overflows = not np.isfinite(np.sum((pts - pts.mean(axis=0)) ** 2))
+    with np.errstate(over="ignore"):
+        overflows = not np.isfinite(np.sum((pts - pts.mean(axis=0)) ** 2))
     assert overflows in ((False,) if scale < 1e150 else (True,) if scale > 1e160 else (0, 1))
     if overflows:
         with pytest.raises(InputError, match=r"^points: coordinates too large \(\|x\| up to "):
