@@ -214,7 +214,7 @@ def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fo
     with threads(2), parallel.workers(square, _block_and_pid) as pool:
         for call in range(5):
             got = pool.map(0, 23, 4, state=call + 1)
-            assert sum(got, []) == [(call + 1) * i * i for i in range(23)]
+            assert [v for part in got for v in part] == [(call + 1) * i * i for i in range(23)]
         seen = set()
         for call in range(20):
             got = pool.map(1, 12, 1, state=call)
