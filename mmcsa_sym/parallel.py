@@ -8,8 +8,10 @@ threads gave 1.2x on two cores (benchmarks/README.md). :func:`map_blocks` theref
 ``MMCSA(n_jobs=N)`` (``--workers N``) runs its blocks on the calling process and N − 1 forked
 copies of it, which see the cloud and every array as they are at the fork (copy-on-write,
 nothing is pickled on the way out) and send their blocks' results back through a pipe. A fork
-copies page tables, not memory, so even beside a million-point fit it is cheap. Where the
-platform does not fork safely (Windows, macOS), the blocks run on threads instead.
+copies page tables, not memory, so even beside a million-point fit it is cheap to make; what
+it costs is a fault on every page written while it lives, which a loop of many short calls on
+the same data avoids by forking its :func:`workers` once. Where the platform does not fork
+safely (Windows, macOS), the blocks run on threads instead.
 
 :func:`threads` sets the count for a fit and the writing of its files; the stages read it with
 :func:`n_threads`. Every block is computed by the same code whatever worker runs it and comes
@@ -262,8 +264,7 @@ _MAX_TICKETS = 16384 // 4
 def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> list[Any]:
     # Whoever is free takes the next block: its index is read from a pipe that holds them all,
     # and a read of 4 bytes from a pipe is atomic, so no block is taken twice. Static shares
-    # left one worker idle while another still ran its slower blocks (the calling process's
-    # share took 5.4 s of a 1M-point fit on two workers, the fork's waited 0.1 s).
+    # left one worker idle while another still ran its slower blocks.
     _reap_exited()
     run = -(-len(slices) // _MAX_TICKETS)
     runs = [slices[i : i + run] for i in range(0, len(slices), run)]
@@ -419,7 +420,7 @@ def _dumps(payload: Any) -> list[Any]:
 
     Pickle protocol 5 leaves the arrays' memory out of the pickle: it is written to the pipe as
     it is and read into buffers the arrays then use, instead of being copied into the pickle
-    and out of it again (a block's plan of 16,384 blends is 4.6 MB; a pipe of the default
+    and out of it again (a block's plan of 16,384 blends is megabytes; a pipe of the default
     size and a pickle of it cost more than computing it).
     """
     buffers: list[pickle.PickleBuffer] = []
