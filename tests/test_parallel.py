@@ -199,11 +199,14 @@ def test_few_reference_points_are_solved_without_a_pool(monkeypatch):
 
 def _block_and_pid(state, sl):
     assert n_threads() == 1
-    return (state, sl.start, sl.stop, os.getpid())
+    call, folder = state
+    if folder is not None:
+        _meeting(folder, 2)(sl)
+    return (call, sl.start, sl.stop, os.getpid())
 
 
 @pytest.mark.parametrize("fork", [True, False], ids=["processes", "threads"])
-def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fork):
+def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fork, tmp_path):
     if fork and not parallel.FORK:
         pytest.skip("this platform runs the blocks on threads")
     monkeypatch.setattr(parallel, "FORK", fork)
@@ -217,7 +220,10 @@ def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fo
             assert [v for part in got for v in part] == [(call + 1) * i * i for i in range(23)]
         seen = set()
         for call in range(20):
-            got = pool.map(1, 12, 1, state=call)
+            # Each call's first blocks wait for each other: both workers take part in it.
+            folder = tmp_path / str(call)
+            folder.mkdir()
+            got = pool.map(1, 12, 1, state=(call, folder))
             assert [g[:3] for g in got] == [(call, i, i + 1) for i in range(12)]
             seen |= {g[3] for g in got}
         assert pool.map(0, 0, 4, state=0) == []
@@ -225,7 +231,7 @@ def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fo
         # The same two processes served every call: no fork per call.
         assert len(seen) == 2 and os.getpid() in seen
     with threads(1), parallel.workers(_block_and_pid) as pool:
-        assert [g[3] for g in pool.map(0, 3, 1, state=0)] == [os.getpid()] * 3
+        assert [g[3] for g in pool.map(0, 3, 1, state=(0, None))] == [os.getpid()] * 3
 
 
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
