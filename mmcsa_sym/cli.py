@@ -246,7 +246,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         msg = str(exc)
         for name, path in (("points", args.input), ("references", args.references)):
             if path and msg.startswith(f"{name}: "):
-                raise InputError(f"{path}: {msg[len(name) + 2:]}") from None
+                raise type(exc)(f"{path}: {msg[len(name) + 2:]}") from None
         raise
     if _signalled["hit"]:
         # The signal's Interrupted did not come up: CasADi catches an exception raised while

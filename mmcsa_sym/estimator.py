@@ -144,11 +144,15 @@ def check_extent(points: np.ndarray, name: str = "points") -> None:
             )
     # Every coordinate is within 2 spread of the mean, so the sum of squares about the mean
     # is at most 4 n d spread²: summed only where that bound does not show it finite.
-    if spread > 0 and np.log10(4.0 * points.size) + 2.0 * np.log10(spread) > 307.0:
-        with np.errstate(over="ignore"):  # the overflow is what is looked for
-            squares = np.sum((points - points.mean(axis=0)) ** 2)
-    else:
-        squares = 0.0
+    # (The bound needs the mean itself finite: n equal coordinates of 1e305 sum to inf.)
+    with np.errstate(over="ignore"):  # the overflow is what is looked for
+        mean = points.mean(axis=0)
+        if not np.isfinite(mean).all():
+            squares = np.inf
+        elif spread > 0 and np.log10(4.0 * points.size) + 2.0 * np.log10(spread) > 307.0:
+            squares = np.sum((points - mean) ** 2)
+        else:
+            squares = 0.0
     if not np.isfinite(squares):
         raise InputError(f"{name}: coordinates too large (|x| up to "
                          f"{np.abs(points).max():.3g}); rescale the points")  # fmt: skip

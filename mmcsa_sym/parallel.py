@@ -141,18 +141,34 @@ class Workers:
         # (pid, command pipe, result pipe) of every forked worker
         self._children: list[tuple[int, int, int]] = []
         self._tickets: tuple[int, int] | None = None
+        self._capacity = 1
+        self._broken = False
         if FORK and self.n > 1:
             self._fork()
 
     def _fork(self) -> None:
         _reap_exited()
-        self._tickets = os.pipe()
+        read, write, self._capacity = _ticket_pipe()
+        self._tickets = (read, write)
+        try:
+            self._fork_workers()
+        except BaseException:
+            self.close(kill=True)
+            raise
+
+    def _fork_workers(self) -> None:
+        assert self._tickets is not None
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*fork")
             for _ in range(self.n - 1):
                 cmd_read, cmd_write = os.pipe()
                 res_read, res_write = os.pipe()
-                pid = os.fork()
+                try:
+                    pid = os.fork()
+                except BaseException:
+                    for fd in (cmd_read, cmd_write, res_read, res_write):
+                        os.close(fd)
+                    raise
                 if pid == 0:  # pragma: no cover - runs in the child, reported through the pipe
                     for _, c, r in self._children:  # the other workers' ends
                         os.close(c)
@@ -169,6 +185,8 @@ class Workers:
     def map(self, k: int, n: int, block: int, state: Any = None) -> list[Any]:
         """``fns[k](state, sl)`` of the consecutive slices ``sl`` of ``range(n)`` of length
         ``block``, results in order, as :func:`map_blocks` gives them."""
+        if self._broken:
+            raise RuntimeError("these workers were closed after an earlier call failed")
         fn = self.fns[k]
         slices = [slice(start, min(start + block, n)) for start in range(0, n, block)]
         if not self._children:
@@ -179,13 +197,27 @@ class Workers:
         if not slices:
             return []
         workers = len(self._children) + 1
-        run = -(-len(slices) // (_MAX_TICKETS - workers))
+        run = -(-len(slices) // max(self._capacity - workers, 1))
         runs = [slices[i : i + run] for i in range(0, len(slices), run)]
+        # Before any ticket is written: a state that does not pickle leaves the pipes clean.
+        message = _dumps(("call", k, runs, state))
+        try:
+            done = self._run(fn, state, runs, message)
+        except BaseException:
+            # Tickets, end marks or results of this call may be left in the pipes, which the
+            # next call would read: these workers are done.
+            self._broken = True
+            self.close(kill=True)
+            raise
+        # A block's own exception leaves the pipes clean (every worker read its end mark).
+        return _in_order(done, len(runs))
+
+    def _run(self, fn: Callable[[Any, slice], Any], state: Any, runs: list[list[slice]],
+             message: list[Any]) -> dict:
         assert self._tickets is not None
         # The tickets, then one end mark per worker: each stops at the first it reads.
-        marks = np.concatenate([np.arange(len(runs)), np.full(workers, -1)]).astype("<i4")
-        os.write(self._tickets[1], marks.tobytes())
-        message = _dumps(("call", k, runs, state))
+        marks = np.concatenate([np.arange(len(runs)), np.full(len(self._children) + 1, -1)])
+        _write_all(self._tickets[1], marks.astype("<i4").tobytes())
         try:
             for _, cmd, _ in self._children:
                 _send(cmd, message)
@@ -203,7 +235,7 @@ class Workers:
                 os.close(res)
                 status = os.waitpid(pid, 0)[1]
                 raise _died(status) from None
-        return _in_order(done, len(runs))
+        return done
 
     def close(self, kill: bool = False) -> None:
         """Let the workers go (or kill them); they are reaped without waiting."""
@@ -255,10 +287,30 @@ def _serial(fn: Callable[[slice], Any], slices: Sequence[slice]) -> list[Any]:
     return [fn(sl) for sl in slices]
 
 
-#: A ticket is a block's index, 4 bytes in a pipe. A pipe holds 64 KiB on Linux, and every
-#: ticket is written before the first worker starts, so at most this many go in; more blocks
-#: than this are handed out in runs of consecutive ones.
-_MAX_TICKETS = 16384 // 4
+def _ticket_pipe() -> tuple[int, int, int]:
+    """A pipe for tickets and how many it holds: ``(read, write, capacity in tickets)``.
+
+    Every ticket of a call is written before a worker reads one, so a call's tickets must fit
+    in the pipe; more blocks than that are handed out in runs of consecutive ones. A pipe holds
+    64 KiB, or as little as one page once a user has many large pipes (Linux's
+    ``pipe-user-pages-soft``), so the capacity is read, not assumed.
+    """
+    read, write = os.pipe()
+    _widen(write)
+    size = 4096
+    try:
+        import fcntl
+
+        size = fcntl.fcntl(write, fcntl.F_GETPIPE_SZ)
+    except (ImportError, AttributeError, OSError):
+        pass
+    return read, write, max(size // 4, 1)
+
+
+def _write_all(fd: int, data: bytes) -> None:
+    view = memoryview(data)
+    while view.nbytes:
+        view = view[os.write(fd, view):]
 
 
 def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> list[Any]:
@@ -266,11 +318,11 @@ def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> 
     # and a read of 4 bytes from a pipe is atomic, so no block is taken twice. Static shares
     # left one worker idle while another still ran its slower blocks.
     _reap_exited()
-    run = -(-len(slices) // _MAX_TICKETS)
+    tickets, fill, capacity = _ticket_pipe()
+    run = -(-len(slices) // capacity)
     runs = [slices[i : i + run] for i in range(0, len(slices), run)]
-    tickets, fill = os.pipe()
     try:
-        os.write(fill, np.arange(len(runs), dtype="<i4").tobytes())
+        _write_all(fill, np.arange(len(runs), dtype="<i4").tobytes())
     finally:
         os.close(fill)  # once the tickets are gone, a read returns b"": no more work
     children: list[tuple[int, int]] = []
@@ -281,7 +333,12 @@ def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> 
             warnings.filterwarnings("ignore", category=DeprecationWarning, message=".*fork")
             for _ in range(workers - 1):
                 read, write = os.pipe()
-                pid = os.fork()
+                try:
+                    pid = os.fork()
+                except BaseException:
+                    os.close(read)
+                    os.close(write)
+                    raise
                 if pid == 0:  # pragma: no cover - runs in the child, reported through the pipe
                     os.close(read)
                     _child(fn, runs, tickets, write)
@@ -289,9 +346,9 @@ def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> 
                 children.append((pid, read))
         # In a copy of the context: the blocks run with a count of 1, this process keeps its own.
         done = contextvars.copy_context().run(_take, fn, runs, tickets)
-        for pid, read in children:
+        while children:
+            pid, read = children.pop(0)
             done.update(_collect(pid, read))  # closes and reaps it, even when it raises
-        children = []
     except BaseException:
         for pid, read in children:
             _reap(pid, read)
@@ -339,6 +396,8 @@ def _ticket(tickets: int) -> int | None:
     tickets of a call of :class:`Workers`, whose pipe stays open for the next call.
     """
     raw = os.read(tickets, 4)
+    if len(raw) not in (0, 4):  # pragma: no cover - a pipe's read of 4 written bytes is whole
+        raise RuntimeError(f"a ticket read {len(raw)} of its 4 bytes")
     index = int.from_bytes(raw, "little", signed=True) if raw else -1
     return None if index < 0 else index
 
@@ -481,7 +540,8 @@ def _collect(pid: int, read: int) -> dict:
 
 def _died(status: int) -> RuntimeError:
     sig = os.WTERMSIG(status) if os.WIFSIGNALED(status) else None
-    how = f"was killed by signal {sig}" if sig else f"exited with status {status}"
+    how = (f"was killed by signal {sig}" if sig
+           else f"exited with status {os.waitstatus_to_exitcode(status)}")
     return RuntimeError(f"a worker process {how} before it sent its results")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import pickle
 import signal
 import threading
 import time
@@ -68,11 +69,16 @@ class _Odd(ValueError):
     pass
 
 
-def _fails_on_blocks(*starts):
+def _fails_on_blocks(folder, *starts, only_in_fork=False):
+    """A block that fails on ``starts``; the first blocks wait until two workers hold one."""
+    caller = os.getpid()
+    meet = _meeting(folder, 2)
+
     def block(sl):
+        meet(sl)
         time.sleep(0.01 * (sl.start % 3))  # the blocks end out of order
-        if sl.start in starts:
-            raise _Odd(f"block {sl.start}")
+        if sl.start in starts and not (only_in_fork and os.getpid() == caller):
+            raise _Odd(f"block {sl.start} in {'the fork' if os.getpid() != caller else 'me'}")
         warnings.warn(f"seen in block {sl.start}", RuntimeWarning, stacklevel=1)
         return sl.start
 
@@ -80,16 +86,45 @@ def _fails_on_blocks(*starts):
 
 
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
-def test_a_forked_block_sends_back_its_exception_and_its_warnings():
+def test_a_forked_block_sends_back_its_exception_and_its_warnings(tmp_path):
+    def folder():
+        f = tmp_path / str(len(list(tmp_path.iterdir())))
+        f.mkdir()
+        return f
+
     with threads(2):
         for starts in [(8,), (4, 8), (2, 4, 6, 8)]:
-            with pytest.raises(_Odd, match=f"block {starts[0]}$"), warnings.catch_warnings():
+            with pytest.raises(_Odd, match=f"block {starts[0]} in "), warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                map_blocks(_fails_on_blocks(*starts), 10, 2)  # the first failure, as in order
+                # The first failure, as in order, whichever worker ran it.
+                map_blocks(_fails_on_blocks(folder(), *starts), 10, 2)
+        # Every block fails but in the calling process: the fork, which took some, reports.
+        with pytest.raises(_Odd, match=r"in the fork$"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            map_blocks(_fails_on_blocks(folder(), *range(0, 10, 2), only_in_fork=True), 10, 2)
         with pytest.warns(RuntimeWarning) as seen:
-            assert map_blocks(_fails_on_blocks(), 8, 2) == [0, 2, 4, 6]
+            assert map_blocks(_fails_on_blocks(folder()), 8, 2) == [0, 2, 4, 6]
     # In block order, whichever process ran each block.
     assert [str(w.message) for w in seen] == [f"seen in block {i}" for i in (0, 2, 4, 6)]
+
+
+@pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
+def test_more_blocks_than_the_ticket_pipe_holds_go_out_in_runs(monkeypatch):
+    # A pipe of one page holds 1,024 tickets; here it is made to hold 3 (or 4: 2 tickets and
+    # the 2 end marks of a call of workers).
+    real = parallel._ticket_pipe
+
+    def small(capacity):
+        return lambda: (*real()[:2], capacity)
+
+    with threads(2):
+        monkeypatch.setattr(parallel, "_ticket_pipe", small(3))
+        assert map_blocks(_where, 20, 1)[-1][:2] == (19, 20)
+        assert [g[:2] for g in map_blocks(_where, 20, 1)] == [(i, i + 1) for i in range(20)]
+        monkeypatch.setattr(parallel, "_ticket_pipe", small(4))
+        with parallel.workers(lambda state, sl: (state, sl.start)) as pool:
+            for call in range(3):
+                assert pool.map(0, 11, 1, state=call) == [(call, i) for i in range(11)]
 
 
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
@@ -234,6 +269,14 @@ def test_workers_forked_once_serve_every_call_with_its_own_state(monkeypatch, fo
         assert [g[3] for g in pool.map(0, 3, 1, state=(0, None))] == [os.getpid()] * 3
 
 
+class _Stop(BaseException):
+    pass
+
+
+def stops(state, sl):
+    raise _Stop
+
+
 @pytest.mark.skipif(not parallel.FORK, reason="this platform runs the blocks on threads")
 def test_workers_report_the_first_failing_block_and_a_dead_worker():
     def fails(starts, sl):
@@ -248,7 +291,21 @@ def test_workers_report_the_first_failing_block_and_a_dead_worker():
             with pytest.raises(_Odd, match=f"block {starts[0]}$"):
                 with parallel.workers(fails) as inner:
                     inner.map(0, 10, 2, state=starts)
-        assert pool.map(0, 6, 2, state=()) == [0, 2, 4]  # the outer workers still serve
+        # A block's own error leaves the workers clean: they serve the next call.
+        with pytest.raises(_Odd, match=r"block 4$"):
+            pool.map(0, 10, 2, state=(4,))
+        assert pool.map(0, 6, 2, state=()) == [0, 2, 4]
+        # A state that cannot be sent is refused before any ticket is written.
+        with pytest.raises((TypeError, AttributeError, pickle.PicklingError)):
+            pool.map(0, 6, 2, state=lambda: None)
+        assert pool.map(0, 6, 2, state=()) == [0, 2, 4]
+    with threads(2), parallel.workers(stops) as pool:
+        # A worker that stops for a reason not its block's (a KeyboardInterrupt, say) may
+        # leave tickets and results behind: the workers end and say so.
+        with pytest.raises(_Stop):
+            pool.map(0, 6, 2)
+        with pytest.raises(RuntimeError, match="closed after an earlier call failed"):
+            pool.map(0, 6, 2)
     caller = os.getpid()
 
     def die(state, sl):

@@ -164,6 +164,16 @@ def test_coordinates_whose_squares_overflow_are_refused_and_large_ones_are_not(s
         check_extent(pts)
 
 
+def test_coincident_points_whose_mean_overflows_are_refused():
+    # No spread, so no square can overflow; their sum for the mean does.
+    from mmcsa_sym.errors import InputError
+    from mmcsa_sym.estimator import check_extent
+
+    with pytest.raises(InputError, match=r"^points: coordinates too large"):
+        check_extent(np.full((1000, 3), 1e306))
+    check_extent(np.full((1000, 3), 1e300))
+
+
 def test_a_large_but_plausible_spread_is_accepted(tmp_path, cloud, capsys):
     # A cloud 1e8 away from the origin, or 1e5 times its size away from a lone point, is
     # not refused: only points beyond FAR_OUTLIER times the typical distance are.
