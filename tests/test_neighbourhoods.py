@@ -495,3 +495,30 @@ def test_a_two_sheet_fit_where_the_scan_measured_no_wall_warns():
             warnings.simplefilter("error", ThicknessWarning)
             est = MMCSA("two-planes", fit_sheets=False).fit(pair.points)
         assert np.median(est.thickness_) == pytest.approx(0.02, rel=0.2)
+
+
+def test_ball_samplers_on_a_cloud_tree_share_its_levels_and_sample_as_on_their_own():
+    from mmcsa_sym.bench.datasets import plane_pair as paper_pair
+    from mmcsa_sym.neighbourhoods import SAMPLE_POINTS, BallSampler, CloudTree, cloud_tree
+    from mmcsa_sym.parallel import threads
+
+    pts = paper_pair(n=6000, noise_fraction=0.2, seed=3).points
+    centers, radii = pts[::97], np.full(len(pts[::97]), 0.3)
+    alone = BallSampler(pts, cKDTree(pts), dim_manifold=2)
+    r_k0 = alone.tree(0).query(centers, k=[16])[0][:, 0]
+    want = alone.sample(centers, radii, r_k0, 16)
+    for workers in (1, 2):
+        with threads(workers):
+            tree = cloud_tree(pts)
+        assert isinstance(tree, CloudTree)
+        first = BallSampler(pts, tree, dim_manifold=2)
+        got = first.sample(centers, radii, r_k0, 16)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        # Another sampler of the same seed reads the levels the first built (or that the tree
+        # was built with, on two workers); another seed builds its own.
+        second = BallSampler(pts, tree, dim_manifold=2, n_sample=2 * SAMPLE_POINTS)
+        assert second._trees is first._trees and second.perm is first.perm
+        assert len(first._trees) > 1
+        other = BallSampler(pts, tree, dim_manifold=2, seed=1)
+        assert other._trees is not first._trees and not np.array_equal(other.perm, first.perm)
