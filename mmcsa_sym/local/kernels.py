@@ -530,6 +530,10 @@ _DRIVER_HEAD = r"""
 #if defined(__SSE2__)
 #include <emmintrin.h>
 #endif
+#if defined(__SSE2__) && defined(__GNUC__) && (defined(__x86_64__) || defined(__i386__))
+#include <immintrin.h>
+#define MMCSA_AVX2 1
+#endif
 #ifndef casadi_real
 #define casadi_real double
 #endif
@@ -685,47 +689,95 @@ static int per_model(kernel_t kernel, long long nmom, long long nout, int nres,
    points. Not a kernel of the model, but the same O(k^2) loop for every model. The
    coordinates go column-wise into soa (K dim entries) so that two distances share one
    SSE2 square root, and four partial sums per point break the chain of additions: the
-   square roots, not the additions' latency, bound the loop (3x the plain loop). */
+   square roots, not the additions' latency, bound the loop (3x the plain loop). Where the
+   processor has AVX2, one 4-wide square root does the work of two: its four lanes are the
+   same four partial sums, added in the same order, so rho is the same to the last bit. */
+static double mmcsa_rho_tail(long long i, long long l, long long K, long long dim,
+                             const double* soa, double row) {{
+  for (; l < i; ++l) {{
+    double s = 0.0;
+    for (long long c = 0; c < dim; ++c) {{
+      double t = soa[c * K + i] - soa[c * K + l];
+      s += t * t;
+    }}
+    row += sqrt(s);
+  }}
+  return row;
+}}
+
+static double mmcsa_rho_total(long long k, long long K, long long dim, const double* soa) {{
+  double total = 0.0;
+  for (long long i = 1; i < k; ++i) {{
+    long long l = 0;
+    double row = 0.0;
+#if defined(__SSE2__)
+    __m128d acc0 = _mm_setzero_pd(), acc1 = _mm_setzero_pd();
+    for (; l + 4 <= i; l += 4) {{
+      __m128d s0 = _mm_setzero_pd(), s1 = _mm_setzero_pd();
+      for (long long c = 0; c < dim; ++c) {{
+        const double* col = soa + c * K;
+        __m128d at = _mm_set1_pd(col[i]);
+        __m128d t0 = _mm_sub_pd(at, _mm_loadu_pd(col + l));
+        __m128d t1 = _mm_sub_pd(at, _mm_loadu_pd(col + l + 2));
+        s0 = _mm_add_pd(s0, _mm_mul_pd(t0, t0));
+        s1 = _mm_add_pd(s1, _mm_mul_pd(t1, t1));
+      }}
+      acc0 = _mm_add_pd(acc0, _mm_sqrt_pd(s0));
+      acc1 = _mm_add_pd(acc1, _mm_sqrt_pd(s1));
+    }}
+    double lanes[2];
+    _mm_storeu_pd(lanes, _mm_add_pd(acc0, acc1));
+    row = lanes[0] + lanes[1];
+#endif
+    total += mmcsa_rho_tail(i, l, K, dim, soa, row);
+  }}
+  return total;
+}}
+
+#if defined(MMCSA_AVX2)
+__attribute__((target("avx2")))
+static double mmcsa_rho_total_avx2(long long k, long long K, long long dim,
+                                   const double* soa) {{
+  double total = 0.0;
+  for (long long i = 1; i < k; ++i) {{
+    long long l = 0;
+    /* lanes (l, l + 1) are acc0 of mmcsa_rho_total, (l + 2, l + 3) its acc1 */
+    __m256d acc = _mm256_setzero_pd();
+    for (; l + 4 <= i; l += 4) {{
+      __m256d s = _mm256_setzero_pd();
+      for (long long c = 0; c < dim; ++c) {{
+        const double* col = soa + c * K;
+        __m256d t = _mm256_sub_pd(_mm256_set1_pd(col[i]), _mm256_loadu_pd(col + l));
+        s = _mm256_add_pd(s, _mm256_mul_pd(t, t));
+      }}
+      acc = _mm256_add_pd(acc, _mm256_sqrt_pd(s));
+    }}
+    double lanes[2];
+    _mm_storeu_pd(lanes, _mm_add_pd(_mm256_castpd256_pd128(acc),
+                                    _mm256_extractf128_pd(acc, 1)));
+    total += mmcsa_rho_tail(i, l, K, dim, soa, lanes[0] + lanes[1]);
+  }}
+  return total;
+}}
+#endif
+
 int mmcsa_half_mean_distance(long long m, long long K, long long dim, const long long* count,
                              const double* p, double* out, double* soa) {{
+#if defined(MMCSA_AVX2)
+  int avx2 = __builtin_cpu_supports("avx2");
+#endif
   for (long long j = 0; j < m; ++j) {{
     const double* a = p + j * K * dim;
     long long k = count[j];
     for (long long i = 0; i < k; ++i)
       for (long long c = 0; c < dim; ++c) soa[c * K + i] = a[i * dim + c];
-    double total = 0.0;
-    for (long long i = 1; i < k; ++i) {{
-      long long l = 0;
-      double row = 0.0;
-#if defined(__SSE2__)
-      __m128d acc0 = _mm_setzero_pd(), acc1 = _mm_setzero_pd();
-      for (; l + 4 <= i; l += 4) {{
-        __m128d s0 = _mm_setzero_pd(), s1 = _mm_setzero_pd();
-        for (long long c = 0; c < dim; ++c) {{
-          const double* col = soa + c * K;
-          __m128d at = _mm_set1_pd(col[i]);
-          __m128d t0 = _mm_sub_pd(at, _mm_loadu_pd(col + l));
-          __m128d t1 = _mm_sub_pd(at, _mm_loadu_pd(col + l + 2));
-          s0 = _mm_add_pd(s0, _mm_mul_pd(t0, t0));
-          s1 = _mm_add_pd(s1, _mm_mul_pd(t1, t1));
-        }}
-        acc0 = _mm_add_pd(acc0, _mm_sqrt_pd(s0));
-        acc1 = _mm_add_pd(acc1, _mm_sqrt_pd(s1));
-      }}
-      double lanes[2];
-      _mm_storeu_pd(lanes, _mm_add_pd(acc0, acc1));
-      row = lanes[0] + lanes[1];
+    double total;
+#if defined(MMCSA_AVX2)
+    if (avx2)
+      total = mmcsa_rho_total_avx2(k, K, dim, soa);
+    else
 #endif
-      for (; l < i; ++l) {{
-        double s = 0.0;
-        for (long long c = 0; c < dim; ++c) {{
-          double t = soa[c * K + i] - soa[c * K + l];
-          s += t * t;
-        }}
-        row += sqrt(s);
-      }}
-      total += row;
-    }}
+      total = mmcsa_rho_total(k, K, dim, soa);
     out[j] = k > 1 ? total / ((double)k * (double)(k - 1)) : 0.0;
   }}
   return 0;
