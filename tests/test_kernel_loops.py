@@ -39,6 +39,51 @@ def test_half_mean_distance_matches_pdist(kernels, dim):
     assert alone[0] == got[25]
 
 
+def _rho_in_the_loops_order(pts: np.ndarray) -> float:
+    """rho of one ball summed as the C loop sums it, in Python floats (IEEE doubles).
+
+    For every point i, the distances to the points l < i in groups of four go to four partial
+    sums (l mod 4 within each group), combined as (s0 + s2) + (s1 + s3); the rest are added
+    one by one. The SSE2 loop (two lanes, twice) and the AVX2 loop (four lanes) both sum so.
+    """
+    import math
+
+    k, dim = pts.shape
+    total = 0.0
+    for i in range(1, k):
+        acc = [0.0, 0.0, 0.0, 0.0]
+        lo = 0
+        while lo + 4 <= i:
+            for lane in range(4):
+                s = 0.0
+                for c in range(dim):
+                    t = float(pts[i, c]) - float(pts[lo + lane, c])
+                    s += t * t
+                acc[lane] += math.sqrt(s)
+            lo += 4
+        row = (acc[0] + acc[2]) + (acc[1] + acc[3])
+        for l_ in range(lo, i):
+            s = 0.0
+            for c in range(dim):
+                t = float(pts[i, c]) - float(pts[l_, c])
+                s += t * t
+            row += math.sqrt(s)
+        total += row
+    return total / (k * (k - 1)) if k > 1 else 0.0
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_half_mean_distance_is_the_same_bits_on_every_simd_path(kernels, dim):
+    # Whichever loop this processor runs (AVX2, SSE2 or plain C), rho is the sum in one fixed
+    # order, so a fit does not depend on the machine's vector unit.
+    rng = np.random.default_rng(5)
+    count = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 61, 130])
+    pts = _padded(rng, len(count), 130, dim, count)
+    got = kernels.half_mean_distance(pts, count)
+    want = [_rho_in_the_loops_order(pts[j, : count[j]]) for j in range(len(count))]
+    assert got.tolist() == want
+
+
 def test_rho_of_large_balls_takes_the_subsample_rule(kernels):
     rng = np.random.default_rng(4)
     count = np.array([2500, 30])
