@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import InputError, NotFittedError
-from mmcsa_sym.parallel import map_blocks
+from mmcsa_sym.parallel import map_each
 from mmcsa_sym.params import PARAMETERS, PARAMS, validate_params
 from mmcsa_sym.spec import ModelSpec, load_model
 
@@ -1024,9 +1024,7 @@ default "batch"
             "mesh": {
                 "spacing": float(self.mesh_spacing_),
                 # One sheet per worker: the topology of a large mesh takes a while.
-                "sheets": [m for part in map_blocks(
-                    lambda sl: [_mesh_summary(sh) for sh in self.sheets_[sl]],
-                    len(self.sheets_), 1) for m in part],
+                "sheets": map_each(_mesh_summary, self.sheets_),
             },
             "sheets": [
                 {

@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spannin
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.errors import FitError, InputError
-from mmcsa_sym.parallel import map_blocks
+from mmcsa_sym.parallel import map_each
 
 try:  # SciPy >= 1.15
     from scipy.interpolate import make_splprep
@@ -707,9 +707,7 @@ def fit_sheets(
             return SheetFitError(f"sheet {j}: {err}")
 
     # One sheet per worker of the fit (mmcsa_sym.parallel).
-    out = [f for part in map_blocks(lambda sl: [one(j) for j in range(sl.start, sl.stop)],
-                                    targets.shape[1], 1) for f in part]  # fmt: skip
-    return out
+    return map_each(one, range(targets.shape[1]))
 
 
 # --------------------------------------------------------------------------------------------

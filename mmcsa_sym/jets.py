@@ -36,7 +36,7 @@ from functools import cached_property
 import numpy as np
 from scipy.spatial import cKDTree
 
-from mmcsa_sym.parallel import map_blocks
+from mmcsa_sym.parallel import block_slices, map_blocks
 from mmcsa_sym.sheets import tangent_basis
 
 __all__ = [
@@ -320,7 +320,7 @@ class SheetJets:
             return self._offset_block(plan.nb[sl], plan.w[sl], plan.cosine[sl],
                                       plan.psi[sl])[0]  # fmt: skip
 
-        for sl, part in zip(_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
+        for sl, part in zip(block_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
             out[sl] = part
         return out
 
@@ -408,7 +408,7 @@ class SheetJets:
             got["sheet_normal"] = np.where(have[:, :, None], sn, np.nan)
             return got
 
-        for sl, got in zip(_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
+        for sl, got in zip(block_slices(q, chunk), map_blocks(block, q, chunk), strict=True):
             for key, value in got.items():
                 if key == "normal":
                     out[key][sl] = value
@@ -419,11 +419,6 @@ class SheetJets:
 
 #: Reference points per block of the jets' fits (the workers' unit).
 JET_BLOCK = 32
-
-
-def _slices(n: int, chunk: int) -> list[slice]:
-    """The blocks of :func:`~mmcsa_sym.parallel.map_blocks` over ``range(n)``."""
-    return [slice(start, min(start + chunk, n)) for start in range(0, n, chunk)]
 
 
 def _global_quadratics(coef: np.ndarray, references: np.ndarray, normals: np.ndarray,
@@ -682,7 +677,7 @@ def fit_wall_thickness(
     weights: np.ndarray,
     s: int,
     *,
-    chunk: int = 32,
+    chunk: int = JET_BLOCK,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Thickness between adjacent sheets on every normal line, from one joint fit of all sheets.
 

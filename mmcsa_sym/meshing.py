@@ -40,7 +40,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from mmcsa_sym.jets import SheetJets
-from mmcsa_sym.parallel import map_blocks, n_threads
+from mmcsa_sym.parallel import map_each, n_threads
 
 __all__ = [
     "MAX_CELLS",
@@ -255,10 +255,10 @@ def _contour_3d(mid, tree, lo, shape, h, tau) -> MiddleMesh:
     # The blocks are shared out to the fit's workers and joined in their order.
     mid._prepared  # built once here, not by every worker  # noqa: B018
     verts, faces, n_verts = [], [], 0
-    for part in map_blocks(lambda sl: [block(c) for c in active[sl]], len(active), 1):
-        if part[0] is None:
+    for got in map_each(block, active):
+        if got is None:
             continue
-        v, f = part[0]
+        v, f = got
         verts.append(v)
         faces.append(f + n_verts)
         n_verts += len(v)

@@ -54,7 +54,7 @@ from scipy.spatial.distance import pdist
 from mmcsa_sym.errors import InputError
 from mmcsa_sym.geometry import canonical_sign, fit_graphs, quadratic_design, weighted_pca
 from mmcsa_sym.io import validate_points
-from mmcsa_sym.parallel import map_blocks, n_threads
+from mmcsa_sym.parallel import map_blocks, map_each, n_threads
 
 __all__ = [
     "TANGENTIAL_WEIGHTS",
@@ -220,22 +220,31 @@ def cloud_tree(points: np.ndarray, *, seed: int = 0) -> CloudTree:
     """
     pts = np.asarray(points, dtype=float)
     n = len(pts)
-    cap = min(2 * SAMPLE_POINTS, n)
-    sizes = []
-    level = 1
-    while -(-n // 2**level) >= max(cap, 2):
-        sizes.append((level, -(-n // 2**level)))
-        level += 1
-    if n_threads() <= 1 or not sizes:
+    levels = _coarse_levels(n, SAMPLE_POINTS)
+    if n_threads() <= 1 or not levels:
         return CloudTree(pts)
     perm = np.random.default_rng(seed).permutation(n)
     with ThreadPoolExecutor(n_threads()) as pool:
         whole = pool.submit(CloudTree, pts)
-        built = list(pool.map(lambda ls: cKDTree(pts[perm[: ls[1]]]), sizes))
+        built = list(pool.map(lambda lev: cKDTree(pts[perm[: _level_size(n, lev)]]), levels))
         tree = whole.result()
-    tree.pyramids[seed] = (perm, {0: tree, **{lev: t for (lev, _), t in zip(sizes, built,
-                                                                             strict=True)}})
+    tree.pyramids[seed] = (perm, {0: tree, **dict(zip(levels, built, strict=True))})
     return tree
+
+
+def _level_size(n: int, level: int) -> int:
+    """Points of level ``level`` of a :class:`BallSampler` of ``n`` points: ceil(n / 2^level)."""
+    return -(-n // 2**level)
+
+
+def _coarse_levels(n: int, n_sample: int) -> list[int]:
+    """The levels >= 1 that balls sampled to ``n_sample`` points may be read from: those of at
+    least 2 ``n_sample`` points (or of all of them, if fewer), and at least 2."""
+    cap = max(min(2 * n_sample, n), 2)
+    levels = []
+    while _level_size(n, len(levels) + 1) >= cap:
+        levels.append(len(levels) + 1)
+    return levels
 
 
 class BallSampler:
@@ -274,11 +283,8 @@ class BallSampler:
 
     def tree(self, level: int) -> cKDTree:
         if level not in self._trees:
-            self._trees[level] = cKDTree(self.points[self.perm[: self._size(level)]])
+            self._trees[level] = cKDTree(self.points[self.perm[: _level_size(self.n, level)]])
         return self._trees[level]
-
-    def _size(self, level: int) -> int:
-        return -(-self.n // 2**level)
 
     def build_levels(self, n_sample: int) -> None:
         """Build now every level that balls sampled to ``n_sample`` points may be read from.
@@ -287,18 +293,12 @@ class BallSampler:
         a tree a worker builds stays in that worker, so each would build its own. The trees are
         built on :func:`~mmcsa_sym.parallel.n_threads` threads (cKDTree releases the GIL).
         """
-        cap = min(2 * n_sample, self.n)
-        todo = []
-        level = 1
-        while self._size(level) >= max(cap, 2):
-            if level not in self._trees:
-                todo.append(level)
-            level += 1
+        todo = [lev for lev in _coarse_levels(self.n, n_sample) if lev not in self._trees]
         if not todo:
             return
         with ThreadPoolExecutor(max(1, min(n_threads(), len(todo)))) as pool:
-            built = pool.map(lambda lev: cKDTree(self.points[self.perm[: self._size(lev)]]),
-                             todo)
+            built = pool.map(
+                lambda lev: cKDTree(self.points[self.perm[: _level_size(self.n, lev)]]), todo)
             self._trees.update(zip(todo, built, strict=True))
 
     def sample(
@@ -316,9 +316,7 @@ class BallSampler:
         """
         n_sample = self.n_sample if n_sample is None else n_sample
         cap = min(2 * n_sample, self.n)
-        n_levels = 1
-        while -(-self.n // 2**n_levels) >= max(cap, 2):
-            n_levels += 1
+        n_levels = 1 + len(_coarse_levels(self.n, n_sample))
         m = len(centers)
         with np.errstate(divide="ignore", invalid="ignore"):
             expected = k0 * (radii / r_k0) ** self.dim_manifold
@@ -1065,8 +1063,7 @@ def find_neighbourhoods(
         return out, cnt
 
     index = np.full((m, width), -1, dtype=np.intp)
-    cuts = map_blocks(lambda sl: [cut(rows) for rows in chunks[sl]], len(chunks), 1)
-    for rows, ((block, cnt),) in zip(chunks, cuts, strict=True):
+    for rows, (block, cnt) in zip(chunks, map_each(cut, chunks), strict=True):
         index[rows] = block
         counts[rows] = cnt
     index = index[:, : int(counts.max(initial=0))]

@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Workers", "map_blocks", "map_rows", "n_threads", "threads", "workers"]
+__all__ = ["Workers", "block_slices", "map_blocks", "map_each", "map_rows", "n_threads",
+           "threads", "workers"]
 
 _THREADS: contextvars.ContextVar[int] = contextvars.ContextVar("mmcsa_sym_threads", default=1)
 
@@ -78,7 +79,7 @@ def map_blocks(fn: Callable[[slice], Any], n: int, block: int) -> list[Any]:
     what a forked worker writes into shared arrays stays in that worker. Inside a block
     :func:`n_threads` is 1, so a block starts no workers of its own.
     """
-    slices = [slice(start, min(start + block, n)) for start in range(0, n, block)]
+    slices = block_slices(n, block)
     workers = min(n_threads(), len(slices))
     if workers <= 1:
         return [fn(sl) for sl in slices]
@@ -89,6 +90,19 @@ def map_blocks(fn: Callable[[slice], Any], n: int, block: int) -> list[Any]:
     ctx = contextvars.copy_context()
     with ThreadPoolExecutor(workers) as pool:
         return list(pool.map(lambda sl: ctx.copy().run(_serial, fn, [sl])[0], slices))
+
+
+def block_slices(n: int, block: int) -> list[slice]:
+    """The consecutive slices of ``range(n)`` of length ``block`` (the last one shorter): the
+    blocks of :func:`map_blocks` and :meth:`Workers.map`, for joining their results."""
+    return [slice(start, min(start + block, n)) for start in range(0, n, block)]
+
+
+def map_each(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+    """``[fn(item) for item in items]`` with each item a block of :func:`map_blocks`: for a
+    few large pieces of work (one per sheet, per file, per grid block)."""
+    return [out for part in map_blocks(lambda sl: [fn(item) for item in items[sl]],
+                                       len(items), 1) for out in part]
 
 
 def map_rows(fn: Callable[[int, int], None], n: int) -> None:
@@ -188,7 +202,7 @@ class Workers:
         if self._broken:
             raise RuntimeError("these workers were closed after an earlier call failed")
         fn = self.fns[k]
-        slices = [slice(start, min(start + block, n)) for start in range(0, n, block)]
+        slices = block_slices(n, block)
         if not self._children:
             if self.n > 1 and not FORK:
                 with threads(self.n):
@@ -196,9 +210,7 @@ class Workers:
             return [fn(state, sl) for sl in slices]
         if not slices:
             return []
-        workers = len(self._children) + 1
-        run = -(-len(slices) // max(self._capacity - workers, 1))
-        runs = [slices[i : i + run] for i in range(0, len(slices), run)]
+        runs = _runs(slices, self._capacity - len(self._children) - 1)  # room for the marks
         # Before any ticket is written: a state that does not pickle leaves the pipes clean.
         message = _dumps(("call", k, runs, state))
         try:
@@ -307,8 +319,15 @@ def _ticket_pipe() -> tuple[int, int, int]:
     return read, write, max(size // 4, 1)
 
 
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
+def _runs(slices: list[slice], tickets: int) -> list[list[slice]]:
+    """The slices in at most ``tickets`` runs of consecutive ones, one ticket each."""
+    run = -(-len(slices) // max(tickets, 1))
+    return [slices[i : i + run] for i in range(0, len(slices), run)]
+
+
+def _write_all(fd: int, data: Any) -> None:
+    """All of ``data`` (bytes or any buffer) to ``fd``: a write to a pipe may take part."""
+    view = memoryview(data).cast("B")
     while view.nbytes:
         view = view[os.write(fd, view):]
 
@@ -319,8 +338,7 @@ def _fork_map(fn: Callable[[slice], Any], slices: list[slice], workers: int) -> 
     # left one worker idle while another still ran its slower blocks.
     _reap_exited()
     tickets, fill, capacity = _ticket_pipe()
-    run = -(-len(slices) // capacity)
-    runs = [slices[i : i + run] for i in range(0, len(slices), run)]
+    runs = _runs(slices, capacity)
     try:
         _write_all(fill, np.arange(len(runs), dtype="<i4").tobytes())
     finally:
@@ -458,9 +476,7 @@ def _failure(exc: BaseException) -> list[Any]:
 
 def _send(fd: int, parts: list[Any]) -> None:
     for part in parts:
-        view = memoryview(part).cast("B")
-        while view.nbytes:
-            view = view[os.write(fd, view):]
+        _write_all(fd, part)
 
 
 def _receive(fd: int) -> Any:

@@ -15,7 +15,7 @@ import numpy as np
 
 from mmcsa_sym.jets import SheetJets
 from mmcsa_sym.meshing import MiddleMesh, large_components
-from mmcsa_sym.parallel import map_blocks, n_threads
+from mmcsa_sym.parallel import map_each, n_threads
 
 __all__ = ["Sheet", "SheetMesh", "build_sheets", "curve_mesh", "single_patches"]
 
@@ -278,9 +278,8 @@ def build_sheets(
                         b["std"][:, j] * scale, tstd)
 
     # One sheet per worker: the trims build a tree of each sheet's own points.
-    meshes = map_blocks(lambda sl: [sheet_mesh(j) for j in range(sl.start, sl.stop)], s, 1)
     sheets = []
-    for j, (mesh,) in enumerate(meshes):
+    for j, mesh in enumerate(map_each(sheet_mesh, range(s))):
         tj = targets[:, j]
         sheets.append(Sheet(index=j, kind=kind, mesh=mesh,
                             targets=tj[np.isfinite(tj).all(axis=1)],

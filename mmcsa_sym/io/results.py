@@ -182,7 +182,7 @@ def _write_fit(est, out_dir, *, overwrite, preview, points, extra, step, step_un
         from mmcsa_sym.io.step import require_cad
 
         require_cad()
-    from mmcsa_sym.parallel import map_blocks
+    from mmcsa_sym.parallel import map_each
 
     names = []
     with staged_output(out_dir, overwrite=overwrite) as stage:
@@ -206,8 +206,7 @@ def _write_fit(est, out_dir, *, overwrite, preview, points, extra, step, step_un
             jobs.append((f"sheet-{j}.{ext}", lambda path, j=j, sheet=sheet: write_sheet(
                 path, sheet, _last_wall(sheets, j, d))))
         jobs.append(("targets.csv", lambda path: write_csv(path, *targets_table(est))))
-        map_blocks(lambda sl: [jobs[i][1](stage / jobs[i][0]) for i in range(sl.start, sl.stop)],
-                   len(jobs), 1)
+        map_each(lambda job: job[1](stage / job[0]), jobs)
         # Listed as before the jobs were shared out: the tables, then each sheet and its side.
         names += ["targets.csv", "labels.csv"]
         for j in range(len(sheets)):
