@@ -238,6 +238,34 @@ def test_kmeans_1d_with_a_zero_weight_inside_a_row():
                                [[1.5, 10.5]])  # fmt: skip
 
 
+@pytest.mark.parametrize("s", [2, 3, 5])
+def test_compiled_kmeans_1d_is_the_numpy_kmeans_to_the_last_bit(s):
+    # The C loop sorts only the weighted values, merges two runs from both ends at once and
+    # counts by binary search where the values are finite and the weights >= 0; anything
+    # else takes the plain passes. Both must give numpy's centres bit for bit: ties (values
+    # rounded to one decimal), zero weights inside a row, padding, rows of 1..300 points (odd
+    # lengths, powers of two), and rows with an infinite value, a NaN weight or a negative weight.
+    rng = np.random.default_rng(5)
+    m, size = 90, 300
+    values = rng.normal(size=(m, size)).round(1) + 3.0 * rng.integers(0, s, (m, size))
+    w = rng.uniform(0.1, 1.0, (m, size))
+    counts = np.concatenate([[1, 2, 3, 4, 7, 8, 16, 31, 32, 33, 64, 128, 255, 256, 257, 300],
+                             rng.integers(1, size + 1, m - 16)])  # fmt: skip
+    for j, k in enumerate(counts):
+        w[j, k:] = 0.0
+        values[j, k:] = 0.0
+    w[::5, 3] = 0.0  # a zero weight inside the row
+    w[4::9, ::4] = w[4::9, :1]  # equal weights
+    values[17, 5] = np.inf
+    w[18, 2] = np.nan
+    w[19, 6] = -0.5
+    got = model_kernels("two-planes").kmeans_1d(values, w, s, 50)
+    with np.errstate(invalid="ignore"):
+        want = _kmeans_1d_batch(values, w, s, 50)
+    np.testing.assert_array_equal(got, want)
+    assert np.isfinite(got[20:]).all()  # the rows above take the plain passes
+
+
 def test_handed_back_rows_do_not_depend_on_each_other(rng):
     # Rows whose k-planes fit is singular are redone by numpy one at a time: redone
     # together, numpy's least-norm fallback for the whole call would change the others.

@@ -95,7 +95,7 @@ NO_COMPILE_ENV = "MMCSA_SYM_NO_COMPILE"
 #: never fuses, aarch64 would.
 COMPILE_FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
 #: Bumped whenever the generated code changes meaning (part of the cache key).
-_FORMAT = "mmcsa-kernels-2"
+_FORMAT = "mmcsa-kernels-3"
 _SUFFIX = kernel_cache.SUFFIX
 
 #: Number of compiler invocations in this process (tests count them).
@@ -954,6 +954,33 @@ int mmcsa_power_sums(long long m, long long dim, long long nw, long long power,
    the same algorithms as its numpy versions, which remain the reference without a compiler.
    Not kernels of the model either. */
 
+/* The stable merge of two sorted runs of w keys each, ks[lo..lo+w) and ks[lo+w..lo+2w),
+   into kd[lo..lo+2w) (the indices alongside): the w smallest from the front and the w
+   largest from the back at once ("parity merge", as in quadsort). The two ends are
+   independent chains of dependent loads, which the processor overlaps, and neither end
+   reads past its runs: after w - 1 steps an end has taken at most w - 1 keys of either. */
+static void parity_merge(long long lo, long long w, const double* ks, const long long* src,
+                         double* kd, long long* dst) {{
+  long long i = lo, j = lo + w, k = lo;  /* the front */
+  long long ib = lo + w - 1, jb = lo + 2 * w - 1, kb = lo + 2 * w - 1;  /* the back */
+  for (long long step = 0; step < w; ++step) {{
+    long long t = ks[j] < ks[i];  /* ties: the left run's key first */
+    long long pick = t ? j : i;
+    kd[k] = ks[pick];
+    dst[k] = src[pick];
+    ++k;
+    j += t;
+    i += 1 - t;
+    long long u = ks[jb] < ks[ib];  /* ties: the right run's key last */
+    long long back = u ? ib : jb;
+    kd[kb] = ks[back];
+    dst[kb] = src[back];
+    --kb;
+    ib -= u;
+    jb -= 1 - u;
+  }}
+}}
+
 /* Stable merge sort of idx[0..n) by key (ties keep index order); tmp has n entries, ka and
    kb n doubles each. The keys travel with the indices and each merge step is branch-free (a
    data-dependent branch mispredicts on about every other step of a merge). */
@@ -964,6 +991,10 @@ static void sort_by_key(long long* idx, long long* tmp, long long n, const doubl
   for (long long i = 0; i < n; ++i) ks[i] = key[idx[i]];
   for (long long width = 1; width < n; width *= 2) {{
     for (long long lo = 0; lo < n; lo += 2 * width) {{
+      if (lo + 2 * width <= n) {{
+        parity_merge(lo, width, ks, src, kd, dst);
+        continue;
+      }}
       long long mid = lo + width < n ? lo + width : n;
       long long hi = lo + 2 * width < n ? lo + 2 * width : n;
       long long i = lo, j = mid, k = lo;
@@ -997,6 +1028,18 @@ static void sort_small(double* c, long long s) {{
 /* Weighted 1-D k-means (s >= 2) of one row of K values (zero weights are padding), as
    initial._kmeans_1d_batch: quantile start, then Lloyd steps on the sorted values by
    prefix sums until the intervals stop changing. c: s, sorted. work: 5 K + 2. */
+/* How many of the n entries of the non-decreasing, NaN-free a are <= x (a binary search:
+   the predicate holds on a prefix; 0 for a NaN x). */
+static long long count_le(const double* a, long long n, double x) {{
+  long long lo = 0, hi = n;
+  while (lo < hi) {{
+    long long mid = lo + (hi - lo) / 2;
+    if (a[mid] <= x) lo = mid + 1;
+    else hi = mid;
+  }}
+  return lo;
+}}
+
 static void kmeans_row(long long K, long long s, long long n_iter, const double* v,
                        const double* wr, double* c, double* work, long long* iwork) {{
   double* key = work;
@@ -1010,12 +1053,29 @@ static void kmeans_row(long long K, long long s, long long n_iter, const double*
   long long* e = edges + s + 1;
   double mids[64];
   long long n_real = 0;
+  /* Where every weighted value is finite and every weight >= 0, the sorted values and the
+     cumulative weights are monotone, and the counts below are binary searches instead of
+     passes over the row (the same counts: each predicate holds on a prefix). */
+  int sorted = 1;
   for (long long i = 0; i < K; ++i) {{
     key[i] = wr[i] > 0 ? v[i] : INFINITY;
     n_real += wr[i] > 0;
-    idx[i] = i;
+    sorted &= (wr[i] >= 0) & (!(wr[i] > 0) || isfinite(v[i]));
   }}
-  sort_by_key(idx, tmp, K, key, vs, ws);  /* vs and ws are filled after it */
+  if (sorted) {{
+    /* The stable sort of every key puts the padding's (infinite) keys last in index order:
+       only the finite keys need sorting. */
+    long long a = 0, b = n_real;
+    for (long long i = 0; i < K; ++i) {{
+      if (wr[i] > 0) idx[a++] = i;
+      else idx[b++] = i;
+    }}
+    sort_by_key(idx, tmp, n_real, key, vs, ws);
+  }} else {{
+    for (long long i = 0; i < K; ++i) idx[i] = i;
+    sort_by_key(idx, tmp, K, key, vs, ws);
+  }}
+  /* vs and ws are filled after the sort */
   cum_w[0] = 0.0;
   cum_wv[0] = 0.0;
   for (long long i = 0; i < K; ++i) {{
@@ -1028,7 +1088,17 @@ static void kmeans_row(long long K, long long s, long long n_iter, const double*
   for (long long j = 0; j < s; ++j) {{
     double t = (j + 0.5) / s;
     long long below = 0;
-    for (long long i = 0; i < K; ++i) below += cum_w[i + 1] / total < t;
+    if (sorted) {{
+      long long lo = 0, hi = K;  /* the first i with cum_w[i + 1] / total >= t */
+      while (lo < hi) {{
+        long long mid = lo + (hi - lo) / 2;
+        if (cum_w[mid + 1] / total < t) lo = mid + 1;
+        else hi = mid;
+      }}
+      below = lo;
+    }} else {{
+      for (long long i = 0; i < K; ++i) below += cum_w[i + 1] / total < t;
+    }}
     long long hi = below < K - 1 ? below : K - 1;
     long long lo = hi - 1 > 0 ? hi - 1 : 0;
     double c_lo = cum_w[lo + 1] / total, c_hi = cum_w[hi + 1] / total;
@@ -1045,7 +1115,11 @@ static void kmeans_row(long long K, long long s, long long n_iter, const double*
     e[s] = n_real;
     for (long long j = 0; j + 1 < s; ++j) {{
       long long cut = 0;
-      for (long long i = 0; i < K; ++i) cut += key[i] <= mids[j];
+      if (sorted) {{
+        cut = count_le(vs, n_real, mids[j]) + (mids[j] >= INFINITY ? K - n_real : 0);
+      }} else {{
+        for (long long i = 0; i < K; ++i) cut += key[i] <= mids[j];
+      }}
       e[j + 1] = cut;
     }}
     int moved = 0;
@@ -1107,30 +1181,42 @@ static int solve_small(double* a, double* b, long long p) {{
 /* The weighted normal equations a c = b (p x p, row-major) of the heights h ~ design . c over
    the K points of one row, in point order (h[i] read at h[i * hs]). With assign, only the
    points of cluster `cluster` count, or all of them where `all`. */
-static void normal_equations(long long K, long long p, const double* dr, const double* h,
-                             long long hs, const double* w, const long long* assign,
-                             long long cluster, int all, double* a, double* b) {{
+static inline __attribute__((always_inline)) void normal_equations_body(
+    long long K, const long long p, const double* dr, const double* h, long long hs,
+    const double* w, const long long* assign, long long cluster, int all, double* a,
+    double* b) {{
   memset(a, 0, sizeof(double) * p * p);
   memset(b, 0, sizeof(double) * p);
   for (long long i = 0; i < K; ++i) {{
     double wi = (assign == 0 || all || assign[i] == cluster) ? w[i] : 0.0;
     if (wi == 0.0) continue;
     const double* di = dr + i * p;
+    _Pragma("GCC unroll 8")
     for (long long j = 0; j < p; ++j) {{
       double wd = di[j] * wi;
+      _Pragma("GCC unroll 8")
       for (long long l = 0; l < p; ++l) a[j * p + l] += wd * di[l];
       b[j] += wd * h[i * hs];
     }}
   }}
 }}
 
+static void normal_equations(long long K, long long p, const double* dr, const double* h,
+                             long long hs, const double* w, const long long* assign,
+                             long long cluster, int all, double* a, double* b) {{
+  if (p == 3) normal_equations_body(K, 3, dr, h, hs, w, assign, cluster, all, a, b);
+  else if (p == 2) normal_equations_body(K, 2, dr, h, hs, w, assign, cluster, all, a, b);
+  else normal_equations_body(K, p, dr, h, hs, w, assign, cluster, all, a, b);
+}}
+
 /* k-planes of one row, as initial._cluster_sheets_batch: points reassigned to the nearest of
    s weighted least-squares fits h ~ design . coef until the assignment is stable. o: the
    clusters ranked by coef[.., 0]; returns 0, 1 (a cluster too small: o = init) or 2 (a
    singular fit: the caller redoes the row). cr: s x p; ar: K. */
-static long long kplanes_row(long long K, long long p, long long s, long long n_iter,
-                             const double* dr, const double* hr, const double* wr,
-                             const long long* ir, long long* o, double* cr, long long* ar) {{
+static inline __attribute__((always_inline)) long long kplanes_body(
+    long long K, const long long p, long long s, long long n_iter, const double* dr,
+    const double* hr, const double* wr, const long long* ir, long long* o, double* cr,
+    long long* ar) {{
   /* Every cluster's normal equations in one pass over the points (each in point order, as
      s passes would sum them): a branch on the cluster of each point mispredicts. */
   double a[64 * 64], b[64 * 8];
@@ -1147,8 +1233,10 @@ static long long kplanes_row(long long K, long long p, long long s, long long n_
       double* ac = a + ar[i] * p * p;
       double* bc = b + ar[i] * p;
       n[ar[i]] += wr[i] > 0;
+      _Pragma("GCC unroll 8")
       for (long long j = 0; j < p; ++j) {{
         double wd = wr[i] * di[j];
+        _Pragma("GCC unroll 8")
         for (long long l = 0; l < p; ++l) ac[j * p + l] += wd * di[l];
         bc[j] += wd * hr[i];
       }}
@@ -1168,6 +1256,7 @@ static long long kplanes_row(long long K, long long p, long long s, long long n_
       double best_r = INFINITY;
       for (long long c = 0; c < s; ++c) {{
         double fit = 0.0;
+        _Pragma("GCC unroll 8")
         for (long long j = 0; j < p; ++j) fit += di[j] * cr[c * p + j];
         double res = fabs(hr[i] - fit);
         if (res < best_r) {{ best_r = res; best = c; }}
@@ -1195,6 +1284,16 @@ static long long kplanes_row(long long K, long long p, long long s, long long n_
   return status;
 }}
 
+/* kplanes_body with the design's width a constant for planes and lines, so that the compiler
+   unrolls its loops (the same operations in the same order: the same bits). */
+static long long kplanes_row(long long K, long long p, long long s, long long n_iter,
+                             const double* dr, const double* hr, const double* wr,
+                             const long long* ir, long long* o, double* cr, long long* ar) {{
+  if (p == 3) return kplanes_body(K, 3, s, n_iter, dr, hr, wr, ir, o, cr, ar);
+  if (p == 2) return kplanes_body(K, 2, s, n_iter, dr, hr, wr, ir, o, cr, ar);
+  return kplanes_body(K, p, s, n_iter, dr, hr, wr, ir, o, cr, ar);
+}}
+
 /* kplanes_row of m rows: out and assign m x K, coef m x s x p, status m. */
 int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long n_iter,
                   const double* design, const double* heights, const double* w,
@@ -1215,63 +1314,85 @@ int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long 
    status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
    redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
    2 (s + 1). */
+/* One row of mmcsa_linear_split (d = p: the width of the design), always inlined so that
+   the loops over d unroll where d is a constant. */
+static inline __attribute__((always_inline)) void split_row(
+    long long K, const long long d, long long s, long long n_kmeans, long long n_kplanes,
+    const double* qj, const double* wr, const double* rj, const double* frame, double* qo,
+    double* dr, long long* out, long long* status, double* work, long long* iwork) {{
+  double a[64], b[8], centres[64];
+  const long long p = d;
+  double* values = work + 5 * K + 2;  /* after kmeans_row's 5 K + 2 */
+  double* coef = values + 2 * K;  /* values, then the residuals */
+  long long* init = iwork + 2 * K + 2 * (s + 1);
+  long long* ar = init + K;
+  for (long long i = 0; i < K; ++i) {{
+    _Pragma("GCC unroll 8")
+    for (long long t = 0; t < d; ++t) {{
+      double acc = 0.0;
+      _Pragma("GCC unroll 8")
+      for (long long u = 0; u < d; ++u) acc += qj[i * d + u] * rj[t * d + u];
+      qo[i * d + t] = acc;
+    }}
+    dr[i * p] = 1.0;
+    _Pragma("GCC unroll 8")
+    for (long long t = 0; t + 1 < d; ++t) {{
+      double acc = 0.0;
+      _Pragma("GCC unroll 8")
+      for (long long u = 0; u < d; ++u) acc += qo[i * d + u] * frame[t * d + u];
+      dr[i * p + 1 + t] = acc;
+    }}
+  }}
+  normal_equations_body(K, p, dr, qo + d - 1, d, wr, 0, 0, 1, a, b);
+  if (solve_small(a, b, p)) {{
+    *status = 3;
+    return;
+  }}
+  double* resid = values + K;
+  for (long long i = 0; i < K; ++i) {{
+    double fit = 0.0;
+    _Pragma("GCC unroll 8")
+    for (long long j = 0; j < p; ++j) fit += dr[i * p + j] * b[j];
+    resid[i] = qo[i * d + d - 1] - fit;
+    values[i] = wr[i] > 0 ? resid[i] : 0.0;
+  }}
+  kmeans_row(K, s, n_kmeans, values, wr, centres, work, iwork);
+  for (long long i = 0; i < K; ++i) {{
+    /* nearest_column of (resid - centre), of every point (the padding's is its own) */
+    long long best = 0;
+    double best_r = fabs(resid[i] - centres[0]);
+    for (long long c = 1; c < s; ++c) {{
+      double res = fabs(resid[i] - centres[c]);
+      if (res < best_r || (isnan(res) && !isnan(best_r))) {{ best_r = res; best = c; }}
+    }}
+    init[i] = best;
+  }}
+  double* heights = values;  /* the values are not needed any more */
+  for (long long i = 0; i < K; ++i) heights[i] = qo[i * d + d - 1];
+  *status = kplanes_body(K, p, s, n_kplanes, dr, heights, wr, init, out, coef, ar);
+}}
+
 int mmcsa_linear_split(long long m, long long K, long long d, long long s, long long n_kmeans,
                        long long n_kplanes, const double* q, const double* w,
                        const double* rot, const double* frame, double* qr, double* design,
                        long long* assign, long long* status, double* work,
                        long long* iwork) {{
-  double a[64], b[8], centres[64];
-  const long long p = d;
   if (d < 2 || d > 8 || s < 2 || s > 64) return 1;
-  double* values = work + 5 * K + 2;  /* after kmeans_row's 5 K + 2 */
-  double* coef = values + 2 * K;  /* values, then the residuals */
-  long long* init = iwork + 2 * K + 2 * (s + 1);
-  long long* ar = init + K;
   for (long long r = 0; r < m; ++r) {{
     const double* qj = q + r * K * d;
-    const double* rj = rot + r * d * d;
     const double* wr = w + r * K;
+    const double* rj = rot + r * d * d;
     double* qo = qr + r * K * d;
-    double* dr = design + r * K * p;
-    for (long long i = 0; i < K; ++i) {{
-      for (long long t = 0; t < d; ++t) {{
-        double acc = 0.0;
-        for (long long u = 0; u < d; ++u) acc += qj[i * d + u] * rj[t * d + u];
-        qo[i * d + t] = acc;
-      }}
-      dr[i * p] = 1.0;
-      for (long long t = 0; t + 1 < d; ++t) {{
-        double acc = 0.0;
-        for (long long u = 0; u < d; ++u) acc += qo[i * d + u] * frame[t * d + u];
-        dr[i * p + 1 + t] = acc;
-      }}
-    }}
-    normal_equations(K, p, dr, qo + d - 1, d, wr, 0, 0, 1, a, b);
-    if (solve_small(a, b, p)) {{
-      status[r] = 3;
-      continue;
-    }}
-    double* resid = values + K;
-    for (long long i = 0; i < K; ++i) {{
-      double fit = 0.0;
-      for (long long j = 0; j < p; ++j) fit += dr[i * p + j] * b[j];
-      resid[i] = qo[i * d + d - 1] - fit;
-      values[i] = wr[i] > 0 ? resid[i] : 0.0;
-    }}
-    kmeans_row(K, s, n_kmeans, values, wr, centres, work, iwork);
-    for (long long i = 0; i < K; ++i) {{
-      /* nearest_column of (resid - centre), of every point (the padding's is its own) */
-      long long best = 0;
-      double best_r = fabs(resid[i] - centres[0]);
-      for (long long c = 1; c < s; ++c) {{
-        double res = fabs(resid[i] - centres[c]);
-        if (res < best_r || (isnan(res) && !isnan(best_r))) {{ best_r = res; best = c; }}
-      }}
-      init[i] = best;
-    }}
-    double* heights = values;  /* the values are not needed any more */
-    for (long long i = 0; i < K; ++i) heights[i] = qo[i * d + d - 1];
-    status[r] = kplanes_row(K, p, s, n_kplanes, dr, heights, wr, init, assign + r * K, coef, ar);
+    double* dr = design + r * K * d;
+    if (d == 3)
+      split_row(K, 3, s, n_kmeans, n_kplanes, qj, wr, rj, frame, qo, dr, assign + r * K,
+                status + r, work, iwork);
+    else if (d == 2)
+      split_row(K, 2, s, n_kmeans, n_kplanes, qj, wr, rj, frame, qo, dr, assign + r * K,
+                status + r, work, iwork);
+    else
+      split_row(K, d, s, n_kmeans, n_kplanes, qj, wr, rj, frame, qo, dr, assign + r * K,
+                status + r, work, iwork);
   }}
   return 0;
 }}
