@@ -239,3 +239,48 @@ def test_the_padded_loops_refuse_counts_beyond_their_rows(kernels):
         kernels.half_mean_distance(pts, count)
     with pytest.raises(ValueError, match="weighted_cov: count must be"):
         kernels.weighted_cov(pts, np.ones((2, 3)), count)
+
+
+@pytest.mark.parametrize("name", ["two-planes", "four-parabolas", "plane-paraboloid"])
+def test_nearest_sheets_are_nearest_column_of_the_residuals(name):
+    # The refit's assignment in one C pass (residuals and the nearest sheet of each point)
+    # against the residuals kernel and initial.nearest_column, compiled and interpreted; ties
+    # and NaN residuals take the first sheet, as np.argmin of the magnitudes.
+    from mmcsa_sym.initial import nearest_column
+
+    rng = np.random.default_rng(8)
+    compiled = model_kernels(name, compiled=True)
+    model = compiled.model
+    m, size, d = 9, 40, model.dim
+    count = np.array([0, 1, 5, 40, 39, 17, 40, 2, 33])
+    q = rng.normal(size=(m * size, d)) * 0.3
+    q[3 * size + 2] = np.nan  # a NaN point: every residual NaN, sheet 0
+    x = rng.normal(size=(m, model.n_variables))
+    x[8, -1] = np.nan  # the last sheet's residuals NaN: that sheet, as np.argmin
+    x[4, : model.dim] = 0.0  # a row whose normal vanishes
+    x[6] = x[6].round(0)  # integer parameters: ties between sheets
+    q[6 * size : 7 * size] = q[6 * size : 7 * size].round(0)
+    lo = np.arange(m, dtype=np.int64) * size
+    hi = lo + count
+    length = rng.uniform(0.5, 2.0, m)
+    for kernels in (compiled, model_kernels(name, compiled=False)):
+        got = kernels.nearest_sheets(lo, hi, x, q, length, size)
+        want = np.full((m, size), -1, dtype=np.int64)
+        want[np.arange(size)[None, :] < count[:, None]] = nearest_column(
+            kernels.residuals(lo, hi, x, q, length))
+        np.testing.assert_array_equal(got, want)
+    assert np.all(got[8, : count[8]] == model.s - 1)
+    with pytest.raises(ValueError, match="more than size"):
+        compiled.nearest_sheets(lo, hi, x, q, length, 30)
+
+
+def test_sheet_weights_are_the_weights_of_each_sheets_points():
+    rng = np.random.default_rng(9)
+    assign = rng.integers(-1, 4, (7, 30))
+    w = rng.random((7, 30))
+    w[0, 0] = -0.0
+    for compiled in (True, False):
+        got = model_kernels("four-parabolas", compiled=compiled).sheet_weights(assign, w)
+        want = np.where(assign[:, :, None] == np.arange(4), w[:, :, None], 0.0)
+        np.testing.assert_array_equal(got, want)
+        assert np.signbit(got).sum() == np.signbit(want).sum()

@@ -1306,6 +1306,18 @@ int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long 
   return 0;
 }}
 
+/* The weights of each sheet's own points: wz[j, i, c] = w[j, i] where assign[j, i] == c,
+   else 0 (the refit's weights; -1 assigns nothing). */
+int mmcsa_sheet_weights(long long n, long long s, const long long* assign, const double* w,
+                        double* wz) {{
+  for (long long i = 0; i < n; ++i) {{
+    double* out = wz + i * s;
+    for (long long c = 0; c < s; ++c) out[c] = 0.0;
+    if (assign[i] >= 0 && assign[i] < s) out[assign[i]] = w[i];
+  }}
+  return 0;
+}}
+
 /* The sheet split of the batched "cluster" guess (initial.initial_guesses), row by row: the
    rotated points qr = q rot^T, the design [1, c] of the tangent coordinates c = qr frame^T
    (frame: d - 1 rows of d), the plane fit of the heights qr[.., d - 1] over all weighted
@@ -1416,6 +1428,42 @@ int {res}_eval(long long m, const long long* lo, const long long* hi, const doub
       int status = {res}(arg, res, iw, work, 0);
       if (status) return status;
     }}
+  }}
+  return 0;
+}}
+
+/* The nearest sheet of every point (initial.nearest_column of its residuals: the first of
+   ties, the first NaN) into a padded m x K table, -1 past each row's points. */
+int {res}_nearest(long long m, const long long* lo, const long long* hi, const double* x,
+                  const double* q, const double* L, long long K, long long* assign) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  double r[S];
+  for (long long j = 0; j < m; ++j) {{
+    arg[0] = x + j * NV;
+    arg[2] = L + j;
+    long long* aj = assign + j * K;
+    long long n = hi[j] - lo[j];
+    for (long long i = 0; i < n; ++i) {{
+      arg[1] = q + (lo[j] + i) * D;
+      res[0] = r;
+      int status = {res}(arg, res, iw, work, 0);
+      if (status) return status;
+      /* Branch-free: which sheet is nearer is a coin flip on a wall, and a branch on it
+         mispredicts half the time. */
+      long long best = 0;
+      double best_r = fabs(r[0]);
+      for (long long c = 1; c < S; ++c) {{
+        double col = fabs(r[c]);
+        long long better = (col < best_r) | (isnan(col) & !isnan(best_r));
+        best += better * (c - best);
+        best_r = better ? col : best_r;
+      }}
+      aj[i] = best;
+    }}
+    for (long long i = n; i < K; ++i) aj[i] = -1;
   }}
   return 0;
 }}
@@ -1781,6 +1829,9 @@ _ARGTYPES_SPLIT = [ctypes.c_longlong] * 6 + [ctypes.c_void_p] * 10
 _ARGTYPES_LINEAR_FIT = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] + [ctypes.c_longlong] + \
     [ctypes.c_void_p] * 8 + [ctypes.c_double, ctypes.c_longlong] + [ctypes.c_void_p] * 2
 _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
+_ARGTYPES_NEAREST = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_longlong,
+                                                               ctypes.c_void_p]
+_ARGTYPES_SHEET_WEIGHTS = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 3
 #: The C loops of the library that are not kernels of the model: key, symbol, argument types.
 _LOOPS = {
     "rho": ("mmcsa_half_mean_distance", _ARGTYPES_RHO),
@@ -1792,6 +1843,7 @@ _LOOPS = {
     "kmeans": ("mmcsa_kmeans_1d", _ARGTYPES_KMEANS),
     "kplanes": ("mmcsa_kplanes", _ARGTYPES_KPLANES),
     "split": ("mmcsa_linear_split", _ARGTYPES_SPLIT),
+    "sheet_weights": ("mmcsa_sheet_weights", _ARGTYPES_SHEET_WEIGHTS),
 }
 
 
@@ -1839,6 +1891,9 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_eval")
             cfn.argtypes, cfn.restype = _ARGTYPES_EVAL, ctypes.c_int
             self._c["residuals", False] = cfn
+            cfn = getattr(lib, self.defs.residuals.name() + "_nearest")
+            cfn.argtypes, cfn.restype = _ARGTYPES_NEAREST, ctypes.c_int
+            self._c["nearest", False] = cfn
             cfn = getattr(lib, self.defs.residuals.name() + "_linear_fit")
             cfn.argtypes, cfn.restype = _ARGTYPES_LINEAR_FIT, ctypes.c_int
             self._c["linear_fit", False] = cfn
@@ -1924,6 +1979,68 @@ class Kernels:
         owner = np.repeat(np.arange(len(lo)), hi - lo)
         fn = self._map("residuals", len(idx), self.defs.residuals)
         return np.asarray(fn(x[owner].T, q[idx].T, length[owner][None, :])).T.copy()
+
+    def nearest_sheets(self, lo, hi, x, q, length, size: int) -> np.ndarray:
+        """The nearest sheet of every point, laid out padded.
+
+        Parameters
+        ----------
+        lo, hi : (m,) int
+            Model j owns the points ``q[lo[j]:hi[j]]``; ``hi - lo <= size``.
+        x : (m, n_var) float
+        q : (N, d) float
+        length : (m,) float
+        size : int
+
+        Returns
+        -------
+        (m, size) int
+            :func:`mmcsa_sym.initial.nearest_column` of the residuals of model j's i-th point
+            at ``[j, i]`` (the first of ties, the first NaN); -1 past its points.
+        """
+        lo, hi, x, q, length = _contiguous(lo, hi, x, q, length)
+        m = len(lo)
+        if np.any(hi - lo > size):
+            raise ValueError(f"nearest_sheets: a model has more than size={size} points")
+        out = np.full((m, size), -1, dtype=np.int64)
+        if m == 0 or size == 0:
+            return out
+        if self._lib is not None:
+            args = (lo, hi, x, q, length)
+            _raise_on(self._c["nearest", False](m, *(a.ctypes.data for a in args), size,
+                                                out.ctypes.data))  # fmt: skip
+            return out
+        from mmcsa_sym.initial import nearest_column  # initial imports this module
+
+        mask = np.arange(size)[None, :] < (hi - lo)[:, None]
+        out[mask] = nearest_column(self.residuals(lo, hi, x, q, length))
+        return out
+
+    def sheet_weights(self, assign: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Each sheet's weights of its own points.
+
+        Parameters
+        ----------
+        assign : (m, K) int
+            The sheet of each point, -1 for none.
+        w : (m, K) float
+
+        Returns
+        -------
+        (m, K, s) float
+            ``w`` where ``assign`` is the sheet, else 0.
+        """
+        s = self.model.s
+        if self._lib is None:
+            return np.where(assign[:, :, None] == np.arange(s), w[:, :, None], 0.0)
+        assign = np.ascontiguousarray(assign, dtype=np.int64)
+        w = np.ascontiguousarray(w, dtype=float)
+        if assign.shape != w.shape:
+            raise ValueError(f"sheet_weights: assign {assign.shape} and w {w.shape} differ")
+        out = np.empty((*w.shape, s))
+        _raise_on(self._c["sheet_weights", False](w.size, s, assign.ctypes.data, w.ctypes.data,
+                                                  out.ctypes.data))  # fmt: skip
+        return out
 
     def half_mean_distance(self, points: np.ndarray, count: np.ndarray) -> np.ndarray | None:
         """Half the mean pairwise distance of m zero-padded point sets (rho of (4)), in C.

@@ -40,7 +40,6 @@ from mmcsa_sym.initial import (
     initial_guess,
     initial_guesses,
     linear_in_parameters,
-    nearest_column,
     weighted_plane,
 )
 from mmcsa_sym.local.ipopt import nlp, nlp_problem, solver_options
@@ -590,7 +589,6 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
     The weights follow the normal of the previous round; a row stops when its
     assignment does.
     """
-    s = model.s
     x = x.copy()
     ok = ok.copy()
     extra = np.zeros(problem.m, dtype=np.int64)
@@ -601,14 +599,11 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
     for rnd in range(refine):
         if active.size == 0:
             break
-        r = kernels.residuals(lo[active], hi[active], x[active], qf, problem.length[active])
-        assign = np.full((len(active), size), -1, dtype=np.int64)
-        counts = problem.count[active]
-        mask = np.arange(size)[None, :] < counts[:, None]
-        assign[mask] = nearest_column(r)
+        assign = kernels.nearest_sheets(lo[active], hi[active], x[active], qf,
+                                        problem.length[active], size)  # fmt: skip
         if rnd > 0:
             changed = np.any(assign != previous[active], axis=1)
-            active, assign, mask = active[changed], assign[changed], mask[changed]
+            active, assign = active[changed], assign[changed]
             if active.size == 0:
                 break
         if tangential is None:
@@ -621,7 +616,7 @@ def _refit(model, backend, problem, x, ok, refine, strict, kernels, tangential=N
                                    tangential[1][active], normals=normal,
                                    scale=problem.length[active],
                                    compiled=problem.options.get("compiled"))  # fmt: skip
-        wz = np.where(assign[:, :, None] == np.arange(s), wa[:, :, None], 0.0)  # -1: padding
+        wz = kernels.sheet_weights(assign, wa)  # -1 (the padding): no sheet
         sub = problem.rows(active)
         sub = LocalProblem(model=model, q=sub.q, w=wz, length=sub.length, x0=x[active],
                            count=sub.count, objective="refit", options=problem.options,
