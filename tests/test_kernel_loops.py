@@ -284,3 +284,30 @@ def test_sheet_weights_are_the_weights_of_each_sheets_points():
         want = np.where(assign[:, :, None] == np.arange(4), w[:, :, None], 0.0)
         np.testing.assert_array_equal(got, want)
         assert np.signbit(got).sum() == np.signbit(want).sum()
+
+
+def test_prepare_is_the_numpy_preparation_to_the_last_bit():
+    # The fused C pass of stage._prepare_padded against its numpy passes: q, w and L equal
+    # bit for bit, with padding that holds garbage, a row without points, a row whose
+    # weights sum to 0, a NaN point, coincident points (L = 0) and given scales.
+    from mmcsa_sym.local.stage import _prepare_padded
+
+    rng = np.random.default_rng(12)
+    m, size, dim = 8, 30, 3
+    points = rng.normal(size=(m, size, dim)) * 10.0 ** rng.integers(-6, 6, (m, 1, 1))
+    refs = rng.normal(size=(m, dim))
+    weights = rng.random((m, size))
+    count = np.array([0, 1, 30, 17, 29, 5, 12, 30])
+    weights[3] = 0.0
+    points[4, 7, 1] = np.nan
+    points[5] = refs[5]
+    model = model_kernels("two-planes", compiled=True).model
+    for scales in (None, rng.uniform(0.5, 2.0, m)):
+        with np.errstate(invalid="ignore"):
+            got, _, _ = _prepare_padded(model, refs, points, weights, count, scales, None)
+            want, _, _ = _prepare_padded(model, refs, points, weights, count, scales, False)
+        for a, b in ((got.q, want.q), (got.w, want.w), (got.length, want.length)):
+            np.testing.assert_array_equal(a, b)
+            assert np.array_equal(np.signbit(a), np.signbit(b))
+        if scales is None:
+            assert np.isnan(want.length[4]) and want.length[5] == 0.0

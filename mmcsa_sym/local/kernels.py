@@ -1306,6 +1306,48 @@ int mmcsa_kplanes(long long m, long long K, long long p, long long s, long long 
   return 0;
 }}
 
+/* The normalised neighbourhoods of local.stage._prepare_padded, one pass over each row
+   instead of numpy's dozen over the chunk (each a temporary of the chunk's size): rel = P_i -
+   X on the row's first count[j] points (0 on the padding), L = the largest |rel| (NaN if any
+   is: numpy's max) or scales[j] where scales is given, w = the weights on the points, divided
+   by their running sum in point order where it is > 0, q = rel / L where L > 0. The sums
+   are numpy's: |rel|^2 left to right, the weights' from the first point on. */
+int mmcsa_prepare(long long m, long long K, long long dim, const long long* count,
+                  const double* points, const double* refs, const double* weights,
+                  const double* scales, double* q, double* w, double* length) {{
+  for (long long j = 0; j < m; ++j) {{
+    const double* pj = points + j * K * dim;
+    const double* rj = refs + j * dim;
+    const double* wj = weights + j * K;
+    double* qj = q + j * K * dim;
+    double* wo = w + j * K;
+    long long n = count[j] < K ? count[j] : K;
+    double big = 0.0;
+    for (long long i = 0; i < K; ++i) {{
+      double d2 = 0.0;
+      for (long long t = 0; t < dim; ++t) {{
+        double r = i < n ? pj[i * dim + t] - rj[t] : 0.0;
+        qj[i * dim + t] = r;
+        d2 = t == 0 ? r * r : d2 + r * r;
+      }}
+      double d = sqrt(d2);
+      if (isnan(d) || d > big) big = isnan(big) ? big : d;
+    }}
+    double L = scales ? scales[j] : big;
+    length[j] = L;
+    double sum = 0.0;
+    for (long long i = 0; i < K; ++i) {{
+      wo[i] = i < n ? wj[i] : 0.0;
+      sum = i == 0 ? wo[i] : sum + wo[i];
+    }}
+    if (sum > 0)
+      for (long long i = 0; i < K; ++i) wo[i] = wo[i] / sum;
+    if (L > 0)
+      for (long long i = 0; i < K * dim; ++i) qj[i] = qj[i] / L;
+  }}
+  return 0;
+}}
+
 /* The weights of each sheet's own points: wz[j, i, c] = w[j, i] where assign[j, i] == c,
    else 0 (the refit's weights; -1 assigns nothing). */
 int mmcsa_sheet_weights(long long n, long long s, const long long* assign, const double* w,
@@ -1832,6 +1874,7 @@ _ARGTYPES_PER_MODEL = [ctypes.c_longlong] + [ctypes.c_void_p] * 4
 _ARGTYPES_NEAREST = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_longlong,
                                                                ctypes.c_void_p]
 _ARGTYPES_SHEET_WEIGHTS = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 3
+_ARGTYPES_PREPARE = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 8
 #: The C loops of the library that are not kernels of the model: key, symbol, argument types.
 _LOOPS = {
     "rho": ("mmcsa_half_mean_distance", _ARGTYPES_RHO),
@@ -1844,6 +1887,7 @@ _LOOPS = {
     "kplanes": ("mmcsa_kplanes", _ARGTYPES_KPLANES),
     "split": ("mmcsa_linear_split", _ARGTYPES_SPLIT),
     "sheet_weights": ("mmcsa_sheet_weights", _ARGTYPES_SHEET_WEIGHTS),
+    "prepare": ("mmcsa_prepare", _ARGTYPES_PREPARE),
 }
 
 
@@ -1979,6 +2023,50 @@ class Kernels:
         owner = np.repeat(np.arange(len(lo)), hi - lo)
         fn = self._map("residuals", len(idx), self.defs.residuals)
         return np.asarray(fn(x[owner].T, q[idx].T, length[owner][None, :])).T.copy()
+
+    def prepare(self, points: np.ndarray, references: np.ndarray, weights: np.ndarray,
+                count: np.ndarray, scales: np.ndarray | None = None) -> tuple | None:
+        """The normalised, zero-padded neighbourhoods of m rows in C, or None.
+
+        Parameters
+        ----------
+        points : (m, K, dim) float
+            Row j holds its first ``count[j]`` points (the rest is ignored).
+        references : (m, dim) float
+        weights : (m, K) float
+        count : (m,) int
+        scales : (m,) float, optional
+            The lengths L; default the largest distance of a row's points to its reference.
+
+        Returns
+        -------
+        q : (m, K, dim) float
+            ``(P_i - X) / L`` (``P_i - X`` where L is not > 0), 0 on the padding.
+        w : (m, K) float
+            The weights divided by their sum where it is > 0, 0 on the padding.
+        length : (m,) float
+        """
+        if self._lib is None:
+            return None
+        points, references, weights = (np.ascontiguousarray(a, dtype=float)
+                                       for a in (points, references, weights))  # fmt: skip
+        count = np.ascontiguousarray(count, dtype=np.int64)
+        m, size, dim = points.shape
+        if references.shape != (m, dim) or weights.shape != (m, size):
+            raise ValueError(f"prepare: references must be ({m}, {dim}) and weights "
+                             f"({m}, {size})")  # fmt: skip
+        _check_counts(count, m, size, "prepare")
+        if scales is not None:
+            scales = np.ascontiguousarray(scales, dtype=float)
+        q = np.empty((m, size, dim))
+        w = np.empty((m, size))
+        length = np.empty(m)
+        _raise_on(self._c["prepare", False](
+            m, size, dim, count.ctypes.data, points.ctypes.data, references.ctypes.data,
+            weights.ctypes.data, None if scales is None else scales.ctypes.data, q.ctypes.data,
+            w.ctypes.data, length.ctypes.data,
+        ))  # fmt: skip
+        return q, w, length
 
     def nearest_sheets(self, lo, hi, x, q, length, size: int) -> np.ndarray:
         """The nearest sheet of every point, laid out padded.

@@ -548,18 +548,23 @@ def _prepare_padded(model, references, points, weights, count, scales, compiled=
     Returns (Prepared of all m rows, status (m,) int with -1 where the row can be solved,
     details (m,) of the failed checks).
     """
-    size = points.shape[1]
-    real = np.arange(size)[None, :] < count[:, None]
-    rel = np.where(real[:, :, None], points - references[:, None, :], 0.0)
-    if scales is None:
-        length = np.max(np.sqrt(np.sum(rel * rel, axis=2)), axis=1, initial=0.0)
+    fused = None if compiled is False else model_kernels(model, compiled=compiled).prepare(
+        points, references, weights, count, scales)  # fmt: skip
+    if fused is not None:
+        q, w, length = fused
     else:
-        length = np.asarray(scales, dtype=float)
-    w = np.where(real, weights, 0.0)
-    wsum = np.cumsum(w, axis=1)[:, -1]  # in point order: the padding changes no bit
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where((wsum > 0)[:, None], w / wsum[:, None], w)
-        q = np.where((length > 0)[:, None, None], rel / length[:, None, None], rel)
+        size = points.shape[1]
+        real = np.arange(size)[None, :] < count[:, None]
+        rel = np.where(real[:, :, None], points - references[:, None, :], 0.0)
+        if scales is None:
+            length = np.max(np.sqrt(np.sum(rel * rel, axis=2)), axis=1, initial=0.0)
+        else:
+            length = np.asarray(scales, dtype=float)
+        w = np.where(real, weights, 0.0)
+        wsum = np.cumsum(w, axis=1)[:, -1]  # in point order: the padding changes no bit
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where((wsum > 0)[:, None], w / wsum[:, None], w)
+            q = np.where((length > 0)[:, None, None], rel / length[:, None, None], rel)
     status, detail = _checks(model, q, w, length, count, compiled)
     prep = Prepared(q=q, w=w, count=count, length=length, origin=np.array(references, float),
                     basis=None)  # fmt: skip
