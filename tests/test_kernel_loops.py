@@ -311,3 +311,38 @@ def test_prepare_is_the_numpy_preparation_to_the_last_bit():
             assert np.array_equal(np.signbit(a), np.signbit(b))
         if scales is None:
             assert np.isnan(want.length[4]) and want.length[5] == 0.0
+
+
+@pytest.mark.parametrize("name", ["two-planes", "four-parabolas"])
+def test_sheet_counts_count_each_sheets_nearest_weighted_points(name):
+    # The thin-sheet check's counts in C against numpy on the residuals: ties within the
+    # tolerance count for every tied sheet, NaN residuals and unweighted points for none.
+    rng = np.random.default_rng(13)
+    kernels = model_kernels(name, compiled=True)
+    model = kernels.model
+    m, size = 7, 50
+    count = np.array([0, 3, 50, 49, 20, 50, 11])
+    q = rng.normal(size=(m * size, model.dim)) * 0.3
+    w = rng.random(m * size)
+    w[::4] = 0.0
+    w[3 * size : 4 * size] = 0.0  # a model without weighted points
+    q[2 * size + 5] = np.nan
+    x = rng.normal(size=(m, model.n_variables))
+    # The last two sheets coincide (two planes: the second's own parameters 0): ties.
+    last, before = model.param_slices[-1], model.param_slices[-2]
+    x[5, last] = x[5, before] if before.stop > before.start else 0.0
+    lo = np.arange(m, dtype=np.int64) * size
+    hi = lo + count
+    length = np.ones(m)
+    tol = 1e-9
+    counts, live = kernels.sheet_counts(lo, hi, x, q, w, length, tol)
+    r = np.abs(kernels.residuals(lo, hi, x, q, length))
+    owner = np.repeat(np.arange(m), count)
+    wl = np.concatenate([w[lo[j] : hi[j]] for j in range(m)]) > 0
+    with np.errstate(invalid="ignore"):
+        low = np.min(r, axis=1)  # NaN where a residual is
+        near = (r <= (low + tol)[:, None]) & wl[:, None]
+    want = np.stack([np.bincount(owner[near[:, i]], minlength=m) for i in range(model.s)], 1)
+    np.testing.assert_array_equal(counts, want)
+    np.testing.assert_array_equal(live, np.bincount(owner[wl], minlength=m) > 0)
+    assert not live[3] and counts[5, -1] == counts[5, -2] > 0

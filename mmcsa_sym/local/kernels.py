@@ -1510,6 +1510,42 @@ int {res}_nearest(long long m, const long long* lo, const long long* hi, const d
   return 0;
 }}
 
+/* How many weighted points of each model are nearest to each sheet (local.stage._thin_sheets):
+   a point counts for every sheet whose |residual| is within tol of its smallest (NaN, as
+   numpy's minimum, counts for none); live[j] = whether model j has a weighted point. */
+int {res}_sheet_counts(long long m, const long long* lo, const long long* hi,
+                       const double* x, const double* q, const double* L, const double* w,
+                       double tol, long long* counts, long long* live) {{
+  const casadi_real* arg[SZ_ARG];
+  casadi_real* res[SZ_RES];
+  casadi_int iw[SZ_IW];
+  casadi_real work[SZ_W];
+  double r[S];
+  for (long long j = 0; j < m; ++j) {{
+    arg[0] = x + j * NV;
+    arg[2] = L + j;
+    long long* cj = counts + j * S;
+    for (long long c = 0; c < S; ++c) cj[c] = 0;
+    live[j] = 0;
+    for (long long i = lo[j]; i < hi[j]; ++i) {{
+      if (!(w[i] > 0)) continue;
+      live[j] = 1;
+      arg[1] = q + i * D;
+      res[0] = r;
+      int status = {res}(arg, res, iw, work, 0);
+      if (status) return status;
+      double low = fabs(r[0]);
+      for (long long c = 1; c < S; ++c) {{
+        double a = fabs(r[c]);
+        low = (isnan(low) || isnan(a)) ? NAN : (a < low ? a : low);
+      }}
+      double cut = low + tol;
+      for (long long c = 0; c < S; ++c) cj[c] += fabs(r[c]) <= cut;
+    }}
+  }}
+  return 0;
+}}
+
 int {graph}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
 /* The per-sheet least squares of the batched "cluster" guess (initial.initial_guesses) of a
@@ -1875,6 +1911,8 @@ _ARGTYPES_NEAREST = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_long
                                                                ctypes.c_void_p]
 _ARGTYPES_SHEET_WEIGHTS = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 3
 _ARGTYPES_PREPARE = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 8
+_ARGTYPES_SHEET_COUNTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 6 + [ctypes.c_double] + \
+    [ctypes.c_void_p] * 2
 #: The C loops of the library that are not kernels of the model: key, symbol, argument types.
 _LOOPS = {
     "rho": ("mmcsa_half_mean_distance", _ARGTYPES_RHO),
@@ -1938,6 +1976,9 @@ class Kernels:
             cfn = getattr(lib, self.defs.residuals.name() + "_nearest")
             cfn.argtypes, cfn.restype = _ARGTYPES_NEAREST, ctypes.c_int
             self._c["nearest", False] = cfn
+            cfn = getattr(lib, self.defs.residuals.name() + "_sheet_counts")
+            cfn.argtypes, cfn.restype = _ARGTYPES_SHEET_COUNTS, ctypes.c_int
+            self._c["sheet_counts", False] = cfn
             cfn = getattr(lib, self.defs.residuals.name() + "_linear_fit")
             cfn.argtypes, cfn.restype = _ARGTYPES_LINEAR_FIT, ctypes.c_int
             self._c["linear_fit", False] = cfn
@@ -2103,6 +2144,40 @@ class Kernels:
         mask = np.arange(size)[None, :] < (hi - lo)[:, None]
         out[mask] = nearest_column(self.residuals(lo, hi, x, q, length))
         return out
+
+    def sheet_counts(self, lo, hi, x, q, w, length, tol: float) -> tuple | None:
+        """The weighted points nearest to each sheet, per model, in C, or None.
+
+        Parameters
+        ----------
+        lo, hi : (m,) int
+            Model j owns the points ``q[lo[j]:hi[j]]`` and weights ``w[lo[j]:hi[j]]``.
+        x : (m, n_var) float
+        q : (N, d) float
+        w : (N,) float
+        length : (m,) float
+        tol : float
+            Residual magnitudes within ``tol`` of a point's smallest are ties: the point
+            counts for each of those sheets (a NaN residual: for none).
+
+        Returns
+        -------
+        counts : (m, s) int
+        live : (m,) bool
+            Whether the model has a point of positive weight.
+        """
+        if self._lib is None:
+            return None
+        lo, hi, x, q, w, length = _contiguous(lo, hi, x, q, w, length)
+        m = len(lo)
+        counts = np.zeros((m, self.model.s), dtype=np.int64)
+        live = np.zeros(m, dtype=np.int64)
+        if m:
+            args = (lo, hi, x, q, length, w)
+            _raise_on(self._c["sheet_counts", False](m, *(a.ctypes.data for a in args),
+                                                     float(tol), counts.ctypes.data,
+                                                     live.ctypes.data))  # fmt: skip
+        return counts, live.astype(bool)
 
     def sheet_weights(self, assign: np.ndarray, w: np.ndarray) -> np.ndarray:
         """Each sheet's weights of its own points.

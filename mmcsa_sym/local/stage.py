@@ -656,19 +656,24 @@ def sheet_parameters(model: SymbolicModel) -> np.ndarray:
 def _thin_sheets(model, kernels, problem, x, rows):
     """(row, why) for the solutions of ``rows`` with a sheet of fewer nearest points than
     free parameters (20 points of two planes split 2/18 "succeeded" before this check)."""
-    lo, hi, qf, _ = problem.flat()
-    r = np.abs(kernels.residuals(lo[rows], hi[rows], x[rows], qf, problem.length[rows]))
+    lo, hi, qf, wf = problem.flat()
     need = sheet_parameters(model)
-    count = problem.count[rows]
-    owner = np.repeat(np.arange(len(rows)), count)
-    col = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)  # point in its row
-    live = problem.w[rows[owner], col] > 0
     # A point as near to two sheets (coincident sheets: a single wall) counts for both.
-    low = functools.reduce(np.minimum, r.T)  # columnwise: (N, s).min(axis=1) is 5x slower
-    near = (r <= (low + TIE_TOLERANCE)[:, None]) & live[:, None]
-    counts = np.stack([np.bincount(owner[near[:, i]], minlength=len(rows))
-                       for i in range(model.s)], axis=1)  # fmt: skip
-    has_points = np.bincount(owner[live], minlength=len(rows)) > 0
+    fused = kernels.sheet_counts(lo[rows], hi[rows], x[rows], qf, wf, problem.length[rows],
+                                 TIE_TOLERANCE)  # fmt: skip
+    if fused is not None:
+        counts, has_points = fused
+    else:
+        r = np.abs(kernels.residuals(lo[rows], hi[rows], x[rows], qf, problem.length[rows]))
+        count = problem.count[rows]
+        owner = np.repeat(np.arange(len(rows)), count)
+        col = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)  # in its row
+        live = problem.w[rows[owner], col] > 0
+        low = functools.reduce(np.minimum, r.T)  # columnwise: (N, s).min(axis=1) is 5x slower
+        near = (r <= (low + TIE_TOLERANCE)[:, None]) & live[:, None]
+        counts = np.stack([np.bincount(owner[near[:, i]], minlength=len(rows))
+                           for i in range(model.s)], axis=1)  # fmt: skip
+        has_points = np.bincount(owner[live], minlength=len(rows)) > 0
     out = []
     for a in np.flatnonzero(np.any(counts < need, axis=1) & has_points):
         thin = [f"sheet {i} has {counts[a, i]} points for {need[i]} parameters"
