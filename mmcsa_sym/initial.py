@@ -588,11 +588,15 @@ def initial_guesses(
     """
     m, size, d = q.shape
     s = model.s
-    wsum = _ksum(w)
-    wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
-    centroid = _ksum(wn[:, :, None] * q)
-    dq = q - centroid[:, None, :]
-    cov = _gram(dq, dq, wn, kernels)
+    fused = None if kernels is None else kernels.centred_cov(q, w)
+    if fused is not None:
+        centroid, cov = fused
+    else:
+        wsum = _ksum(w)
+        wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
+        centroid = _ksum(wn[:, :, None] * q)
+        dq = q - centroid[:, None, :]
+        cov = _gram(dq, dq, wn, kernels)
     _, vecs = np.linalg.eigh(cov)
     axes = vecs[:, :, ::-1].transpose(0, 2, 1).copy()
     if normals is not None:

@@ -346,3 +346,22 @@ def test_sheet_counts_count_each_sheets_nearest_weighted_points(name):
     np.testing.assert_array_equal(counts, want)
     np.testing.assert_array_equal(live, np.bincount(owner[wl], minlength=m) > 0)
     assert not live[3] and counts[5, -1] == counts[5, -2] > 0
+
+
+def test_centred_cov_is_the_numpy_guess_moments_to_the_last_bit():
+    from mmcsa_sym.initial import _gram, _ksum
+
+    rng = np.random.default_rng(14)
+    kernels = model_kernels("two-planes", compiled=True)
+    q = rng.normal(size=(9, 40, 3)) * 10.0 ** rng.integers(-5, 5, (9, 1, 1))
+    w = rng.random((9, 40))
+    w[:, 31:] = 0.0  # padding
+    w[2] = 0.0  # no weight: divided by 1
+    w[3, ::3] = 0.0
+    centroid, cov = kernels.centred_cov(q, w)
+    wsum = _ksum(w)
+    wn = w / np.where(wsum > 0, wsum, 1.0)[:, None]
+    want_c = _ksum(wn[:, :, None] * q)
+    dq = q - want_c[:, None, :]
+    np.testing.assert_array_equal(centroid, want_c)
+    np.testing.assert_array_equal(cov, _gram(dq, dq, wn, kernels))

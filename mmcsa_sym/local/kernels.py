@@ -908,6 +908,40 @@ int mmcsa_weighted_cov(long long m, long long K, long long dim, const long long*
   return 0;
 }}
 
+/* The weighted centroid and covariance of each row, as initial.initial_guesses computes them
+   in numpy (the weights over their running sum wn, the centroid sum_i wn_i q_i from the first
+   point, then mmcsa_gram of q - centroid with wn over all K points), without the chunk-sized
+   temporaries. centroid: m x dim, cov: m x dim x dim. */
+int mmcsa_centred_cov(long long m, long long K, long long dim, const double* q,
+                      const double* w, double* centroid, double* cov) {{
+  double c[8], dq[8];
+  if (dim > 8) return 1;
+  for (long long j = 0; j < m; ++j) {{
+    const double* qj = q + j * K * dim;
+    const double* wj = w + j * K;
+    double* o = cov + j * dim * dim;
+    double wsum = wj[0];
+    for (long long i = 1; i < K; ++i) wsum += wj[i];
+    double den = wsum > 0 ? wsum : 1.0;
+    for (long long t = 0; t < dim; ++t) c[t] = (wj[0] / den) * qj[t];
+    for (long long i = 1; i < K; ++i) {{
+      double wn = wj[i] / den;
+      for (long long t = 0; t < dim; ++t) c[t] += wn * qj[i * dim + t];
+    }}
+    for (long long t = 0; t < dim; ++t) centroid[j * dim + t] = c[t];
+    memset(o, 0, sizeof(double) * dim * dim);
+    for (long long i = 0; i < K; ++i) {{
+      double wn = wj[i] / den;
+      for (long long t = 0; t < dim; ++t) dq[t] = qj[i * dim + t] - c[t];
+      for (long long t = 0; t < dim; ++t) {{
+        double at = dq[t] * wn;
+        for (long long u = 0; u < dim; ++u) o[t * dim + u] += at * dq[u];
+      }}
+    }}
+  }}
+  return 0;
+}}
+
 /* out[j] = sum over i = 0..K-1 in order of (a[j, i, :] w[j, i]) b[j, i, :]^T, (p, r) per row:
    the weighted Gram matrices of mmcsa_sym.initial._gram. A running sum from the first point, so
    that neither the padded size K nor the batch changes a bit (BLAS blocks its sums by K). */
@@ -1911,6 +1945,7 @@ _ARGTYPES_NEAREST = [ctypes.c_longlong] + [ctypes.c_void_p] * 5 + [ctypes.c_long
                                                                ctypes.c_void_p]
 _ARGTYPES_SHEET_WEIGHTS = [ctypes.c_longlong] * 2 + [ctypes.c_void_p] * 3
 _ARGTYPES_PREPARE = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 8
+_ARGTYPES_CENTRED = [ctypes.c_longlong] * 3 + [ctypes.c_void_p] * 4
 _ARGTYPES_SHEET_COUNTS = [ctypes.c_longlong] + [ctypes.c_void_p] * 6 + [ctypes.c_double] + \
     [ctypes.c_void_p] * 2
 #: The C loops of the library that are not kernels of the model: key, symbol, argument types.
@@ -1926,6 +1961,7 @@ _LOOPS = {
     "split": ("mmcsa_linear_split", _ARGTYPES_SPLIT),
     "sheet_weights": ("mmcsa_sheet_weights", _ARGTYPES_SHEET_WEIGHTS),
     "prepare": ("mmcsa_prepare", _ARGTYPES_PREPARE),
+    "centred": ("mmcsa_centred_cov", _ARGTYPES_CENTRED),
 }
 
 
@@ -2342,6 +2378,36 @@ class Kernels:
             _raise_on(self._c["cov", False](m, size, dim, count.ctypes.data, q.ctypes.data,
                                             w.ctypes.data, out.ctypes.data))  # fmt: skip
         return out
+
+    def centred_cov(self, q: np.ndarray, w: np.ndarray) -> tuple | None:
+        """Weighted centroids and covariances of m padded rows in C, or None.
+
+        Parameters
+        ----------
+        q : (m, K, d) float
+        w : (m, K) float
+            Zero on the padding; normalised here by their sum in point order.
+
+        Returns
+        -------
+        centroid : (m, d) float
+        cov : (m, d, d) float
+            ``sum_i wn_i (q_i - c)(q_i - c)^T``, the bits of the numpy passes of
+            :func:`mmcsa_sym.initial.initial_guesses`.
+        """
+        if self._lib is None:
+            return None
+        q = np.ascontiguousarray(q, dtype=float)
+        w = np.ascontiguousarray(w, dtype=float)
+        m, size, d = q.shape
+        if w.shape != (m, size) or d > 8:
+            return None
+        centroid = np.zeros((m, d))
+        cov = np.zeros((m, d, d))
+        if m and size:
+            _raise_on(self._c["centred", False](m, size, d, q.ctypes.data, w.ctypes.data,
+                                                centroid.ctypes.data, cov.ctypes.data))
+        return centroid, cov
 
     def gram(self, a: np.ndarray, b: np.ndarray, w: np.ndarray) -> np.ndarray | None:
         """Weighted Gram matrices of m padded point sets in C, or None (not compiled).

@@ -19,7 +19,7 @@ weights are (K, s) per row: w_i on the component point i is assigned to).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 from typing import TYPE_CHECKING, Any
 
@@ -172,6 +172,10 @@ class LocalProblem:
     def rows(self, sel: np.ndarray) -> LocalProblem:
         """The sub-problem of rows ``sel`` (int indices or a boolean mask)."""
         sel = np.flatnonzero(sel) if np.asarray(sel).dtype == bool else np.asarray(sel, int)
+        if len(sel) == self.m and np.array_equal(sel, np.arange(self.m)):
+            # Every row in order (the refit's first round): the same arrays, no copy of the
+            # chunk (no backend writes into a problem).
+            return replace(self)
         return LocalProblem(
             model=self.model,
             q=self.q[sel],

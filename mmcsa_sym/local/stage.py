@@ -435,7 +435,7 @@ def _checks(model: SymbolicModel, q, w, length, count,
     spread = np.zeros((m, dim))
     if rows.size:
         # Weighted standard deviations along the principal directions, descending.
-        qa, wa = q[rows], w[rows]
+        qa, wa = (q, w) if rows.size == m else (q[rows], w[rows])  # no chunk-sized copy
         cov = None if compiled is False else \
             model_kernels(model, compiled=compiled).weighted_cov(qa, wa, count[rows])
         if cov is None:
