@@ -263,13 +263,14 @@ def test_nearest_sheets_are_nearest_column_of_the_residuals(name):
     lo = np.arange(m, dtype=np.int64) * size
     hi = lo + count
     length = rng.uniform(0.5, 2.0, m)
+    # One reference for both paths, from the compiled residuals (the interpreted path's
+    # fallback takes its own, interpreted ones).
+    want = np.full((m, size), -1, dtype=np.int64)
+    want[np.arange(size)[None, :] < count[:, None]] = nearest_column(
+        compiled.residuals(lo, hi, x, q, length))
+    assert np.all(want[8, : count[8]] == model.s - 1)
     for kernels in (compiled, model_kernels(name, compiled=False)):
-        got = kernels.nearest_sheets(lo, hi, x, q, length, size)
-        want = np.full((m, size), -1, dtype=np.int64)
-        want[np.arange(size)[None, :] < count[:, None]] = nearest_column(
-            kernels.residuals(lo, hi, x, q, length))
-        np.testing.assert_array_equal(got, want)
-    assert np.all(got[8, : count[8]] == model.s - 1)
+        np.testing.assert_array_equal(kernels.nearest_sheets(lo, hi, x, q, length, size), want)
     with pytest.raises(ValueError, match="more than size"):
         compiled.nearest_sheets(lo, hi, x, q, length, 30)
 
@@ -315,8 +316,9 @@ def test_prepare_is_the_numpy_preparation_to_the_last_bit():
 
 @pytest.mark.parametrize("name", ["two-planes", "four-parabolas"])
 def test_sheet_counts_count_each_sheets_nearest_weighted_points(name):
-    # The thin-sheet check's counts in C against numpy on the residuals: ties within the
-    # tolerance count for every tied sheet, NaN residuals and unweighted points for none.
+    # The thin-sheet check's counts, in C and without the library, against numpy on the
+    # compiled residuals: ties within the tolerance count for every tied sheet, NaN residuals
+    # and unweighted points for none.
     rng = np.random.default_rng(13)
     kernels = model_kernels(name, compiled=True)
     model = kernels.model
@@ -335,7 +337,6 @@ def test_sheet_counts_count_each_sheets_nearest_weighted_points(name):
     hi = lo + count
     length = np.ones(m)
     tol = 1e-9
-    counts, live = kernels.sheet_counts(lo, hi, x, q, w, length, tol)
     r = np.abs(kernels.residuals(lo, hi, x, q, length))
     owner = np.repeat(np.arange(m), count)
     wl = np.concatenate([w[lo[j] : hi[j]] for j in range(m)]) > 0
@@ -343,9 +344,12 @@ def test_sheet_counts_count_each_sheets_nearest_weighted_points(name):
         low = np.min(r, axis=1)  # NaN where a residual is
         near = (r <= (low + tol)[:, None]) & wl[:, None]
     want = np.stack([np.bincount(owner[near[:, i]], minlength=m) for i in range(model.s)], 1)
-    np.testing.assert_array_equal(counts, want)
-    np.testing.assert_array_equal(live, np.bincount(owner[wl], minlength=m) > 0)
-    assert not live[3] and counts[5, -1] == counts[5, -2] > 0
+    want_live = np.bincount(owner[wl], minlength=m) > 0
+    assert not want_live[3] and want[5, -1] == want[5, -2] > 0
+    for path in (kernels, model_kernels(name, compiled=False)):  # C, and its numpy fallback
+        counts, live = path.sheet_counts(lo, hi, x, q, w, length, tol)
+        np.testing.assert_array_equal(counts, want)
+        np.testing.assert_array_equal(live, want_live)
 
 
 def test_centred_cov_is_the_numpy_guess_moments_to_the_last_bit():

@@ -39,6 +39,7 @@ process.
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shlex
@@ -95,7 +96,7 @@ NO_COMPILE_ENV = "MMCSA_SYM_NO_COMPILE"
 #: never fuses, aarch64 would.
 COMPILE_FLAGS = ("-O2", "-ffp-contract=off", "-fPIC", "-shared")
 #: Bumped whenever the generated code changes meaning (part of the cache key).
-_FORMAT = "mmcsa-kernels-3"
+_FORMAT = "mmcsa-kernels-2"
 _SUFFIX = kernel_cache.SUFFIX
 
 #: Number of compiler invocations in this process (tests count them).
@@ -1394,14 +1395,21 @@ int mmcsa_sheet_weights(long long n, long long s, const long long* assign, const
   return 0;
 }}
 
-/* The sheet split of the batched "cluster" guess (initial.initial_guesses), row by row: the
-   rotated points qr = q rot^T, the design [1, c] of the tangent coordinates c = qr frame^T
-   (frame: d - 1 rows of d), the plane fit of the heights qr[.., d - 1] over all weighted
-   points, the 1-D k-means of its residuals, each point to its nearest centre (the first of
-   ties), then the k-planes refinement. qr: m x K x d, design: m x K x d, assign: m x K.
-   status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
-   redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
-   2 (s + 1). */
+/* initial.nearest_column of one point: the index of the smallest |r[c]| of s, the first of
+   ties, the first NaN. Branch-free: on a wall which sheet is nearer is a coin flip, and a
+   branch on it mispredicts half the time. */
+static inline long long nearest_abs(const double* r, long long s) {{
+  long long best = 0;
+  double best_r = fabs(r[0]);
+  for (long long c = 1; c < s; ++c) {{
+    double col = fabs(r[c]);
+    long long better = (col < best_r) | (isnan(col) & !isnan(best_r));
+    best += better * (c - best);
+    best_r = better ? col : best_r;
+  }}
+  return best;
+}}
+
 /* One row of mmcsa_linear_split (d = p: the width of the design), always inlined so that
    the loops over d unroll where d is a constant. */
 static inline __attribute__((always_inline)) void split_row(
@@ -1447,19 +1455,23 @@ static inline __attribute__((always_inline)) void split_row(
   kmeans_row(K, s, n_kmeans, values, wr, centres, work, iwork);
   for (long long i = 0; i < K; ++i) {{
     /* nearest_column of (resid - centre), of every point (the padding's is its own) */
-    long long best = 0;
-    double best_r = fabs(resid[i] - centres[0]);
-    for (long long c = 1; c < s; ++c) {{
-      double res = fabs(resid[i] - centres[c]);
-      if (res < best_r || (isnan(res) && !isnan(best_r))) {{ best_r = res; best = c; }}
-    }}
-    init[i] = best;
+    double off[64];
+    for (long long c = 0; c < s; ++c) off[c] = resid[i] - centres[c];
+    init[i] = nearest_abs(off, s);
   }}
   double* heights = values;  /* the values are not needed any more */
   for (long long i = 0; i < K; ++i) heights[i] = qo[i * d + d - 1];
   *status = kplanes_body(K, p, s, n_kplanes, dr, heights, wr, init, out, coef, ar);
 }}
 
+/* The sheet split of the batched "cluster" guess (initial.initial_guesses), row by row: the
+   rotated points qr = q rot^T, the design [1, c] of the tangent coordinates c = qr frame^T
+   (frame: d - 1 rows of d), the plane fit of the heights qr[.., d - 1] over all weighted
+   points, the 1-D k-means of its residuals, each point to its nearest centre (the first of
+   ties), then the k-planes refinement. qr: m x K x d, design: m x K x d, assign: m x K.
+   status: as kplanes_row, or 3 where the plane fit of all points is singular; the caller
+   redoes a row of status 2 or 3 with numpy. work: 7 K + 2 + s d doubles, iwork: 4 K +
+   2 (s + 1). */
 int mmcsa_linear_split(long long m, long long K, long long d, long long s, long long n_kmeans,
                        long long n_kplanes, const double* q, const double* w,
                        const double* rot, const double* frame, double* qr, double* design,
@@ -1487,24 +1499,30 @@ int mmcsa_linear_split(long long m, long long K, long long d, long long s, long 
 
 int {res}(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem);
 
-/* Residuals of every point of every model, rows in model order. */
-int {res}_eval(long long m, const long long* lo, const long long* hi, const double* x,
-               const double* q, const double* L, double* out) {{
+/* The S residuals r of the point qi under the model xj, Lj (the model's residual kernel; its
+   work arrays are on the stack and need no initialising). */
+static inline int residuals_at(const double* xj, const double* qi, const double* Lj,
+                               double* r) {{
   const casadi_real* arg[SZ_ARG];
   casadi_real* res[SZ_RES];
   casadi_int iw[SZ_IW];
   casadi_real work[SZ_W];
+  arg[0] = xj;
+  arg[1] = qi;
+  arg[2] = Lj;
+  res[0] = r;
+  return {res}(arg, res, iw, work, 0);
+}}
+
+/* Residuals of every point of every model, rows in model order. */
+int {res}_eval(long long m, const long long* lo, const long long* hi, const double* x,
+               const double* q, const double* L, double* out) {{
   long long row = 0;
-  for (long long j = 0; j < m; ++j) {{
-    arg[0] = x + j * NV;
-    arg[2] = L + j;
+  for (long long j = 0; j < m; ++j)
     for (long long i = lo[j]; i < hi[j]; ++i, ++row) {{
-      arg[1] = q + i * D;
-      res[0] = out + row * S;
-      int status = {res}(arg, res, iw, work, 0);
+      int status = residuals_at(x + j * NV, q + i * D, L + j, out + row * S);
       if (status) return status;
     }}
-  }}
   return 0;
 }}
 
@@ -1512,32 +1530,14 @@ int {res}_eval(long long m, const long long* lo, const long long* hi, const doub
    ties, the first NaN) into a padded m x K table, -1 past each row's points. */
 int {res}_nearest(long long m, const long long* lo, const long long* hi, const double* x,
                   const double* q, const double* L, long long K, long long* assign) {{
-  const casadi_real* arg[SZ_ARG];
-  casadi_real* res[SZ_RES];
-  casadi_int iw[SZ_IW];
-  casadi_real work[SZ_W];
   double r[S];
   for (long long j = 0; j < m; ++j) {{
-    arg[0] = x + j * NV;
-    arg[2] = L + j;
     long long* aj = assign + j * K;
     long long n = hi[j] - lo[j];
     for (long long i = 0; i < n; ++i) {{
-      arg[1] = q + (lo[j] + i) * D;
-      res[0] = r;
-      int status = {res}(arg, res, iw, work, 0);
+      int status = residuals_at(x + j * NV, q + (lo[j] + i) * D, L + j, r);
       if (status) return status;
-      /* Branch-free: which sheet is nearer is a coin flip on a wall, and a branch on it
-         mispredicts half the time. */
-      long long best = 0;
-      double best_r = fabs(r[0]);
-      for (long long c = 1; c < S; ++c) {{
-        double col = fabs(r[c]);
-        long long better = (col < best_r) | (isnan(col) & !isnan(best_r));
-        best += better * (c - best);
-        best_r = better ? col : best_r;
-      }}
-      aj[i] = best;
+      aj[i] = nearest_abs(r, S);
     }}
     for (long long i = n; i < K; ++i) aj[i] = -1;
   }}
@@ -1550,23 +1550,15 @@ int {res}_nearest(long long m, const long long* lo, const long long* hi, const d
 int {res}_sheet_counts(long long m, const long long* lo, const long long* hi,
                        const double* x, const double* q, const double* L, const double* w,
                        double tol, long long* counts, long long* live) {{
-  const casadi_real* arg[SZ_ARG];
-  casadi_real* res[SZ_RES];
-  casadi_int iw[SZ_IW];
-  casadi_real work[SZ_W];
   double r[S];
   for (long long j = 0; j < m; ++j) {{
-    arg[0] = x + j * NV;
-    arg[2] = L + j;
     long long* cj = counts + j * S;
     for (long long c = 0; c < S; ++c) cj[c] = 0;
     live[j] = 0;
     for (long long i = lo[j]; i < hi[j]; ++i) {{
       if (!(w[i] > 0)) continue;
       live[j] = 1;
-      arg[1] = q + i * D;
-      res[0] = r;
-      int status = {res}(arg, res, iw, work, 0);
+      int status = residuals_at(x + j * NV, q + i * D, L + j, r);
       if (status) return status;
       double low = fabs(r[0]);
       for (long long c = 1; c < S; ++c) {{
@@ -2181,8 +2173,8 @@ class Kernels:
         out[mask] = nearest_column(self.residuals(lo, hi, x, q, length))
         return out
 
-    def sheet_counts(self, lo, hi, x, q, w, length, tol: float) -> tuple | None:
-        """The weighted points nearest to each sheet, per model, in C, or None.
+    def sheet_counts(self, lo, hi, x, q, w, length, tol: float) -> tuple[np.ndarray, np.ndarray]:
+        """The weighted points nearest to each sheet, per model.
 
         Parameters
         ----------
@@ -2202,11 +2194,18 @@ class Kernels:
         live : (m,) bool
             Whether the model has a point of positive weight.
         """
-        if self._lib is None:
-            return None
         lo, hi, x, q, w, length = _contiguous(lo, hi, x, q, w, length)
-        m = len(lo)
-        counts = np.zeros((m, self.model.s), dtype=np.int64)
+        m, s = len(lo), self.model.s
+        if self._lib is None:
+            r = np.abs(self.residuals(lo, hi, x, q, length))
+            owner = np.repeat(np.arange(m), hi - lo)
+            weighted = w[_ranges(lo, hi)] > 0
+            low = functools.reduce(np.minimum, r.T)  # columnwise: .min(axis=1) is 5x slower
+            near = (r <= (low + tol)[:, None]) & weighted[:, None]
+            counts = np.stack([np.bincount(owner[near[:, c]], minlength=m) for c in range(s)],
+                              axis=1).reshape(m, s)  # fmt: skip
+            return counts, np.bincount(owner[weighted], minlength=m) > 0
+        counts = np.zeros((m, s), dtype=np.int64)
         live = np.zeros(m, dtype=np.int64)
         if m:
             args = (lo, hi, x, q, length, w)

@@ -25,7 +25,6 @@ the same start, by the reference.
 
 from __future__ import annotations
 
-import functools
 import itertools
 import os
 import time
@@ -659,21 +658,8 @@ def _thin_sheets(model, kernels, problem, x, rows):
     lo, hi, qf, wf = problem.flat()
     need = sheet_parameters(model)
     # A point as near to two sheets (coincident sheets: a single wall) counts for both.
-    fused = kernels.sheet_counts(lo[rows], hi[rows], x[rows], qf, wf, problem.length[rows],
-                                 TIE_TOLERANCE)  # fmt: skip
-    if fused is not None:
-        counts, has_points = fused
-    else:
-        r = np.abs(kernels.residuals(lo[rows], hi[rows], x[rows], qf, problem.length[rows]))
-        count = problem.count[rows]
-        owner = np.repeat(np.arange(len(rows)), count)
-        col = np.arange(len(owner)) - np.repeat(np.cumsum(count) - count, count)  # in its row
-        live = problem.w[rows[owner], col] > 0
-        low = functools.reduce(np.minimum, r.T)  # columnwise: (N, s).min(axis=1) is 5x slower
-        near = (r <= (low + TIE_TOLERANCE)[:, None]) & live[:, None]
-        counts = np.stack([np.bincount(owner[near[:, i]], minlength=len(rows))
-                           for i in range(model.s)], axis=1)  # fmt: skip
-        has_points = np.bincount(owner[live], minlength=len(rows)) > 0
+    counts, has_points = kernels.sheet_counts(lo[rows], hi[rows], x[rows], qf, wf,
+                                              problem.length[rows], TIE_TOLERANCE)  # fmt: skip
     out = []
     for a in np.flatnonzero(np.any(counts < need, axis=1) & has_points):
         thin = [f"sheet {i} has {counts[a, i]} points for {need[i]} parameters"
