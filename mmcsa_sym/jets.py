@@ -56,24 +56,32 @@ _POINTS_PER_COEFFICIENT = 3
 def jet_features(t: np.ndarray, degree: int = 2) -> np.ndarray:
     """Monomials of a jet: (..., q) tangent coordinates -> (..., p) features.
 
-    q = 1 (curves): 1, t, t²/2. q = 2 (surfaces): 1, u, v, u²/2, uv, v²/2. ``degree`` 0, 1 or 2
-    keeps the leading 1, 1 + q or all of them.
+    q = 1 (curves): 1, t, t²/2, t³/6. q = 2 (surfaces): 1, u, v, u²/2, uv, v²/2, u³/6, u²v/2,
+    uv²/2, v³/6. ``degree`` 0 to 3 keeps the monomials up to that degree.
     """
     one = np.ones(t.shape[:-1])
     cols = [one]
     if degree >= 1:
         cols += [t[..., i] for i in range(t.shape[-1])]
-    if degree >= 2:
-        if t.shape[-1] == 1:
-            cols.append(t[..., 0] ** 2 / 2)
-        else:
-            u, v = t[..., 0], t[..., 1]
+    if t.shape[-1] == 1:
+        u = t[..., 0]
+        cols += [u**2 / 2, u**3 / 6][: max(degree - 1, 0)]
+    else:
+        u, v = t[..., 0], t[..., 1]
+        if degree >= 2:
             cols += [u * u / 2, u * v, v * v / 2]
+        if degree >= 3:
+            cols += [u**3 / 6, u * u * v / 2, u * v * v / 2, v**3 / 6]
     return np.stack(cols, axis=-1)
 
 
 def _n_features(q: int, degree: int) -> int:
-    return {0: 1, 1: 1 + q, 2: 1 + q + (1 if q == 1 else 3)}[degree]
+    return len(_monomial_degrees(q, degree))
+
+
+def _monomial_degrees(q: int, degree: int) -> list[int]:
+    """The degree of every column of :func:`jet_features` (q tangent coordinates)."""
+    return [e for e in range(degree + 1) for _ in range(1 if q == 1 or e == 0 else e + 1)]
 
 
 def wls_intercepts(
@@ -645,7 +653,7 @@ class JetFitter:
                 A = jet_features(t[pick], deg)
                 beta, cv, sg = wls_intercepts(A, h[pick], wj[pick])
                 # Back to world tangent units: column c of degree e scales by L^-e.
-                e = np.array([0] + [1] * q + [2] * (pd - 1 - q))[:pd]
+                e = np.array(_monomial_degrees(q, deg))
                 f = L[pick, None] ** (-e[None, :].astype(float))
                 beta = beta * f
                 cv = cv * f[:, :, None] * f[:, None, :]

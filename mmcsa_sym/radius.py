@@ -69,6 +69,9 @@ RADIUS_STEPS = 2.0 ** (np.arange(-4, 5) / 2)
 #: Largest share of bias-free reference points whose radius noise may stop below the largest.
 ICI_ALPHA = 0.05
 _CALIBRATION_DRAWS = 4000
+#: Reference points pooled into each one's estimate of the model error's growth (itself and its
+#: nearest others).
+POOL_SIZE = 8
 
 
 @functools.lru_cache(maxsize=64)
@@ -176,6 +179,110 @@ def ici_choice(heights: np.ndarray, std: np.ndarray, gamma: float) -> np.ndarray
     return np.maximum(first_fail - 1, first_known).clip(0, K - 1)
 
 
+#: Share of a candidate's variance that its step to the next larger ball always adds (the
+#: nested-ball model needs a positive step; thinning to ``max_neighbours`` can make it ≤ 0).
+_STEP_FLOOR = 0.1
+
+
+def bias_order(degree: int) -> int:
+    """Order p of a local fit's model error, ∝ rᵖ in the ball's radius r.
+
+    A polynomial of odd degree q fitted with symmetric weights about its centre errs by the
+    next even term, r^(q+1); one of even degree by r^(q+2), since the odd term cancels (a plane
+    on a sphere: the sagitta, ∝ r²; a paraboloid on an offset surface: ∝ r⁴). Half balls at
+    the border of a cloud err one order lower for even q; the interior's order is taken.
+
+    Parameters
+    ----------
+    degree : int
+        Polynomial degree of the model's families.
+
+    Returns
+    -------
+    int
+    """
+    return degree + 1 if degree % 2 else degree + 2
+
+
+def mse_choice(heights: np.ndarray, std: np.ndarray, radii: np.ndarray, order: int,
+               pool: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Index of the radius of least estimated mean squared error, the bias read off the drift.
+
+    The estimates of one sheet in nested balls follow a_k = a₀ + β r_kᵖ + e_k, where the noise
+    of a ball is that of the next larger one plus an independent part (a ball holds the points
+    of the smaller ones): the steps a_k − a_(k+1) are independent, with mean β (r_kᵖ − r_(k+1)ᵖ)
+    and variance s_k² − s_(k+1)². Their weighted least squares give β̂ and its variance v; the
+    squared bias of ball k is estimated without bias by max(β̂² − v, 0) r_k²ᵖ, and the chosen
+    ball minimises it plus s_k², summed over the sheets. A flat noisy wall (β = 0) grows its
+    ball until thinning stops its variance falling; a clean curved one keeps the smallest ball
+    that determines the model.
+
+    Parameters
+    ----------
+    heights : (m, K, s) float
+        Estimates at K radii, smallest first; NaN where not trusted.
+    std : (m, K, s) float
+        Their standard errors.
+    radii : (m, K) float
+        The candidate radii.
+    order : int
+        p, the order of the model error (:func:`bias_order`).
+    pool : (m, P) int, optional
+        The reference points whose estimates of β² are averaged at each one (itself among them;
+        −1 pads): a wall's curvature, and so β, changes slowly from one reference point to the
+        next, and one ball's nine estimates measure it poorly under noise.
+
+    Returns
+    -------
+    choice : (m,) int
+        The chosen candidate; the first where none has every sheet (as :func:`ici_choice`).
+    beta : (m, s) float
+        β̂ of every sheet at the chosen ball (NaN where no step is known).
+    """
+    h = np.asarray(heights, dtype=float)
+    e = np.asarray(std, dtype=float)
+    x = np.asarray(radii, dtype=float) ** order
+    m, K, s = h.shape
+    known = np.isfinite(h) & np.isfinite(e)
+    # Step k: from candidate k to the next larger known one, its terms of the normal equations.
+    sxx = np.zeros((m, K, s))
+    sxy = np.zeros((m, K, s))
+    last_h = np.full((m, s), np.nan)
+    last_e = np.full((m, s), np.nan)
+    last_x = np.full((m, s), np.nan)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for k in range(K - 1, -1, -1):
+            kn = known[:, k]
+            var = np.maximum(e[:, k] ** 2 - last_e**2, _STEP_FLOOR * e[:, k] ** 2)
+            dx = x[:, k, None] - last_x
+            good = kn & np.isfinite(last_h) & (var > 0)
+            sxx[:, k] = np.where(good, dx * dx / var, 0.0)
+            sxy[:, k] = np.where(good, dx * (h[:, k] - last_h) / var, 0.0)
+            last_h = np.where(kn, h[:, k], last_h)
+            last_e = np.where(kn, e[:, k], last_e)
+            last_x = np.where(kn, x[:, k, None], last_x)
+        # The model error grows as rᵖ only at first (thinning to max_neighbours and the wall's
+        # turning slow it down in large balls), so the bias of ball k is read off the steps
+        # up to the next larger ball only, not extrapolated back from the largest.
+        cxx = np.cumsum(sxx, axis=1)
+        cxy = np.cumsum(sxy, axis=1)
+        beta = np.where(cxx > 0, cxy / cxx, np.nan)
+        # β̂² − v estimates β² without bias; it is averaged over the pool, not β̂, whose sign
+        # changes across a saddle.
+        b2 = np.where(cxx > 0, beta**2 - 1.0 / cxx, 0.0)
+        if pool is not None:
+            pool = np.asarray(pool)
+            have = (pool >= 0)[:, :, None, None] & (cxx > 0)[np.maximum(pool, 0)]
+            b2 = np.sum(np.where(have, b2[np.maximum(pool, 0)], 0.0), axis=1) / np.maximum(
+                np.sum(have, axis=1), 1)
+        b2 = np.maximum(b2, 0.0)
+    mse = np.sum(b2 * x[:, :, None] ** 2 + e**2, axis=2)
+    mse = np.where(known.all(axis=2), mse, np.inf)
+    choice = np.argmin(mse, axis=1)
+    beta = beta[np.arange(m), choice]
+    return choice, beta
+
+
 def adaptive_radius(
     points: np.ndarray,
     labels: np.ndarray,
@@ -193,6 +300,7 @@ def adaptive_radius(
     min_k: int | None = None,
     steps: np.ndarray = RADIUS_STEPS,
     gamma: float | None = None,
+    rule: str = "mse",
 ) -> tuple[AdaptiveRadius, LocalSolutions, Neighbourhoods]:
     """Choose the radius of every reference point's ball by ICI over ``base.radius × steps``.
 
@@ -251,7 +359,6 @@ def adaptive_radius(
     estimate = np.full((m, K, s), np.nan)
     intercept = np.full((m, K, s), np.nan)
     design = np.full((m, K, s), np.nan)
-    sigma = np.full((m, K, s), np.nan)
     sols = []
     for k, f in enumerate(steps):
         nb = adapted_neighbourhoods(points, refs, f * base.radius, base, tree=tree, max_k=max_k,
@@ -267,19 +374,20 @@ def adaptive_radius(
         jets = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=degree)
         full = jets.count >= need  # a jet of lower degree has another variance: no interval
         intercept[:, k] = np.where(full, jets.coef[:, :, 0], np.nan)
-        sigma[:, k] = np.where(full, jets.sigma, np.nan)
+        if k == one:
+            sigma = np.where(full, jets.sigma, np.nan)
+            # The noise alone: the residual level of a jet one degree higher, which the model
+            # error of the model's own degree (a plane's sagitta on a sphere) does not inflate.
+            noisy = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius,
+                             degree=min(degree + 1, 3))
+            noise = np.where(full, noisy.sigma, np.nan)
         with np.errstate(invalid="ignore", divide="ignore"):
             design[:, k] = np.where(full, jets.cov[:, :, 0, 0] / jets.sigma**2, np.nan)
-    # Lepski's rule takes the noise level as known: it is the residual level of the base ball,
-    # where the model holds (the median over the references where a sheet has none there).
-    # Each ball's own residuals would count its model error as noise and widen its interval
-    # just where the bias grows.
-    noise = sigma[:, one]
-    with np.errstate(all="ignore"):
-        fill = np.nan_to_num(np.nanmedian(noise, axis=0)) if np.isfinite(noise).any() \
-            else np.zeros(s)
-    noise = np.where(np.isfinite(noise), noise, fill[None, :])
-    std = noise[:, None, :] * np.sqrt(np.maximum(design, 0.0))
+    # Both rules take the noise level as known, from the base ball, where the model holds (the
+    # median over the references where a sheet has none there): each ball's own residuals
+    # would count its model error as noise and widen its interval just where the bias grows.
+    # ICI and the agreement below use the residual level of the model's own degree.
+    std = _filled(sigma)[:, None, :] * np.sqrt(np.maximum(design, 0.0))
     # The model's solve must agree with the linear fit of the same ball and labels: in a small
     # noisy ball the product objective can land on another split of the points, an outlier that
     # would stop the intersection at once; with the model error of a large ball it leaves the
@@ -288,7 +396,14 @@ def adaptive_radius(
         agree = np.all(np.abs(estimate - intercept) <= gamma * std, axis=2)
     trusted = agree & np.isfinite(estimate).all(axis=2)
     heights = np.where(trusted[..., None], estimate, np.nan)
-    choice = ici_choice(heights, std, gamma)
+    if rule == "ici":
+        choice = ici_choice(heights, std, gamma)
+    else:
+        noise_std = _filled(noise)[:, None, :] * np.sqrt(np.maximum(design, 0.0))
+        choice, _ = mse_choice(heights, noise_std, cand, bias_order(degree),
+                               pool=_nearest_references(refs, POOL_SIZE))
+        first = np.argmax(np.isfinite(heights).all(axis=2), axis=1)
+        choice = np.where(np.isfinite(heights).all(axis=2).any(axis=1), choice, first)
     # An untrusted candidate is never the answer: the nearest smaller radius that is, else the
     # first pass.
     for i in np.flatnonzero(~trusted[np.arange(m), choice]):
@@ -301,6 +416,21 @@ def adaptive_radius(
     result = AdaptiveRadius(radius=nb.radius, candidates=cand, heights=heights, std=std,
                             choice=choice)
     return result, take_rows(sols, choice), nb
+
+
+def _nearest_references(references: np.ndarray, k: int) -> np.ndarray:
+    """(m, min(k, m)) the k nearest reference points of each, itself first."""
+    k = min(k, len(references))
+    _, idx = cKDTree(references).query(references, k=k)
+    return np.asarray(idx).reshape(len(references), k)
+
+
+def _filled(sigma: np.ndarray) -> np.ndarray:
+    """(m, s) residual levels, NaN rows filled with each sheet's median (0 if it has none)."""
+    with np.errstate(all="ignore"):
+        fill = np.nan_to_num(np.nanmedian(sigma, axis=0)) if np.isfinite(sigma).any() \
+            else np.zeros(sigma.shape[1])
+    return np.where(np.isfinite(sigma), sigma, fill[None, :])
 
 
 def take_rows(solutions: list[LocalSolutions], choice: np.ndarray) -> LocalSolutions:

@@ -1,4 +1,5 @@
-"""The adaptive neighbourhood radius (issue 14): Lepski's ICI rule, and radius= in the fit."""
+"""The adaptive neighbourhood radius (issue 14): the least-MSE rule, Lepski's ICI rule, and
+radius= in the fit."""
 
 from __future__ import annotations
 
@@ -9,7 +10,16 @@ from mmcsa_sym import MMCSA
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.bench.reproduce.experiments import score
 from mmcsa_sym.errors import InputError
-from mmcsa_sym.radius import ICI_ALPHA, RADIUS_STEPS, false_stop_rate, ici_choice, ici_gamma
+from mmcsa_sym.jets import jet_features
+from mmcsa_sym.radius import (
+    ICI_ALPHA,
+    RADIUS_STEPS,
+    bias_order,
+    false_stop_rate,
+    ici_choice,
+    ici_gamma,
+    mse_choice,
+)
 
 GAMMA = ici_gamma(tuple(RADIUS_STEPS), 2)
 
@@ -72,6 +82,70 @@ def test_the_calibrated_gamma_grows_with_what_is_compared():
     # Γ is the smallest grid value meeting the 5 % share; a value 0.05 below does not.
     assert false_stop_rate(tuple(RADIUS_STEPS), 2, GAMMA) <= ICI_ALPHA
     assert false_stop_rate(tuple(RADIUS_STEPS), 2, GAMMA - 0.05) > ICI_ALPHA
+
+
+def _sagitta(beta: float, seed: int = 0, m: int = 400, K: int = 9, p: int = 2):
+    """Nested estimates whose model error is β rᵖ from the first radius on, the radii and the
+    oracle's choice (the least bias² + σ_k²)."""
+    h, se = _estimates(None, seed=seed, m=m, K=K)
+    r = np.broadcast_to(RADIUS_STEPS[:K], (m, K)).copy()
+    bias = beta * RADIUS_STEPS[:K] ** p
+    oracle = int(np.argmin(2 * bias**2 + 2 * se[0, :, 0] ** 2))
+    return h + bias[None, :, None], se, r, oracle
+
+
+def test_the_least_mse_rule_grows_to_the_largest_radius_without_bias():
+    h, se, r, oracle = _sagitta(0.0)
+    choice, beta = mse_choice(h, se, r, 2)
+    assert oracle == 8
+    assert np.mean(choice >= 7) > 0.9
+    assert np.all(np.isfinite(beta))
+
+
+@pytest.mark.parametrize("beta", [0.004, 0.02, 0.08])
+def test_the_least_mse_rule_finds_the_balance_of_bias_and_noise(beta):
+    h, se, r, oracle = _sagitta(beta)
+    assert 1 <= oracle <= 7  # an interior optimum, so that the test can fail both ways
+    choice, est = mse_choice(h, se, r, 2)
+    assert np.mean(np.abs(choice - oracle) <= 1) > 0.8
+    assert abs(np.median(est) - beta) < 0.5 * beta
+    # Pooled over neighbours that share the bias, β² is measured better and the choice with it.
+    pool = np.arange(len(h)).reshape(-1, 8).repeat(8, axis=0)
+    pooled, _ = mse_choice(h, se, r, 2, pool=pool)
+    assert np.mean(np.abs(pooled - oracle) <= 1) > 0.95
+    assert np.mean(pooled == oracle) > np.mean(choice == oracle)
+    # The sign of β does not cancel in the pool (a saddle's sheets curve both ways).
+    flip = np.where((np.arange(len(h)) % 2 == 0)[:, None, None], h, -h)
+    signed, _ = mse_choice(flip, se, r, 2, pool=pool)
+    np.testing.assert_array_equal(signed, pooled)
+
+
+def test_the_least_mse_rule_is_invariant_to_units_and_skips_undetermined_radii():
+    h, se, r, _ = _sagitta(0.08, seed=5)
+    a, _ = mse_choice(h, se, r, 2)
+    b, _ = mse_choice(1e3 * h - 7, 1e3 * se, r, 2)
+    c, _ = mse_choice(h * 4, se * 4, r * 2, 2)  # radii doubled: β quartered, the same balance
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
+    h[:, :3, 0] = np.nan
+    d, _ = mse_choice(h, se, r, 2)
+    assert np.all(d >= 3)
+
+
+def test_bias_order_and_cubic_jets():
+    assert [bias_order(q) for q in (0, 1, 2, 3)] == [2, 2, 4, 4]
+    rng = np.random.default_rng(0)
+    for q in (1, 2):
+        t = rng.normal(size=(40, q))
+        for deg in range(4):
+            A = jet_features(t, deg)
+            # Every monomial up to deg once, so that a polynomial of that degree is fitted exactly.
+            assert A.shape[1] == {1: deg + 1, 2: (deg + 1) * (deg + 2) // 2}[q]
+            assert np.linalg.matrix_rank(A) == A.shape[1]
+        y = 0.3 + t.sum(axis=1) ** 3
+        coef = np.linalg.lstsq(jet_features(t, 3), y, rcond=None)[0]
+        np.testing.assert_allclose(jet_features(t, 3) @ coef, y, atol=1e-10)
+        np.testing.assert_allclose(coef[0], 0.3, atol=1e-10)
 
 
 def test_adaptive_radius_grows_on_a_noisy_plane_pair_and_recovers_a_clean_one():
