@@ -6,11 +6,14 @@ sheet:
 
 * ``paper objective``: the product objective (3) alone (``refine=0``), fixed radius;
 * ``fixed radius``: the default (``refine=3``), radius 2.5 × the slab width;
-* ``adaptive radius``: ``radius="adaptive"`` (Lepski's ICI, :mod:`mmcsa_sym.radius`).
+* ``adaptive radius``: ``radius="adaptive"`` (the least estimated MSE over 0.25-4 × the fixed
+  radius, :mod:`mmcsa_sym.radius`).
 
-Then sparse walls bent by 90° at a radius of 3 d and 5 d, 1.2 point spacings thick, noise
-0.2 d, and tubes of radius 3 d, 4 d and 5 d: the share of points on the right side with the
-default model (see the README this writes).
+The same tables at 20,000 points per sheet; what bounds the clean sphere row at 5,000 (the best
+candidate ball per reference point, chosen knowing the truth, and the two-paraboloids model on
+the same cloud); then sparse walls bent by 90° at a radius of 3 d and 5 d, 1.2 point spacings
+thick, noise 0.2 d, and tubes of radius 3 d, 4 d and 5 d: the share of points on the right side
+with the default model and with the adaptive radius (see the README this writes).
 
 Run:  python benchmarks/thin_walls_report.py [--out reports/thin-walls] [--seeds 5]
 Writes results.json, README.md and density.png into --out.
@@ -36,18 +39,43 @@ VARIANTS = {
     "fixed radius": {},
     "adaptive radius": {"radius": "adaptive"},
 }
+CURVED_VARIANTS = ("fixed radius", "adaptive radius")
 DENSITIES = (1000, 2000, 5000, 10000, 20000)
 D = 0.02
 
 
-def table_err(exp, n: int, seed: int, opts: dict) -> tuple[float, float]:
+def _table_fit(exp, n: int, seed: int, opts: dict, model: str | None = None):
     prot = dataclasses.replace(FULL, n_per_sheet=n)
     ds = DATASETS[exp.dataset](**exp.dataset_kwargs(prot, seed))
-    est = MMCSA(exp.model, mesh=False, fit_sheets=False, **opts).fit(ds.points, ds.references)
-    return score(est.targets_, est.success_, [], ds)["err"], float(np.median(est.radius_))
+    t0 = time.perf_counter()
+    est = MMCSA(model or exp.model, mesh=False, fit_sheets=False, **opts).fit(ds.points,
+                                                                            ds.references)
+    return ds, est, time.perf_counter() - t0
 
 
-def curved(kind: str, bend: float, seed: int) -> dict:
+def table_err(exp, n: int, seed: int, opts: dict) -> tuple[float, float]:
+    """err (14) of one fit and its seconds."""
+    ds, est, seconds = _table_fit(exp, n, seed, opts)
+    return score(est.targets_, est.success_, [], ds)["err"], seconds
+
+
+def oracle_err(exp, n: int, seed: int) -> float:
+    """err (14) of the best trusted candidate ball at every reference point, chosen knowing the
+    true sheets: no rule that picks among the adaptive radius's candidates can do better."""
+    ds, est, _ = _table_fit(exp, n, seed, VARIANTS["adaptive radius"])
+    c = est.radius_choice_
+    scale = est.radius_[0] / c.radius[0]  # the choice is in the fit's normalised units
+    best = np.full(len(c.choice), np.inf)
+    for k in range(c.heights.shape[1]):
+        h = c.heights[:, k] * scale
+        ok = np.isfinite(h).all(axis=1)
+        t = est.references_[ok, None, :] + h[ok, :, None] * est.normals_[ok, None, :]
+        d2 = np.array([[ds.distance(t[:, j], i) ** 2 for i in range(2)] for j in range(2)])
+        best[ok] = np.minimum(best[ok], np.minimum(d2[0, 0] + d2[1, 1], d2[0, 1] + d2[1, 0]))
+    return float(np.sqrt(np.mean(best[np.isfinite(best)])))
+
+
+def curved(kind: str, bend: float, seed: int, opts: dict) -> dict:
     h = D / 1.2
     if kind == "bent sheet":
         rb = bend * D
@@ -57,11 +85,15 @@ def curved(kind: str, bend: float, seed: int) -> dict:
     else:
         n = int(2 * 2 * np.pi * bend * D * 0.6 / h**2)
         w = walls.tube(n=n, radius=bend * D, length=0.6, d=D, noise=0.2, density=1.0, seed=seed)
-    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False).fit(w.points)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False, **opts).fit(w.points)
     lab = est.labels_
     right = max(np.mean(lab == w.side), np.mean(lab == 1 - w.side))
     return {"points": len(w.points), "right": float(right), "undecided": float(np.mean(lab < 0)),
             "solved": float(est.success_.mean())}
+
+
+def _stats(values: list[float]) -> dict:
+    return {"mean": float(np.mean(values)), "std": float(np.std(values))}
 
 
 def main() -> None:
@@ -80,15 +112,23 @@ def main() -> None:
         write_readme(res, out / "README.md")
         return
     t0 = time.perf_counter()
-    res: dict = {"tables_5000": {}, "density": {}, "curved": {}, "seeds": args.seeds,
+    res: dict = {"tables_5000": {}, "tables_20000": {}, "seconds_5000": {}, "density": {},
+                 "curved": {}, "sphere_bound": {}, "seeds": args.seeds,
                  "sweep_seeds": args.sweep_seeds}
+    seeds = range(args.seeds)
+    times: dict = {name: [] for name in VARIANTS}
     for exp in TABLE_EXPERIMENTS:
-        row = {"paper": exp.paper, "table": exp.table, "row": exp.row}
-        for name, opts in VARIANTS.items():
-            errs = [table_err(exp, 5000, s, opts)[0] for s in range(args.seeds)]
-            row[name] = {"mean": float(np.mean(errs)), "std": float(np.std(errs))}
-        res["tables_5000"][exp.key] = row
-        print(f"[{time.perf_counter() - t0:6.0f} s] 5000 {exp.key}", flush=True)
+        for n, table in ((5000, "tables_5000"), (20000, "tables_20000")):
+            row = {"paper": exp.paper, "table": exp.table, "row": exp.row}
+            for name, opts in VARIANTS.items():
+                if n == 20000 and name == "paper objective":
+                    continue
+                runs = [table_err(exp, n, s, opts) for s in seeds]
+                row[name] = _stats([e for e, _ in runs])
+                if n == 5000:
+                    times[name] += [t for _, t in runs]
+            res[table][exp.key] = row
+            print(f"[{time.perf_counter() - t0:6.0f} s] {n} {exp.key}", flush=True)
         sweep = {}
         for name, opts in VARIANTS.items():
             sweep[name] = [float(np.mean([table_err(exp, n, s, opts)[0]
@@ -96,9 +136,21 @@ def main() -> None:
                            for n in DENSITIES]
         res["density"][exp.key] = {"paper": exp.paper, **sweep}
         print(f"[{time.perf_counter() - t0:6.0f} s] sweep {exp.key}", flush=True)
+    res["seconds_5000"] = {name: float(np.mean(v)) for name, v in times.items()}
+    sphere = next(e for e in TABLE_EXPERIMENTS if e.key == "fig11-sphere-clean")
+    bound = {"paper": sphere.paper, "oracle": _stats([oracle_err(sphere, 5000, s) for s in seeds])}
+    for name in ("fixed radius", "adaptive radius"):
+        errs = []
+        for s in seeds:
+            ds, est, _ = _table_fit(sphere, 5000, s, VARIANTS[name], model="two-paraboloids")
+            errs.append(score(est.targets_, est.success_, [], ds)["err"])
+        bound[f"two-paraboloids, {name}"] = _stats(errs)
+    res["sphere_bound"] = bound
     for kind, bends in (("bent sheet", (3, 5)), ("tube", (3, 4, 5))):
         for bend in bends:
-            res["curved"][f"{kind}, R = {bend} d"] = [curved(kind, bend, s) for s in range(3)]
+            res["curved"][f"{kind}, R = {bend} d"] = {
+                name: [curved(kind, bend, s, VARIANTS[name]) for s in range(3)]
+                for name in CURVED_VARIANTS}
     res["seconds"] = time.perf_counter() - t0
     res["command"] = (f"python benchmarks/thin_walls_report.py --out {args.out} --seeds "
                       f"{args.seeds} --sweep-seeds {args.sweep_seeds}")
@@ -106,6 +158,15 @@ def main() -> None:
     figure(res, out / "density.png")
     write_readme(res, out / "README.md")
     print(f"done in {res['seconds']:.0f} s")
+
+
+def _committed_20000() -> dict:
+    """err (14) of ``ours`` in the committed paper reproduction, by experiment."""
+    path = Path(__file__).resolve().parent.parent / "reports" / "paper" / "results.json"
+    if not path.exists():
+        return {}
+    exps = json.loads(path.read_text())["experiments"]
+    return {k: v["ours"]["err"]["mean"] for k, v in exps.items() if "ours" in v}
 
 
 def _e(v: float) -> str:
@@ -124,8 +185,10 @@ def write_readme(res: dict, path: Path) -> None:
         "",
         "Variants: **paper objective** = the product objective (3) alone, `refine=0`; **fixed "
         "radius** = the default (`refine=3`, radius 2.5 × the slab width); **adaptive radius** = "
-        "`radius=\"adaptive\"`, Lepski's intersection of confidence intervals over 0.25–4 × "
-        "that radius (`mmcsa_sym/radius.py`).",
+        "`radius=\"adaptive\"`: at each reference point the ball of least estimated mean "
+        "squared error among 0.25–4 × that radius, its bias read off the drift of the nested "
+        "balls' heights and its noise from the residuals of a jet one degree higher "
+        "(`mmcsa_sym/radius.py`).",
         "",
         "## Tables 1–2 at 5,000 points per sheet",
         "",
@@ -139,6 +202,45 @@ def write_readme(res: dict, path: Path) -> None:
         cells = [f"{_e(row[v]['mean'])} ± {row[v]['std']:.1g} ({row[v]['mean'] / row['paper']:.2f})"
                  for v in VARIANTS]
         lines.append(f"| {key} | {_e(row['paper'])} | " + " | ".join(cells) + " |")
+    sec = res["seconds_5000"]
+    lines += [
+        "",
+        "Seconds per fit, mean over these rows and seeds (one core): "
+        + ", ".join(f"{v} {sec[v]:.2f} s" for v in VARIANTS) + ".",
+        "",
+        "## Tables 1–2 at 20,000 points per sheet",
+        "",
+        f"Mean ± std over {res['seeds']} seeds; the committed paper reproduction "
+        "([../paper](../paper/README.md), `ours`) beside them.",
+        "",
+        "| row | paper | paper reproduction | fixed radius | adaptive radius |",
+        "|---|---|---|---|---|",
+    ]
+    committed = _committed_20000()
+    for key, row in res["tables_20000"].items():
+        cells = [f"{_e(row[v]['mean'])} ± {row[v]['std']:.1g} ({row[v]['mean'] / row['paper']:.2f})"
+                 for v in ("fixed radius", "adaptive radius")]
+        ref = committed.get(key)
+        lines.append(f"| {key} | {_e(row['paper'])} | {_e(ref) if ref else '–'} | "
+                     + " | ".join(cells) + " |")
+    b = res["sphere_bound"]
+    lines += [
+        "",
+        "## What bounds the clean sphere at 5,000 points per sheet",
+        "",
+        f"err (14) of fig11-sphere-clean, mean ± std over {res['seeds']} seeds (ratio to the "
+        "paper's value):",
+        "",
+        "| | err (14) |",
+        "|---|---|",
+    ]
+    names = {"oracle": "two planes, the best trusted candidate ball at each reference point, "
+             "chosen knowing the true sheets"}
+    for key, v in b.items():
+        if key == "paper":
+            continue
+        lines.append(f"| {names.get(key, key)} | {_e(v['mean'])} ± {v['std']:.1g} "
+                     f"({v['mean'] / b['paper']:.2f}) |")
     lines += [
         "",
         "## err (14) against density",
@@ -157,19 +259,21 @@ def write_readme(res: dict, path: Path) -> None:
         "",
         "## Strongly curved walls, 1.2 point spacings thick",
         "",
-        "Noise 0.2 d, both sides sampled alike, the default `two-paraboloids` model and options; "
-        "share of the points on the right side (−1 counts as wrong), per seed 0, 1, 2.",
+        "Noise 0.2 d, both sides sampled alike, the `two-paraboloids` model with the default "
+        "options (fixed radius) and with `radius=\"adaptive\"`; share of the points on the "
+        "right side (−1 counts as wrong), per seed 0, 1, 2.",
         "",
-        "| wall | points | right side | undecided | local models solved |",
-        "|---|---|---|---|---|",
+        "| wall | points | variant | right side | undecided | local models solved |",
+        "|---|---|---|---|---|---|",
     ]
-    for key, runs in res["curved"].items():
-        lines.append(
-            f"| {key} | {runs[0]['points']} | "
-            + ", ".join(f"{r['right']:.2%}" for r in runs) + " | "
-            + ", ".join(f"{r['undecided']:.2%}" for r in runs) + " | "
-            + ", ".join(f"{r['solved']:.0%}" for r in runs) + " |"
-        )
+    for key, by in res["curved"].items():
+        for name, runs in by.items():
+            lines.append(
+                f"| {key} | {runs[0]['points']} | {name} | "
+                + ", ".join(f"{r['right']:.2%}" for r in runs) + " | "
+                + ", ".join(f"{r['undecided']:.2%}" for r in runs) + " | "
+                + ", ".join(f"{r['solved']:.0%}" for r in runs) + " |"
+            )
     path.write_text("\n".join(lines) + "\n" + NOTES)
 
 

@@ -759,6 +759,9 @@ default "batch"
         timings["sheets"] = time.perf_counter() - t0
 
         self.radius_choice_ = None
+        # The balls of the surface stage: the sides' jets label the points between the reference
+        # points, away from the centres whose target heights the adaptive radius is chosen for.
+        surface_nb = nb
         if self.radius == "adaptive":
             from mmcsa_sym.radius import adaptive_radius
             from mmcsa_sym.surfaces import family_degree
@@ -807,14 +810,15 @@ default "batch"
             refs,
             normals,
             targets,
-            nb.index,
+            surface_nb.index,
             # Of the distance in each tangent plane: the sides' fits are then unbiased (see
             # padded_weights). Through the model's C loops, as the local stage weighs: ρ of
             # (4) is O(k²) per ball, cheaper there than by pdist (see padded_rho_of).
-            padded_weights_of(spec, self.weight, pn[np.where(nb.mask, nb.index, 0)], refs,
-                              nb.count, None, normals=normals),
-            nb.thickness,
-            nb.radius,
+            padded_weights_of(spec, self.weight,
+                              pn[np.where(surface_nb.mask, surface_nb.index, 0)], refs,
+                              surface_nb.count, None, normals=normals),
+            surface_nb.thickness,
+            surface_nb.radius,
             kind=spec.kind,
             degree=family_degree(None if selection is not None else spec),
             spacing=None if self.mesh_spacing is None else self.mesh_spacing / rms_radius,

@@ -106,6 +106,10 @@ DEFAULT_IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.acceptable_tol": 1e-8,
     "ipopt.max_iter": 200,
     "ipopt.hessian_approximation": "exact",
+    # IPOPT cuts its step back where a trial point evaluates to NaN (a refit's tiny ball whose
+    # normal passes through zero length), and the status says how the solve ended; CasADi's
+    # warning at each such evaluation flooded stderr, 24 lines per candidate ball.
+    "show_eval_warnings": False,
 }
 
 _BUCKETS = (16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512, 768, 1024, 1536, 2048)
