@@ -258,11 +258,12 @@ class MMCSA:
         (:func:`mmcsa_sym.neighbourhoods.global_thickness`).
     radius : float, "adaptive" or None, default None
         The neighbourhood radius in world units, the same for every reference point; or
-        ``"adaptive"``: after a first pass at ``radius_factor`` × thickness, each reference
-        point takes the largest of 0.25–4 times that radius at which its sheets' heights
-        still agree with those of the smaller balls within their standard errors (Lepski's
-        method, :mod:`mmcsa_sym.radius`), and the local models are solved again there.
-        Fixed models only.
+        ``"adaptive"``: after a first pass at ``radius_factor`` × thickness, the local models
+        are solved again in balls of 0.25–4 times that radius, and each reference point keeps
+        the ball of least estimated mean squared error of its sheets' heights (the bias read
+        off the drift from one ball to the next, the noise from the first pass;
+        :mod:`mmcsa_sym.radius`). The targets and ``radius_`` are those of the chosen balls;
+        the labels, meshes and thickness keep the first pass's balls. Fixed models only.
     weight : {"gauss", "inverse-square"}, default "gauss"
         Weights of the objective: eq. (4), or the paper's 1/|P - X|^2 fallback.
     solver : {"batch", "newton", "ipopt", "ipopt-block"}, a registered name or a callable, \

@@ -175,9 +175,9 @@ PARAMETERS: tuple[Param, ...] = (
         "radius",
         None,
         (_POSITIVE, StrOptions(("adaptive",)), None),
-        "neighbourhood radius in world units, or 'adaptive': chosen per reference point by "
-        "Lepski's intersection of confidence intervals over 0.25-4 times the radius_factor "
-        "radius (default: radius_factor times the thickness)",
+        "neighbourhood radius in world units, or 'adaptive': chosen per reference point as the "
+        "least estimated mean squared error over 0.25-4 times the radius_factor radius "
+        "(default: radius_factor times the thickness)",
         _flag("radius"),
         "R|adaptive",
     ),

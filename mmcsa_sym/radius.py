@@ -4,38 +4,50 @@ The paper's ball has one radius, 2.5 × the thickness, everywhere. That is a bia
 choice made once: on a flat wall a larger ball costs no model error and averages more noise
 away, on a curved one it costs model error (a plane's offset grows as r²/R), and on a clean wall
 the variance is nil and the smallest ball that determines the model is best. This module makes
-the choice per reference point by Lepski's method in its intersection-of-confidence-intervals
-form (ICI; Goldenshluger & Nemirovski 1997, Katkovnik 1999):
+the choice per reference point:
 
 1. after a first pass at the base radius r₀ (its normals and point labels), the local model is
    solved again in balls of a geometric sequence of radii r_k = r₀ · RADIUS_STEPS[k]; the
    height a_kj of its target j on the normal line of X_i is the estimate, and its standard
    error s_kj is that of the weighted least-squares jet of the model's polynomial degree fitted
    to the points labelled j in the same ball with the same weights (the sandwich covariance of
-   :func:`mmcsa_sym.jets.fit_jets`);
-2. the intervals [a_kj − Γ s_kj, a_kj + Γ s_kj] are intersected from the smallest radius up,
-   and the radius chosen is the largest one whose interval still meets all the smaller ones,
-   for every sheet at once.
+   :func:`mmcsa_sym.jets.fit_jets`), at the noise level of the base ball;
+2. the ball chosen minimises the estimated mean squared error of the heights, summed over the
+   sheets (:func:`mse_choice`, an empirical-bias bandwidth selector in the manner of Ruppert
+   1997): the bias of ball k is β rᵖ, with p the order of the family's model error
+   (:func:`bias_order`) and β read off the drift of the estimates from one ball to the next
+   larger one, up to ball k + 1; β² is averaged over the :data:`POOL_SIZE` nearest reference
+   points, since a wall's curvature changes slowly and one ball's nine estimates measure it
+   poorly under noise.
 
-While the bias is below the noise, the estimates of growing balls agree within their errors
-and the ball grows; once the model error of a ball exceeds about Γ of its standard errors, its
-interval leaves the intersection and the growth stops. No curvature or noise level has to be
-estimated, and the rule is the same for every family, since each radius is judged by the
-model's own fit. (A jet's intercept is not a substitute for it: on a clean paraboloid pair the
-jets of growing balls keep agreeing, while the model, whose second sheet is a paraboloid and
-the true one its offset surface, moves away from the truth as its ball grows.) The cost is one
-local stage per candidate radius, K − 1 = 8 more than the fixed radius.
+The noise level is the residual level of a jet one degree higher than the model's in the base
+ball (a quadratic for planes, a cubic for paraboloids): the model's own residuals would count
+its model error (a plane's sagitta on a sphere) as noise, which makes a curved clean wall look
+noisy and its balls grow. The estimates of a ball are trusted only where the model's solve
+agrees with the jet of the same ball and labels within Γ standard errors: in a small noisy ball
+the product objective can land on another split of the points.
 
-Γ is calibrated, not chosen (Spokoiny's "propagation condition"): it is the smallest value for
-which pure noise stops the growth before the largest radius at no more than
-:data:`ICI_ALPHA` = 5 % of the reference points, computed by :func:`ici_gamma` from a seeded
-simulation of bias-free nested estimates (a ball holds all the points of the smaller ones, so
-estimate k is estimate k + 1 plus independent noise of variance s_k² − s_{k+1}², with
+The rule is the same for every family, since each radius is judged by the model's own solve.
+(A jet's intercept is not a substitute for it: on a clean paraboloid pair the jets of growing
+balls keep agreeing, while the model, whose second sheet is a paraboloid and the true one its
+offset surface, moves away from the truth as its ball grows.) The cost is one local stage per
+candidate radius, K − 1 = 8 more than the fixed radius; the surface stage keeps the first
+pass's balls, whose jets label the points between the reference points.
+
+Lepski's method in its intersection-of-confidence-intervals form (ICI; Goldenshluger &
+Nemirovski 1997, Katkovnik 1999) is kept as ``rule="ici"``: the largest radius whose interval
+[a_kj − Γ s_kj, a_kj + Γ s_kj] still meets those of all the smaller ones. It judges a ball by
+intervals alone and tolerates a bias of about Γ standard errors, so on curved noisy walls its
+balls grow past the best (the noisy sphere of Table 1 at 5,000 points per sheet: 3.3e-3 against
+1.6e-3 at the fixed radius). Γ is calibrated, not chosen (Spokoiny's "propagation condition"):
+it is the smallest value for which pure noise stops the growth before the largest radius at no
+more than :data:`ICI_ALPHA` = 5 % of the reference points, computed by :func:`ici_gamma` from a
+seeded simulation of bias-free nested estimates (a ball holds all the points of the smaller
+ones, so estimate k is estimate k + 1 plus independent noise of variance s_k² − s_{k+1}², with
 s_k ∝ 1/r_k as for points spread over a surface). It grows with the number of radii and sheets
-compared: Γ ≈ 2.45 for 9 radii and 2 sheets, where Γ = 2 would stop 17 % of noise-only
-references early (:func:`false_stop_rate`). The largest radius
-(4 × r₀) bounds the cost; the smallest candidate radius where a sheet has fewer than
-3 points per coefficient of its jet does not constrain the choice, and the chosen radius is
+compared: Γ ≈ 2.45 for 9 radii and 2 sheets. Both rules use it for the agreement above. The
+largest radius (4 × r₀) bounds the cost; the smallest candidate radius where a sheet has fewer
+than 3 points per coefficient of its jet does not constrain the choice, and the chosen radius is
 never below the smallest one at which every sheet is determined.
 """
 
@@ -54,13 +66,16 @@ from mmcsa_sym.neighbourhoods import Neighbourhoods, find_neighbourhoods, neighb
 
 __all__ = [
     "ICI_ALPHA",
+    "POOL_SIZE",
     "RADIUS_STEPS",
     "AdaptiveRadius",
     "adapted_neighbourhoods",
     "adaptive_radius",
+    "bias_order",
     "false_stop_rate",
     "ici_choice",
     "ici_gamma",
+    "mse_choice",
     "take_rows",
 ]
 
@@ -302,7 +317,7 @@ def adaptive_radius(
     gamma: float | None = None,
     rule: str = "mse",
 ) -> tuple[AdaptiveRadius, LocalSolutions, Neighbourhoods]:
-    """Choose the radius of every reference point's ball by ICI over ``base.radius × steps``.
+    """Choose the radius of every reference point's ball among ``base.radius × steps``.
 
     Each candidate ball is solved with the model itself (``solve``): its target heights on the
     normal line are the estimates compared. Their standard errors are those of the jet of the
@@ -336,7 +351,11 @@ def adaptive_radius(
     steps : (K,) float
         Candidate radii relative to the base radius, increasing.
     gamma : float, optional
-        Half width of the intervals in standard errors; default :func:`ici_gamma`.
+        Half width of the intervals in standard errors (the agreement of the solve with the
+        jet, and ICI's intervals); default :func:`ici_gamma`.
+    rule : {"mse", "ici"}
+        The least estimated mean squared error (:func:`mse_choice`), or Lepski's ICI
+        (:func:`ici_choice`).
 
     Returns
     -------
@@ -396,6 +415,8 @@ def adaptive_radius(
         agree = np.all(np.abs(estimate - intercept) <= gamma * std, axis=2)
     trusted = agree & np.isfinite(estimate).all(axis=2)
     heights = np.where(trusted[..., None], estimate, np.nan)
+    if rule not in ("mse", "ici"):
+        raise ValueError(f"adaptive_radius: rule must be 'mse' or 'ici', got {rule!r}")
     if rule == "ici":
         choice = ici_choice(heights, std, gamma)
     else:

@@ -182,3 +182,20 @@ def test_an_adaptive_radius_needs_a_fixed_model():
     ds = plane_pair(n=500, seed=1)
     with pytest.raises(InputError, match=r"'radius' parameter.*model='auto'"):
         MMCSA("auto", radius="adaptive").fit(ds.points)
+
+
+def test_candidate_balls_whose_solves_meet_nan_trial_points_print_nothing(capfd):
+    # The small candidate balls of this sparse bent wall send refits to IPOPT whose line
+    # search meets NaN trial points; CasADi printed a warning for each (96 lines here).
+    from mmcsa_sym.bench import walls
+
+    d, spacing = 0.02, 0.02 / 1.2
+    n = int(2 * (2 * 0.15 + np.pi / 2 * 3 * d) * 0.3 / spacing**2)
+    w = walls.bent_sheet(n=n, bend_radius=3 * d, flange=0.15, width=0.3, d=d, noise=0.2,
+                         density=1.0, seed=1)
+    est = MMCSA("two-paraboloids", mesh=False, fit_sheets=False, radius="adaptive").fit(w.points)
+    assert est.success_.all()
+    right = max(np.mean(est.labels_ == w.side), np.mean(est.labels_ == 1 - w.side))
+    assert right > 0.97
+    out, err = capfd.readouterr()
+    assert "NaN detected" not in out + err
