@@ -373,7 +373,10 @@ def adaptive_radius(
     if gamma is None:
         gamma = ici_gamma(tuple(steps.tolist()), s)
     need = _POINTS_PER_COEFFICIENT * _n_features(d - 1, degree)
+    high = min(degree + 1, 3)
+    need_high = _POINTS_PER_COEFFICIENT * _n_features(d - 1, high)
     one = int(np.argmin(np.abs(np.log(steps))))
+    noise = np.full((m, s), np.nan)
     cand = np.empty((m, K))
     estimate = np.full((m, K, s), np.nan)
     intercept = np.full((m, K, s), np.nan)
@@ -395,11 +398,13 @@ def adaptive_radius(
         intercept[:, k] = np.where(full, jets.coef[:, :, 0], np.nan)
         if k == one:
             sigma = np.where(full, jets.sigma, np.nan)
+        if k >= one and not np.isfinite(noise).all():
             # The noise alone: the residual level of a jet one degree higher, which the model
-            # error of the model's own degree (a plane's sagitta on a sphere) does not inflate.
-            noisy = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius,
-                             degree=min(degree + 1, 3))
-            noise = np.where(full, noisy.sigma, np.nan)
+            # error of the model's own degree (a plane's sagitta on a sphere) does not inflate,
+            # in the smallest ball from the first pass's up where that jet is determined.
+            hi = fit_jets(points, labels, refs, nrm, nb.index, w, s, nb.radius, degree=high)
+            fresh = ~np.isfinite(noise) & (hi.count >= need_high)
+            noise[fresh] = hi.sigma[fresh]
         with np.errstate(invalid="ignore", divide="ignore"):
             design[:, k] = np.where(full, jets.cov[:, :, 0, 0] / jets.sigma**2, np.nan)
     # Both rules take the noise level as known, from the base ball, where the model holds (the
@@ -414,13 +419,32 @@ def adaptive_radius(
     with np.errstate(invalid="ignore"):
         agree = np.all(np.abs(estimate - intercept) <= gamma * std, axis=2)
     trusted = agree & np.isfinite(estimate).all(axis=2)
+    # The first pass's ball is the fixed radius's answer: distrust of it must not send the
+    # choice to a worse ball (a sparse clean sphere: 22 of 64 reference points to a ball of
+    # twice the sagitta).
+    trusted[:, one] = np.isfinite(estimate[:, one]).all(axis=1)
     heights = np.where(trusted[..., None], estimate, np.nan)
     if rule not in ("mse", "ici"):
         raise ValueError(f"adaptive_radius: rule must be 'mse' or 'ici', got {rule!r}")
     if rule == "ici":
         choice = ici_choice(heights, std, gamma)
     else:
+        # A sheet whose higher jet is determined nowhere (a very sparse cloud) falls back on
+        # the model's own residual level, which overstates the noise where the model errs.
+        nowhere = ~np.isfinite(noise).any(axis=0)
+        noise[:, nowhere] = sigma[:, nowhere]
         noise_std = _filled(noise)[:, None, :] * np.sqrt(np.maximum(design, 0.0))
+        # Where the first pass's ball has too few points of a sheet for its jet, its error is
+        # that of the next larger ball with one, grown as 1/r (points spread over a surface).
+        nxt = noise_std[:, one + 1:]
+        have = np.isfinite(nxt)
+        if have.size:
+            at = np.argmax(have, axis=1)  # (m, s): the nearest larger known candidate
+            e_next = np.take_along_axis(nxt, at[:, None, :], axis=1)[:, 0]
+            r_next = np.take_along_axis(cand[:, one + 1:], at, axis=1)
+            grown = e_next * r_next / cand[:, one, None]
+            fill = ~np.isfinite(noise_std[:, one]) & have.any(axis=1)
+            noise_std[:, one] = np.where(fill, grown, noise_std[:, one])
         choice, _ = mse_choice(heights, noise_std, cand, bias_order(degree),
                                pool=_nearest_references(refs, POOL_SIZE))
         first = np.argmax(np.isfinite(heights).all(axis=2), axis=1)

@@ -199,3 +199,25 @@ def test_candidate_balls_whose_solves_meet_nan_trial_points_print_nothing(capfd)
     assert right > 0.97
     out, err = capfd.readouterr()
     assert "NaN detected" not in out + err
+
+
+@pytest.mark.parametrize(("n", "most"), [(5000, 0.6), (1000, 1.02)])
+def test_adaptive_radius_on_a_clean_sphere_pair_shrinks_the_sagitta_and_never_loses(n, most):
+    # Two planes on the sphere of Table 1: the error is the planes' sagitta, ∝ r², so the
+    # smallest balls that determine the model are best. At 1,000 points per sheet the first
+    # pass's ball lacks the points of a sheet's jet at a third of the reference points; it
+    # must stay a candidate, or those take a ball twice as wide (1.09e-3 against 8.45e-4).
+    import dataclasses
+
+    from mmcsa_sym.bench.datasets import DATASETS
+    from mmcsa_sym.bench.reproduce.experiments import FULL, TABLE_EXPERIMENTS
+
+    exp = next(e for e in TABLE_EXPERIMENTS if e.key == "fig11-sphere-clean")
+    ds = DATASETS[exp.dataset](**exp.dataset_kwargs(dataclasses.replace(FULL, n_per_sheet=n), 0))
+    err = {}
+    for radius in (None, "adaptive"):
+        est = MMCSA(exp.model, mesh=False, fit_sheets=False, radius=radius).fit(
+            ds.points, ds.references)
+        assert est.success_.all()
+        err[radius] = score(est.targets_, est.success_, [], ds)["err"]
+    assert err["adaptive"] < most * err[None]
