@@ -280,23 +280,39 @@ def write_readme(res: dict, path: Path) -> None:
 NOTES = """
 ## Reading these numbers
 
-- **Where the adaptive radius helps.** On flat and gently curved noisy walls the error is
-  variance-bound, and the ball grows until its model error shows: the noisy plane pair at
-  5,000 points per sheet falls below the paper's value, and the noisy paraboloid pairs halve.
-  Its gain is largest where the cloud is sparsest (1,000–5,000 points per sheet).
-- **Where it stops helping.** At 20,000 points per sheet the noisy plane pair is better
-  with the fixed radius (4.9e-4 against 6.2e-4 at 20,000). The adaptive balls there reach
-  4 × the base radius, where a ball holds more than `max_neighbours` = 1,024 points and is
-  thinned to them, so it gains no points, and the grid references 0.06 from the cloud's edge
-  get mostly half balls. Which of the two costs more was not measured.
-- **Where it does not.** On the sphere with the two-planes model the error is the planes'
-  sagitta (∝ r²). ICI judges a ball by its own residual level, which on a clean or curved wall
-  is model error, not noise, so it tolerates a bias of about Γ standard errors: the noisy
-  sphere row is worse than with the fixed radius, and the clean sphere row does not shrink.
-  That is why the adaptive radius stays an option and the fixed radius the default.
-- **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet** with the
-  two-planes model: even the smallest ball that determines the model (the 16 nearest points)
-  leaves 1.84e-4 (`radius=0.015`), 0.19 × the paper's 9.69e-4.
+- **What the adaptive radius does.** Each reference point keeps, among balls of 0.25–4 × the
+  fixed radius, the one of least estimated mean squared error of its target heights: the
+  bias is read off how the heights drift from one ball to the next larger one, and the
+  noise from the residuals of a jet one degree above the model's. On flat noisy walls the
+  balls grow until thinning to `max_neighbours` stops their variance falling (the noisy
+  plane pair at 5,000 points per sheet: 0.62 × the paper's value, where the fixed radius is
+  1.16 ×); on clean curved walls they shrink to the smallest that determines the model (the
+  clean sphere: 2.2 × below the fixed radius at 5,000 points per sheet, 6.6 × at 20,000).
+- **Against the fixed radius.** At 5,000 points per sheet it is lower on seven rows (the noisy
+  sphere by 0.6 %, within the seeds' spread) and equal on the clean plane pair; at 20,000 points
+  per sheet it is lower on every row but the clean plane pair (equal, at rounding level), so no
+  row gets worse than the committed paper reproduction. In the density sweep it loses on the
+  clean paraboloid pairs at 1,000 and 2,000 points per sheet (2.7e-5 against 2.2e-5, elliptic,
+  1,000). Why was not investigated; there the first pass's ball holds little more than the
+  points a paraboloid needs, so the drift and the noise are both measured on few points.
+  Its cost is one local stage per candidate ball: about 3 × the fixed radius's time per fit
+  here.
+- **Why it is not the default.** The issue that asked for it set the bar: the default changes
+  if the adaptive radius wins on every case here. On the strongly curved walls it does not:
+  their labels come from the first pass's balls either way, but the targets that start the
+  relabelling move, and the tube of 3 d at seed 2 falls from 97.05 % to 96.44 % of the points
+  on the right side (the other 14 runs move by −0.6 to +0.3 %).
+- **The previous rule.** Lepski's ICI (`adaptive_radius(rule="ici")`), this report's adaptive
+  radius until now, judges a ball by its intervals alone and tolerates a bias of about Γ
+  standard errors: at 5,000 points per sheet it left the noisy sphere at 3.3e-3 (the fixed
+  radius 1.6e-3) and the clean rows above the fixed radius (sphere 5.0e-4, paraboloids
+  6.0e-6 and 6.6e-6), and at 20,000 it lost on the noisy plane pair (6.3e-4 against 4.9e-4).
+- **The clean sphere row cannot be 10× below the paper at 5,000 points per sheet with two
+  planes.** Its error is the planes' sagitta, ∝ r², and the smallest balls have 3 points per
+  unknown of the model (16 points): the best candidate ball at each reference point, chosen
+  knowing the true sheets, leaves 2.23e-4, 0.23 × the paper's 9.69e-4, which is what the
+  adaptive radius reaches. A family that follows the curvature does: two paraboloids on the
+  same clouds give 1.3e-7 (fixed radius) and 1.0e-7 (adaptive), 10⁻⁴ × the paper.
 - **Tubes.** Four things failed on a tube a few wall thicknesses wide, each fixed where it
   failed:
   - *The reference points' pull* fitted a quadratic on a ball of up to 4 neighbourhood radii,
