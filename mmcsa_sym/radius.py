@@ -150,7 +150,8 @@ class AdaptiveRadius:
         Height of every sheet on the normal line of X_i in each candidate ball (NaN where the
         sheet is not determined there).
     std : (m, K, s) float
-        Their standard errors.
+        Their standard errors, as the rule weighed them (``"mse"``: at the noise level of the
+        higher jet; ``"ici"``: at the model's own residual level).
     choice : (m,) int
         Index of the chosen candidate.
     """
@@ -458,8 +459,8 @@ def adaptive_radius(
     choice[keep] = one
     nb = adapted_neighbourhoods(points, refs, cand[np.arange(m), choice], base, tree=tree,
                                 max_k=max_k, min_k=min_k)
-    result = AdaptiveRadius(radius=nb.radius, candidates=cand, heights=heights, std=std,
-                            choice=choice)
+    result = AdaptiveRadius(radius=nb.radius, candidates=cand, heights=heights,
+                            std=std if rule == "ici" else noise_std, choice=choice)
     return result, take_rows(sols, choice), nb
 
 
