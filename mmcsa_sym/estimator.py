@@ -236,6 +236,33 @@ def _warn_if_one_face(points: np.ndarray, tree: cKDTree, thickness: float, measu
         )
 
 
+def _weigh_the_wall(points, jets, references, normals, index, success, spec):
+    """:func:`mmcsa_sym.evidence.wall_evidence` at a sample of the reference points; warns
+    where the cloud looks like one face split into two sheets."""
+    from mmcsa_sym.evidence import sample_rows, wall_evidence
+    from mmcsa_sym.local.stage import sheet_parameters
+    from mmcsa_sym.selection import n_free_parameters
+    from mmcsa_sym.symbolic import build_model
+
+    valid = success & np.isfinite(jets.coef[:, :, 0]).all(axis=1)
+    two = n_free_parameters(spec)
+    # One sheet: the first, without the second's parameters and mixing weight.
+    one = two - int(sheet_parameters(build_model(spec))[1]) - 1
+    ev = wall_evidence(points, jets, references, normals, index, sample_rows(valid),
+                       n_params_two=two, n_params_one=one)
+    if ev.unresolved:
+        warnings.warn(
+            f"mmcsa_sym: one sheet explains the points as well as two (BIC) at "
+            f"{ev.one_sheet_share:.0%} of the {len(ev.rows)} reference points weighed, and the "
+            f"two sheets are not distinct modes of the heights at {ev.not_distinct_share:.0%}: "
+            "the cloud looks like one face, and the thickness measures its noise, not a wall; "
+            "model='auto' (--model auto) chooses the number of sheets at every reference point",
+            ThicknessWarning,
+            stacklevel=4,
+        )
+    return ev
+
+
 class MMCSA:
     """Moving Multiple Curves/Surfaces Approximation of a mixed point cloud.
 
@@ -374,6 +401,11 @@ default "batch"
         Where adjacent sheets cross on the normal line of a reference point: a thickness below
         zero by more than twice its standard error is a failed local model, and ``thickness_``
         is NaN there (counted as ``thickness.crossed`` in the summary).
+    wall_evidence_ : WallEvidence or None
+        For a fixed model of two sheets: at up to 256 reference points, the BIC of one sheet
+        against two and whether the two are distinct modes of the heights
+        (:mod:`mmcsa_sym.evidence`); a :class:`ThicknessWarning` where the cloud looks like one
+        face split in two, whose thickness is noise. None for auto and other sheet counts.
     slab_width_ : (m,) float
         Width of the noisy slab of points (wall + about 3.3 noise σ) that set the radius.
     mesh_spacing_ : float
@@ -835,6 +867,10 @@ default "batch"
         self.crossed_ = stage.crossed
         self.mesh_spacing_ = stage.spacing * rms_radius
         self.sheets_ = stage.sheets
+        self.wall_evidence_ = None
+        if selection is None and spec.s == 2:
+            self.wall_evidence_ = _weigh_the_wall(pn, stage.jets, refs, normals,
+                                                  surface_nb.index, sol.success, spec)
         timings["meshes"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -1026,6 +1062,8 @@ default "batch"
             },
             "slab_width": _stats(self.slab_width_),
             "thickness": self._thickness_summary(),
+            "wall_evidence": None if self.wall_evidence_ is None
+            else self.wall_evidence_.summary(),
             "mesh": {
                 "spacing": float(self.mesh_spacing_),
                 # One sheet per worker: the topology of a large mesh takes a while.
