@@ -29,8 +29,9 @@ import argparse
 import contextlib
 import os
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -449,6 +450,24 @@ def _terminate(signum: int, frame: object) -> None:
 _INTERRUPTED = f"{PROG}: interrupted; no partial output was written"
 
 
+def _quiet_unraisable(previous: Callable[[Any], object]) -> Callable[[Any], object]:
+    """A ``sys.unraisablehook`` that drops the Interrupted of this run's signal.
+
+    Raised where Python cannot raise (a weakref callback of the import lock, a lazy import
+    0.6 s into a run under load), the exception is swallowed and its traceback printed; the
+    run notices the signal all the same (``_signalled``) and writes nothing, so the
+    traceback would only bury the one line the interrupted run prints. Everything else goes
+    to ``previous``.
+    """
+
+    def hook(unraisable: Any) -> None:
+        if isinstance(unraisable.exc_value, KeyboardInterrupt) and _signalled["hit"]:
+            return
+        previous(unraisable)
+
+    return hook
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mmcsa-sym``; returns the exit status."""
     for sig, previous in _EARLY_PREVIOUS.items():
@@ -474,7 +493,9 @@ def _main(argv: Sequence[str] | None) -> int:
 
     previous = None
     previous_int = None
+    previous_hook = sys.unraisablehook
     _signalled["hit"] = False
+    sys.unraisablehook = _quiet_unraisable(previous_hook)
     try:
         previous = signal.signal(signal.SIGTERM, _terminate)
         # Ctrl-C the same way, unless SIGINT is ignored (a job in the background of a shell).
@@ -514,6 +535,7 @@ def _main(argv: Sequence[str] | None) -> int:
         )
         return 1
     finally:
+        sys.unraisablehook = previous_hook
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
         if previous_int is not None:

@@ -175,3 +175,46 @@ def test_a_signal_that_a_solver_swallowed_still_interrupts_the_run(tmp_path, mon
                        str(out), "--quiet", "--no-preview"])
     assert status == 130
     assert not out.exists()
+
+
+def test_a_signal_swallowed_where_python_cannot_raise_prints_one_line(tmp_path, monkeypatch,
+                                                                      capfd):
+    # Raised inside a weakref callback of the import lock (a lazy import under load), the
+    # Interrupted is "ignored" and its traceback printed by sys.unraisablehook; the run then
+    # stops as above, and stderr must hold the one line of an interrupted run only.
+    import types
+
+    from mmcsa_sym import cli
+    from mmcsa_sym.estimator import MMCSA
+
+    data = plane_pair(n=300, noise_fraction=0.1, grid=2, seed=12)
+    np.save(tmp_path / "a.npy", data.points)
+    fit = MMCSA.fit
+
+    class Dies:
+        def __del__(self):
+            raise cli.Interrupted  # where Python cannot raise: sys.unraisablehook
+
+    def swallowed(self, *args, **kwargs):
+        out = fit(self, *args, **kwargs)
+        cli._signalled["hit"] = True
+        Dies()
+        return out
+
+    monkeypatch.setattr(MMCSA, "fit", swallowed)
+    # Python's own hook, which prints (pytest's collects instead).
+    monkeypatch.setattr(sys, "unraisablehook", sys.__unraisablehook__)
+    out = tmp_path / "out"
+    capfd.readouterr()
+    before = sys.unraisablehook
+    status = cli.main(["fit", str(tmp_path / "a.npy"), "--model", "two-planes", "--out",
+                       str(out), "--quiet", "--no-preview"])
+    _, err = capfd.readouterr()
+    assert status == 130 and not out.exists()
+    assert err.splitlines() == ["mmcsa-sym: interrupted; no partial output was written"]
+    # The hook is put back, and any other unraisable exception is still reported.
+    assert sys.unraisablehook is before
+    hook = cli._quiet_unraisable(lambda u: print("reported", type(u.exc_value).__name__,
+                                                 file=sys.stderr))
+    hook(types.SimpleNamespace(exc_value=ValueError("x")))
+    assert "reported ValueError" in capfd.readouterr().err
