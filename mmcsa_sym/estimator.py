@@ -236,9 +236,14 @@ def _warn_if_one_face(points: np.ndarray, tree: cKDTree, thickness: float, measu
         )
 
 
-def _weigh_the_wall(points, jets, references, normals, index, success, spec):
-    """:func:`mmcsa_sym.evidence.wall_evidence` at a sample of the reference points; warns
-    where the cloud looks like one face split into two sheets."""
+def _weigh_the_wall(points: np.ndarray, jets: Any, references: np.ndarray,
+                    normals: np.ndarray, index: np.ndarray, success: np.ndarray,
+                    spec: ModelSpec) -> Any:
+    """The wall's evidence at a sample of the reference points, and a warning for one face.
+
+    :func:`mmcsa_sym.evidence.wall_evidence` where both sides have a jet; warns where the
+    cloud looks like one face split into two sheets.
+    """
     from mmcsa_sym.evidence import sample_rows, wall_evidence
     from mmcsa_sym.local.stage import sheet_parameters
     from mmcsa_sym.selection import n_free_parameters
@@ -288,7 +293,7 @@ class MMCSA:
         ``"adaptive"``: after a first pass at ``radius_factor`` × thickness, the local models
         are solved again in balls of 0.25–4 times that radius, and each reference point keeps
         the ball of least estimated mean squared error of its sheets' heights (the bias read
-        off the drift from one ball to the next, the noise from the first pass;
+        off the drift from one ball to the next, the noise from a jet one degree higher;
         :mod:`mmcsa_sym.radius`). The targets and ``radius_`` are those of the chosen balls;
         the labels, meshes and thickness keep the first pass's balls. Fixed models only.
     weight : {"gauss", "inverse-square"}, default "gauss"
@@ -402,7 +407,8 @@ default "batch"
         zero by more than twice its standard error is a failed local model, and ``thickness_``
         is NaN there (counted as ``thickness.crossed`` in the summary).
     wall_evidence_ : WallEvidence or None
-        For a fixed model of two sheets: at up to 256 reference points, the BIC of one sheet
+        For a fixed model of two sheets (not of space curves): at up to 256 reference points,
+        the BIC of one sheet
         against two and whether the two are distinct modes of the heights
         (:mod:`mmcsa_sym.evidence`); a :class:`ThicknessWarning` where the cloud looks like one
         face split in two, whose thickness is noise. None for auto and other sheet counts.
@@ -868,7 +874,8 @@ default "batch"
         self.mesh_spacing_ = stage.spacing * rms_radius
         self.sheets_ = stage.sheets
         self.wall_evidence_ = None
-        if selection is None and spec.s == 2:
+        # Space curves have no jets of their own (surfaces.py) to weigh.
+        if selection is None and spec.s == 2 and not (spec.kind == "curve" and dim == 3):
             self.wall_evidence_ = _weigh_the_wall(pn, stage.jets, refs, normals,
                                                   surface_nb.index, sol.success, spec)
         timings["meshes"] = time.perf_counter() - t0

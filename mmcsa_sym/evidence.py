@@ -9,15 +9,21 @@ of the surface stage against the one sheet between them, on the points of each b
 - the BIC of a Gaussian mixture across the two jets against that of one Gaussian about their
   mean jet (the mid surface), the geometry held fixed, as ``model="auto"`` scores its
   candidates (:func:`mmcsa_sym.selection.mixture_bics`);
-- whether the two jets are distinct modes of the mixture of heights (:func:`~mmcsa_sym.selection
-  .n_modes`): a split of one Gaussian face is not.
+- whether the two jets are distinct modes of the mixture of heights
+  (:func:`mmcsa_sym.selection.n_modes`): a split of one Gaussian face is not.
 
-Either alone is a poor test. The BIC prefers one sheet wherever the ball holds too few points
-to pay for the second sheet's parameters: on the paper's plane pair with noise 0.35 of the wall
-(two modes, the thickness right) it does so at most balls of a few hundred points. The modes
-alone call a third of the balls of a CT blade's airfoil (a real wall, ``tests/data``) not
-distinct. The
-estimator warns where both shares are large (:data:`ONE_SHEET_SHARE`,
+A side with too few points for the model's degree has a jet of lower degree
+(:func:`mmcsa_sym.jets.fit_jets`), whose misfit of the curvature reads as noise: on a clean
+paraboloid pair a fifth of the balls, those with a thin side, read not distinct. They are kept:
+on a face split in two, thin sides are most of the evidence (a noisy single sheet fitted with
+two planes has a thin side in nearly every ball), and the BIC, clear for two sheets on a clean
+wall, outweighs them there.
+
+Either test alone is a poor one. The BIC prefers one sheet wherever the ball holds too few
+points to pay for the second sheet's parameters: on the paper's plane pair with noise 0.35 of
+the wall (two modes, the thickness right) it does so at most balls of a few hundred points. The
+modes alone call a third of the balls of a CT blade's airfoil (a real wall, ``tests/data``) not
+distinct. The estimator warns where both shares are large (:data:`ONE_SHEET_SHARE`,
 :data:`NOT_DISTINCT_SHARE`); ``tests/test_evidence.py`` holds the walls and faces it tells
 apart.
 """
@@ -88,6 +94,7 @@ class WallEvidence:
             self.not_distinct_share > NOT_DISTINCT_SHARE
 
     def summary(self) -> dict:
+        """The shares and the verdict, JSON-able (``summary.json``'s ``wall_evidence``)."""
         return {"sampled": len(self.rows), "one_sheet_share": self.one_sheet_share,
                 "not_distinct_share": self.not_distinct_share, "unresolved": self.unresolved}
 
@@ -98,6 +105,8 @@ def sample_rows(valid: np.ndarray, size: int = EVIDENCE_SAMPLE) -> np.ndarray:
     Parameters
     ----------
     valid : (m,) bool
+    size : int
+        Rows kept at most, the first and the last valid ones among them.
 
     Returns
     -------

@@ -59,6 +59,8 @@ def jet_features(t: np.ndarray, degree: int = 2) -> np.ndarray:
     q = 1 (curves): 1, t, t²/2, t³/6. q = 2 (surfaces): 1, u, v, u²/2, uv, v²/2, u³/6, u²v/2,
     uv²/2, v³/6. ``degree`` 0 to 3 keeps the monomials up to that degree.
     """
+    if not 0 <= degree <= 3:
+        raise ValueError(f"jet_features: degree must be 0 to 3, got {degree}")
     one = np.ones(t.shape[:-1])
     cols = [one]
     if degree >= 1:
@@ -566,7 +568,7 @@ def fit_jets(
         Number of sheets.
     radius : (m,) float
         Ball radius of every reference point.
-    degree : {0, 1, 2}
+    degree : {0, 1, 2, 3}
         Highest degree of the jets; a sheet with fewer than 3 points per coefficient at a
         reference point falls back to a lower degree there, and to NaN below 3 points per
         coefficient of a constant.

@@ -11,7 +11,7 @@ the choice per reference point:
    height a_kj of its target j on the normal line of X_i is the estimate, and its standard
    error s_kj is that of the weighted least-squares jet of the model's polynomial degree fitted
    to the points labelled j in the same ball with the same weights (the sandwich covariance of
-   :func:`mmcsa_sym.jets.fit_jets`), at the noise level of the base ball;
+   :func:`mmcsa_sym.jets.fit_jets`), at the noise level below;
 2. the ball chosen minimises the estimated mean squared error of the heights, summed over the
    sheets (:func:`mse_choice`, an empirical-bias bandwidth selector in the manner of Ruppert
    1997): the bias of ball k is β rᵖ, with p the order of the family's model error
@@ -20,12 +20,14 @@ the choice per reference point:
    points, since a wall's curvature changes slowly and one ball's nine estimates measure it
    poorly under noise.
 
-The noise level is the residual level of a jet one degree higher than the model's in the base
-ball (a quadratic for planes, a cubic for paraboloids): the model's own residuals would count
-its model error (a plane's sagitta on a sphere) as noise, which makes a curved clean wall look
-noisy and its balls grow. The estimates of a ball are trusted only where the model's solve
-agrees with the jet of the same ball and labels within Γ standard errors: in a small noisy ball
-the product objective can land on another split of the points.
+The noise level is the residual level of a jet one degree higher than the model's (a quadratic
+for planes, a cubic for paraboloids), in the smallest ball from the base ball up where that jet
+is determined: the model's own residuals would count its model error (a plane's sagitta on a
+sphere) as noise, which makes a curved clean wall look noisy and its balls grow. The estimates
+of a ball other than the base ball are trusted only where the model's solve agrees with the jet
+of the same ball and labels within Γ standard errors: in a small noisy ball the product
+objective can land on another split of the points. The base ball, the fixed radius's answer, is
+always a candidate.
 
 The rule is the same for every family, since each radius is judged by the model's own solve.
 (A jet's intercept is not a substitute for it: on a clean paraboloid pair the jets of growing
@@ -227,8 +229,9 @@ def mse_choice(heights: np.ndarray, std: np.ndarray, radii: np.ndarray, order: i
     The estimates of one sheet in nested balls follow a_k = a₀ + β r_kᵖ + e_k, where the noise
     of a ball is that of the next larger one plus an independent part (a ball holds the points
     of the smaller ones): the steps a_k − a_(k+1) are independent, with mean β (r_kᵖ − r_(k+1)ᵖ)
-    and variance s_k² − s_(k+1)². Their weighted least squares give β̂ and its variance v; the
-    squared bias of ball k is estimated without bias by max(β̂² − v, 0) r_k²ᵖ, and the chosen
+    and variance s_k² − s_(k+1)². Their weighted least squares give β̂ and its variance v;
+    β̂² − v estimates β² without bias, its mean over the pool is clipped at 0, and the squared
+    bias of ball k is that times r_k²ᵖ. The chosen
     ball minimises it plus s_k², summed over the sheets. A flat noisy wall (β = 0) grows its
     ball until thinning stops its variance falling; a clean curved one keeps the smallest ball
     that determines the model.
@@ -366,6 +369,8 @@ def adaptive_radius(
     neighbourhoods : Neighbourhoods
         The chosen balls (``thickness`` is the base pass's slab estimate).
     """
+    if rule not in ("mse", "ici"):
+        raise ValueError(f"adaptive_radius: rule must be 'mse' or 'ici', got {rule!r}")
     refs = np.asarray(references, dtype=float)
     nrm = np.asarray(normals, dtype=float)
     steps = np.asarray(steps, dtype=float)
@@ -425,8 +430,6 @@ def adaptive_radius(
     # twice the sagitta).
     trusted[:, one] = np.isfinite(estimate[:, one]).all(axis=1)
     heights = np.where(trusted[..., None], estimate, np.nan)
-    if rule not in ("mse", "ici"):
-        raise ValueError(f"adaptive_radius: rule must be 'mse' or 'ici', got {rule!r}")
     if rule == "ici":
         choice = ici_choice(heights, std, gamma)
     else:
@@ -436,14 +439,15 @@ def adaptive_radius(
         noise[:, nowhere] = sigma[:, nowhere]
         noise_std = _filled(noise)[:, None, :] * np.sqrt(np.maximum(design, 0.0))
         # Where the first pass's ball has too few points of a sheet for its jet, its error is
-        # that of the next larger ball with one, grown as 1/r (points spread over a surface).
+        # that of the next larger ball with one, grown as r^(-(d - 1)/2): the points of a ball
+        # grow as r^(d - 1) on a wall of d - 1 dimensions.
         nxt = noise_std[:, one + 1:]
         have = np.isfinite(nxt)
         if have.size:
             at = np.argmax(have, axis=1)  # (m, s): the nearest larger known candidate
             e_next = np.take_along_axis(nxt, at[:, None, :], axis=1)[:, 0]
             r_next = np.take_along_axis(cand[:, one + 1:], at, axis=1)
-            grown = e_next * r_next / cand[:, one, None]
+            grown = e_next * (r_next / cand[:, one, None]) ** (0.5 * (d - 1))
             fill = ~np.isfinite(noise_std[:, one]) & have.any(axis=1)
             noise_std[:, one] = np.where(fill, grown, noise_std[:, one])
         choice, _ = mse_choice(heights, noise_std, cand, bias_order(degree),

@@ -42,6 +42,18 @@ def test_a_noisy_wall_is_a_wall(noise):
     assert est.summary()["wall_evidence"] == ev.summary()
 
 
+def test_a_clean_curved_pair_is_a_wall():
+    # Where a side has too few points for a paraboloid's jet, its lower-degree jet misfits the
+    # curvature and the ball reads "not distinct" (a fifth of them here); the BIC is clear.
+    from mmcsa_sym.bench.datasets import DATASETS
+
+    ds = DATASETS["elliptic-paraboloid"](n=3000, seed=0)
+    est, warned = _fit(ds.points)
+    ev = est.wall_evidence_
+    assert not warned and not ev.unresolved and len(ev.rows) > 50
+    assert ev.one_sheet_share < 0.05 and ev.not_distinct_share < NOT_DISTINCT_SHARE
+
+
 def test_the_airfoil_of_a_ct_blade_is_a_wall():
     # tests/data/README.md: a clean wall 1-2.5 thick. A third of its balls' sheets are not
     # distinct modes of the heights, which alone would call it one face.

@@ -10,7 +10,7 @@ from mmcsa_sym import MMCSA
 from mmcsa_sym.bench.datasets import plane_pair
 from mmcsa_sym.bench.reproduce.experiments import score
 from mmcsa_sym.errors import InputError
-from mmcsa_sym.jets import jet_features
+from mmcsa_sym.jets import _monomial_degrees, _n_features, jet_features
 from mmcsa_sym.radius import (
     ICI_ALPHA,
     RADIUS_STEPS,
@@ -84,10 +84,21 @@ def test_the_calibrated_gamma_grows_with_what_is_compared():
     assert false_stop_rate(tuple(RADIUS_STEPS), 2, GAMMA - 0.05) > ICI_ALPHA
 
 
+def _nested(seed: int = 0, m: int = 400, K: int = 9):
+    """Bias-free estimates of nested balls as the least-MSE rule models them: the largest ball's
+    noise, and each smaller ball's the next larger one's plus an independent part of variance
+    s_k² − s_(k+1)², s_k ∝ 1/r_k."""
+    rng = np.random.default_rng(seed)
+    se = 0.01 / RADIUS_STEPS[:K]
+    step = np.sqrt(np.maximum(se**2 - np.r_[se[1:], 0.0] ** 2, 0.0))
+    h = np.cumsum((step[None, :, None] * rng.normal(size=(m, K, 2)))[:, ::-1], axis=1)[:, ::-1]
+    return h, np.broadcast_to(se[None, :, None], h.shape).copy()
+
+
 def _sagitta(beta: float, seed: int = 0, m: int = 400, K: int = 9, p: int = 2):
     """Nested estimates whose model error is β rᵖ from the first radius on, the radii and the
     oracle's choice (the least bias² + σ_k²)."""
-    h, se = _estimates(None, seed=seed, m=m, K=K)
+    h, se = _nested(seed=seed, m=m, K=K)
     r = np.broadcast_to(RADIUS_STEPS[:K], (m, K)).copy()
     bias = beta * RADIUS_STEPS[:K] ** p
     oracle = int(np.argmin(2 * bias**2 + 2 * se[0, :, 0] ** 2))
@@ -124,7 +135,7 @@ def test_the_least_mse_rule_is_invariant_to_units_and_skips_undetermined_radii()
     h, se, r, _ = _sagitta(0.08, seed=5)
     a, _ = mse_choice(h, se, r, 2)
     b, _ = mse_choice(1e3 * h - 7, 1e3 * se, r, 2)
-    c, _ = mse_choice(h * 4, se * 4, r * 2, 2)  # radii doubled: β quartered, the same balance
+    c, _ = mse_choice(h * 4, se * 4, r * 2, 2)  # radii doubled, heights and errors × 4 = 2²
     np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(a, c)
     h[:, :3, 0] = np.nan
@@ -137,8 +148,11 @@ def test_bias_order_and_cubic_jets():
     rng = np.random.default_rng(0)
     for q in (1, 2):
         t = rng.normal(size=(40, q))
+        with pytest.raises(ValueError, match="degree must be 0 to 3"):
+            jet_features(t, 4)
         for deg in range(4):
             A = jet_features(t, deg)
+            assert A.shape[1] == _n_features(q, deg) == len(_monomial_degrees(q, deg))
             # Every monomial up to deg once, so that a polynomial of that degree is fitted exactly.
             assert A.shape[1] == {1: deg + 1, 2: (deg + 1) * (deg + 2) // 2}[q]
             assert np.linalg.matrix_rank(A) == A.shape[1]
