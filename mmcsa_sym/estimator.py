@@ -808,10 +808,17 @@ default "batch"
             # More passes: the first one's normals and labels tell the sheets apart in every
             # candidate ball, and each reference point keeps the solve of its chosen ball.
             t0 = time.perf_counter()
+            from mmcsa_sym.local.stage import padded_weights_of
+
+            def weigh(balls, normals=normals):
+                return padded_weights_of(spec, self.weight,
+                                         pn[np.where(balls.mask, balls.index, 0)], refs,
+                                         balls.count, None, normals=normals)
+
             choice, sol, nb = adaptive_radius(
                 pn, labels, refs, normals, nb, spec.s, solve_fixed, degree=family_degree(spec),
-                tree=tree, pilot=sol, weight=self.weight, max_k=self.max_neighbours,
-                min_k=max(3 * model_vars, 16))
+                tree=tree, pilot=sol, weight=self.weight, weigh=weigh,
+                max_k=self.max_neighbours, min_k=max(3 * model_vars, 16))
             timings["adaptive_radius"] = time.perf_counter() - t0
             t0 = time.perf_counter()
             normals, targets, labels = sheets_of(sol, n_sheets)
