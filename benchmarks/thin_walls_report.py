@@ -294,9 +294,9 @@ NOTES = """
   row gets worse than the committed paper reproduction. In the density sweep it loses on the
   clean paraboloid pairs at 1,000 and 2,000 points per sheet (2.7e-5 against 2.2e-5, elliptic,
   1,000). Why was not investigated; there the first pass's ball holds little more than the
-  points a paraboloid needs, so the drift and the noise are both measured on few points.
-  Its cost is one local stage per candidate ball: about 3 × the fixed radius's time per fit
-  here.
+  points a paraboloid needs, so the drift and the noise are both measured on few points. Its
+  cost is one local stage and one jet fit per candidate ball: about 2.4 × the fixed radius's
+  time per fit here.
 - **Why it is not the default.** The issue that asked for it set the bar: the default changes
   if the adaptive radius wins on every case here. On the strongly curved walls it does not:
   their labels come from the first pass's balls either way, but the targets that start the

@@ -356,8 +356,8 @@ def adaptive_radius(
         the distance in the tangent plane of ``normals``; default
         :func:`~mmcsa_sym.neighbourhoods.neighbourhood_weights` of ``weight``. The estimator
         passes the local stage's C loops (:func:`mmcsa_sym.local.stage.padded_weights_of`),
-        which weigh as its surface stage does, 2.6 times faster than SciPy's ``pdist`` per
-        ball.
+        which weigh as its surface stage does (the noisy plane pair of Table 1 at 5,000 points
+        per sheet: ``timings_["adaptive_radius"]`` 2.3 s with ``pdist`` per ball, 1.5 s).
     max_k, min_k : int, optional
         As :func:`~mmcsa_sym.neighbourhoods.find_neighbourhoods`.
     steps : (K,) float
