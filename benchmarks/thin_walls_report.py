@@ -53,10 +53,17 @@ def _table_fit(exp, n: int, seed: int, opts: dict, model: str | None = None):
     return ds, est, time.perf_counter() - t0
 
 
-def table_err(exp, n: int, seed: int, opts: dict) -> tuple[float, float]:
-    """err (14) of one fit and its seconds."""
-    ds, est, seconds = _table_fit(exp, n, seed, opts)
-    return score(est.targets_, est.success_, [], ds)["err"], seconds
+_FITS: dict = {}
+
+
+def table_err(exp, n: int, seed: int, variant: str) -> tuple[float, float]:
+    """err (14) of one fit and its seconds; the density sweep's fits at 5,000 and 20,000
+    points per sheet are the tables' (the fits are deterministic), so each runs once."""
+    key = (exp.key, n, seed, variant)
+    if key not in _FITS:
+        ds, est, seconds = _table_fit(exp, n, seed, VARIANTS[variant])
+        _FITS[key] = (score(est.targets_, est.success_, [], ds)["err"], seconds)
+    return _FITS[key]
 
 
 def oracle_err(exp, n: int, seed: int) -> float:
@@ -120,18 +127,18 @@ def main() -> None:
     for exp in TABLE_EXPERIMENTS:
         for n, table in ((5000, "tables_5000"), (20000, "tables_20000")):
             row = {"paper": exp.paper, "table": exp.table, "row": exp.row}
-            for name, opts in VARIANTS.items():
+            for name in VARIANTS:
                 if n == 20000 and name == "paper objective":
                     continue
-                runs = [table_err(exp, n, s, opts) for s in seeds]
+                runs = [table_err(exp, n, s, name) for s in seeds]
                 row[name] = _stats([e for e, _ in runs])
                 if n == 5000:
                     times[name] += [t for _, t in runs]
             res[table][exp.key] = row
             print(f"[{time.perf_counter() - t0:6.0f} s] {n} {exp.key}", flush=True)
         sweep = {}
-        for name, opts in VARIANTS.items():
-            sweep[name] = [float(np.mean([table_err(exp, n, s, opts)[0]
+        for name in VARIANTS:
+            sweep[name] = [float(np.mean([table_err(exp, n, s, name)[0]
                                           for s in range(args.sweep_seeds)]))
                            for n in DENSITIES]
         res["density"][exp.key] = {"paper": exp.paper, **sweep}
@@ -236,9 +243,8 @@ def write_readme(res: dict, path: Path) -> None:
     ]
     names = {"oracle": "two planes, the best trusted candidate ball at each reference point, "
              "chosen knowing the true sheets"}
-    for key, v in b.items():
-        if key == "paper":
-            continue
+    for key in ("oracle", *(f"two-paraboloids, {v}" for v in CURVED_VARIANTS)):
+        v = b[key]
         lines.append(f"| {names.get(key, key)} | {_e(v['mean'])} ± {v['std']:.1g} "
                      f"({v['mean'] / b['paper']:.2f}) |")
     lines += [
@@ -267,7 +273,8 @@ def write_readme(res: dict, path: Path) -> None:
         "|---|---|---|---|---|---|",
     ]
     for key, by in res["curved"].items():
-        for name, runs in by.items():
+        for name in CURVED_VARIANTS:  # results.json sorts its keys
+            runs = by[name]
             lines.append(
                 f"| {key} | {runs[0]['points']} | {name} | "
                 + ", ".join(f"{r['right']:.2%}" for r in runs) + " | "
@@ -295,7 +302,7 @@ NOTES = """
   clean paraboloid pairs at 1,000 and 2,000 points per sheet (2.7e-5 against 2.2e-5, elliptic,
   1,000). Why was not investigated; there the first pass's ball holds little more than the
   points a paraboloid needs, so the drift and the noise are both measured on few points. Its
-  cost is one local stage and one jet fit per candidate ball: about 2.4 × the fixed radius's
+  cost is one local stage and one jet fit per candidate ball: about 2.5 × the fixed radius's
   time per fit here.
 - **Why it is not the default.** The issue that asked for it set the bar: the default changes
   if the adaptive radius wins on every case here. On the strongly curved walls it does not:

@@ -408,8 +408,7 @@ default "batch"
         is NaN there (counted as ``thickness.crossed`` in the summary).
     wall_evidence_ : WallEvidence or None
         For a fixed model of two sheets (not of space curves): at up to 256 reference points,
-        the BIC of one sheet
-        against two and whether the two are distinct modes of the heights
+        the BIC of one sheet against two and whether the two are distinct modes of the heights
         (:mod:`mmcsa_sym.evidence`); a :class:`ThicknessWarning` where the cloud looks like one
         face split in two, whose thickness is noise. None for auto and other sheet counts.
     slab_width_ : (m,) float
@@ -797,6 +796,15 @@ default "batch"
         normals, targets, labels = sheets_of(sol, n_sheets)
         timings["sheets"] = time.perf_counter() - t0
 
+        from mmcsa_sym.local.stage import padded_weights_of
+
+        def ball_weights(balls, normals):
+            # Of the distance in each tangent plane: the sides' fits are then unbiased (see
+            # padded_weights). Through the model's C loops, as the local stage weighs: ρ of
+            # (4) is O(k²) per ball, cheaper there than by pdist (see padded_rho_of).
+            return padded_weights_of(spec, self.weight, pn[np.where(balls.mask, balls.index, 0)],
+                                     refs, balls.count, None, normals=normals)
+
         self.radius_choice_ = None
         # The balls of the surface stage: the sides' jets label the points between the reference
         # points, away from the centres whose target heights the adaptive radius is chosen for.
@@ -808,16 +816,11 @@ default "batch"
             # More passes: the first one's normals and labels tell the sheets apart in every
             # candidate ball, and each reference point keeps the solve of its chosen ball.
             t0 = time.perf_counter()
-            from mmcsa_sym.local.stage import padded_weights_of
-
-            def weigh(balls, normals=normals):
-                return padded_weights_of(spec, self.weight,
-                                         pn[np.where(balls.mask, balls.index, 0)], refs,
-                                         balls.count, None, normals=normals)
-
+            first = normals
             choice, sol, nb = adaptive_radius(
                 pn, labels, refs, normals, nb, spec.s, solve_fixed, degree=family_degree(spec),
-                tree=tree, pilot=sol, weight=self.weight, weigh=weigh,
+                tree=tree, pilot=sol, weight=self.weight,
+                weigh=lambda balls: ball_weights(balls, first),
                 max_k=self.max_neighbours, min_k=max(3 * model_vars, 16))
             timings["adaptive_radius"] = time.perf_counter() - t0
             t0 = time.perf_counter()
@@ -845,7 +848,6 @@ default "batch"
         self.n_neighbours_ = nb.count
 
         t0 = time.perf_counter()
-        from mmcsa_sym.local.stage import padded_weights_of
         from mmcsa_sym.surfaces import family_degree, sheet_surfaces
 
         # The meshes, thickness and errors are built in the normalised frame; a stage that
@@ -857,12 +859,7 @@ default "batch"
             normals,
             targets,
             surface_nb.index,
-            # Of the distance in each tangent plane: the sides' fits are then unbiased (see
-            # padded_weights). Through the model's C loops, as the local stage weighs: ρ of
-            # (4) is O(k²) per ball, cheaper there than by pdist (see padded_rho_of).
-            padded_weights_of(spec, self.weight,
-                              pn[np.where(surface_nb.mask, surface_nb.index, 0)], refs,
-                              surface_nb.count, None, normals=normals),
+            ball_weights(surface_nb, normals),
             surface_nb.thickness,
             surface_nb.radius,
             kind=spec.kind,

@@ -157,17 +157,22 @@ def wall_evidence(points: np.ndarray, jets: SheetJets, references: np.ndarray,
     p = coef.shape[2]
     degree = next(g for g in range(4) if len(_monomial_degrees(q, g)) == p)
     power = np.array(_monomial_degrees(q, degree), dtype=float)
-    _, h, t, L = _ball_coordinates(points, np.zeros(len(points), dtype=np.int64), references,
-                                   normals, index, rows)
+    # The picked points of every ball, −1 padded, in the coordinates of its reference point.
+    picks = [_spread(np.flatnonzero(index[r] >= 0), EVIDENCE_POINTS) for r in rows]
+    sub = np.full((len(rows), max(len(k) for k in picks)), -1, dtype=np.int64)
+    for i, (r, k) in enumerate(zip(rows, picks, strict=True)):
+        sub[i, : len(k)] = index[r, k]
+    _, h, t, L = _ball_coordinates(points, np.broadcast_to(np.int64(0), len(points)),
+                                   references[rows], normals[rows], sub, np.arange(len(rows)))
     # The jets' coefficients are in world tangent units; t is in units of the ball.
     c = coef[rows] * L[:, None, None] ** power[None, None, :]
     A = jet_features(t, degree)
     two = h[:, :, None] - np.einsum("rkp,rsp->rks", A, c)
     one = h - np.einsum("rkp,rp->rk", A, c.mean(axis=1))
-    picks = [_spread(np.flatnonzero(index[r] >= 0), EVIDENCE_POINTS) for r in rows]
-    w = [np.ones(len(k)) for k in picks]
-    f2 = mixture_bics([two[i][k] for i, k in enumerate(picks)], w, n_params_two)
-    f1 = mixture_bics([one[i][k][:, None] for i, k in enumerate(picks)], w, n_params_one)
+    n = [len(k) for k in picks]
+    w = [np.ones(k) for k in n]
+    f2 = mixture_bics([two[i, :k] for i, k in enumerate(n)], w, n_params_two)
+    f1 = mixture_bics([one[i, :k, None] for i, k in enumerate(n)], w, n_params_one)
     return WallEvidence(rows=rows,
                         delta_bic=np.array([a.bic - b.bic for a, b in zip(f1, f2, strict=True)]),
                         not_distinct=np.array([bool(b.degenerate) for b in f2]))

@@ -231,10 +231,9 @@ def mse_choice(heights: np.ndarray, std: np.ndarray, radii: np.ndarray, order: i
     of the smaller ones): the steps a_k − a_(k+1) are independent, with mean β (r_kᵖ − r_(k+1)ᵖ)
     and variance s_k² − s_(k+1)². Their weighted least squares give β̂ and its variance v;
     β̂² − v estimates β² without bias, its mean over the pool is clipped at 0, and the squared
-    bias of ball k is that times r_k²ᵖ. The chosen
-    ball minimises it plus s_k², summed over the sheets. A flat noisy wall (β = 0) grows its
-    ball until thinning stops its variance falling; a clean curved one keeps the smallest ball
-    that determines the model.
+    bias of ball k is that times r_k²ᵖ. The chosen ball minimises it plus s_k², summed over
+    the sheets. A flat noisy wall (β = 0) grows its ball until thinning stops its variance
+    falling; a clean curved one keeps the smallest ball that determines the model.
 
     Parameters
     ----------
@@ -422,10 +421,11 @@ def adaptive_radius(
             noise[fresh] = hi.sigma[fresh]
         with np.errstate(invalid="ignore", divide="ignore"):
             design[:, k] = np.where(full, jets.cov[:, :, 0, 0] / jets.sigma**2, np.nan)
-    # Both rules take the noise level as known, from the base ball, where the model holds (the
-    # median over the references where a sheet has none there): each ball's own residuals
-    # would count its model error as noise and widen its interval just where the bias grows.
-    # ICI and the agreement below use the residual level of the model's own degree.
+    # Both rules take the noise level as known, one per reference point and sheet (the median
+    # over the references where a sheet has none): each ball's own residuals would count its
+    # model error as noise just where the bias grows. ICI and the agreement below use the
+    # residual level of the model's own degree in the base ball, the least-MSE rule the
+    # higher jet's.
     std = _filled(sigma)[:, None, :] * np.sqrt(np.maximum(design, 0.0))
     # The model's solve must agree with the linear fit of the same ball and labels: in a small
     # noisy ball the product objective can land on another split of the points, an outlier that
@@ -461,8 +461,6 @@ def adaptive_radius(
             noise_std[:, one] = np.where(fill, grown, noise_std[:, one])
         choice, _ = mse_choice(heights, noise_std, cand, bias_order(degree),
                                pool=_nearest_references(refs, POOL_SIZE))
-        first = np.argmax(np.isfinite(heights).all(axis=2), axis=1)
-        choice = np.where(np.isfinite(heights).all(axis=2).any(axis=1), choice, first)
     # An untrusted candidate is never the answer: the nearest smaller radius that is, else the
     # first pass.
     for i in np.flatnonzero(~trusted[np.arange(m), choice]):

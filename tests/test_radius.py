@@ -216,7 +216,7 @@ def test_candidate_balls_whose_solves_meet_nan_trial_points_print_nothing(capfd)
 
 
 @pytest.mark.parametrize(("n", "most"), [(5000, 0.6), (1000, 1.02)])
-def test_adaptive_radius_on_a_clean_sphere_pair_shrinks_the_sagitta_and_never_loses(n, most):
+def test_adaptive_radius_on_a_clean_sphere_pair_shrinks_the_sagitta_or_holds_if_sparse(n, most):
     # Two planes on the sphere of Table 1: the error is the planes' sagitta, ∝ r², so the
     # smallest balls that determine the model are best. At 1,000 points per sheet the first
     # pass's ball lacks the points of a sheet's jet at a third of the reference points; it
